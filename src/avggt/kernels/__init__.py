@@ -1,0 +1,106 @@
+"""Subsampled global attention: one public function, several backends behind it.
+
+``reference`` (explicit logits, any dtype, chunked) is the oracle; ``sdpa`` and
+``flash_attn`` run one fused attention call over the kept keys and merge the diagonal and
+mean columns in closed form; ``auto`` picks the fastest that can run on the tensors.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+import torch.nn.functional as F
+
+from ..config import BACKENDS, MEAN_WEIGHTS
+from .lse import BackendUnavailable, flash_attn_support, flash_attn_with_lse, sdpa_support, sdpa_with_lse
+from .merged import merged_attention
+from .reference import reference_attention
+
+__all__ = ["BackendUnavailable", "available_backends", "resolve_backend", "subsampled_attention"]
+
+_SUPPORT = {"sdpa": sdpa_support, "flash_attn": flash_attn_support}
+_ATTEND = {"sdpa": sdpa_with_lse, "flash_attn": flash_attn_with_lse}
+
+
+def available_backends(device: torch.device | str, dtype: torch.dtype) -> list[str]:
+    """Backends that can run on tensors of this device and dtype, fastest first."""
+    device = torch.device(device)
+    fused = [name for name in ("flash_attn", "sdpa") if _SUPPORT[name](device, dtype) is None]
+    return fused + ["reference"]
+
+
+def resolve_backend(backend: str, device: torch.device | str, dtype: torch.dtype) -> str:
+    """The concrete backend that ``backend`` stands for; raises if it cannot run here."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(map(repr, BACKENDS))}; got {backend!r}")
+    device = torch.device(device)
+    if backend == "auto":
+        choice = available_backends(device, dtype)[0]
+        if choice == "reference" and dtype != torch.float64:
+            warnings.warn(
+                f"avggt: no fused attention with log-sum-exp for {device.type} {dtype} "
+                f"({sdpa_support(device, dtype)}); using the slower reference backend",
+                stacklevel=3,
+            )
+        return choice
+    if backend != "reference":
+        reason = _SUPPORT[backend](device, dtype)
+        if reason is not None:
+            raise BackendUnavailable(
+                f"backend {backend!r} cannot run on {device.type} {dtype}: {reason}; "
+                f"available here: {available_backends(device, dtype)}"
+            )
+    return backend
+
+
+def _check_inputs(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, kept: torch.Tensor, dropped: torch.Tensor) -> None:
+    if q.ndim != 4 or k.shape != q.shape or v.shape != q.shape:
+        raise ValueError(
+            f"q, k, v must share one shape [B, heads, T, head_dim]; got {tuple(q.shape)}, {tuple(k.shape)}, {tuple(v.shape)}"
+        )
+    if not q.is_floating_point() or k.dtype != q.dtype or v.dtype != q.dtype:
+        raise ValueError(f"q, k, v must share one floating dtype; got {q.dtype}, {k.dtype}, {v.dtype}")
+    for name, t in (("k", k), ("v", v), ("kept", kept), ("dropped", dropped)):
+        if t.device != q.device:
+            raise ValueError(f"{name} is on {t.device} but q is on {q.device}; move them to one device")
+    if kept.ndim != 1 or kept.dtype != torch.long or kept.numel() == 0:
+        raise ValueError(f"kept must be a non-empty 1-D int64 index; got shape {tuple(kept.shape)}, {kept.dtype}")
+    if dropped.dtype != torch.bool or dropped.shape != (q.shape[-2],):
+        raise ValueError(f"dropped must be a bool mask of shape ({q.shape[-2]},); got {tuple(dropped.shape)}, {dropped.dtype}")
+    if kept.numel() > q.shape[-2]:
+        raise ValueError(f"kept holds {kept.numel()} indices but there are only {q.shape[-2]} tokens")
+
+
+def subsampled_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    kept: torch.Tensor,
+    dropped: torch.Tensor,
+    *,
+    diagonal: bool = True,
+    mean: bool = True,
+    mean_weight: str = "single",
+    scale: float | None = None,
+    backend: str = "auto",
+) -> torch.Tensor:
+    """Every query attends, under one softmax, to the kept keys, to its own key if it is
+    dropped (``diagonal``), and to the mean key/value of the dropped tokens (``mean``).
+
+    ``q, k, v``: ``[B, heads, T, head_dim]``; ``kept``: sorted int64 indices into ``T``;
+    ``dropped``: bool ``[T]``, the complement of ``kept``. The mean is taken per scene
+    (batch element) and head; ``mean_weight="count"`` adds ``log|D|`` to its logit.
+    With nothing dropped this is exactly ``F.scaled_dot_product_attention``.
+    """
+    _check_inputs(q, k, v, kept, dropped)
+    if mean_weight not in MEAN_WEIGHTS:
+        raise ValueError(f"mean_weight must be one of {', '.join(map(repr, MEAN_WEIGHTS))}; got {mean_weight!r}")
+    name = resolve_backend(backend, q.device, q.dtype)
+    scale = q.shape[-1] ** -0.5 if scale is None else scale
+    if kept.numel() == q.shape[-2] and name != "reference":
+        return F.scaled_dot_product_attention(q, k, v, scale=scale)
+    options = dict(diagonal=diagonal, mean=mean, count=mean_weight == "count", scale=scale)
+    if name == "reference":
+        return reference_attention(q, k, v, kept, dropped, **options)
+    return merged_attention(q, k, v, kept, dropped, attend=_ATTEND[name], **options)

@@ -1,0 +1,52 @@
+"""The oracle: explicit logits and one softmax per query chunk, in any dtype."""
+
+from __future__ import annotations
+
+import torch
+
+from .terms import accumulation_dtype, diagonal_logits, dropped_means, mean_logits
+
+DEFAULT_MAX_LOGITS = 1 << 24
+
+
+def reference_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    kept: torch.Tensor,
+    dropped: torch.Tensor,
+    *,
+    diagonal: bool,
+    mean: bool,
+    count: bool,
+    scale: float,
+    max_logits: int = DEFAULT_MAX_LOGITS,
+) -> torch.Tensor:
+    """Subsampled attention with the logits of at most ``max_logits`` entries alive at once."""
+    B, H, T, _ = q.shape
+    acc = accumulation_dtype(q.dtype)
+    num_dropped = T - kept.numel()
+    diagonal = diagonal and num_dropped > 0
+    mean = mean and num_dropped > 0
+    k_kept = k.index_select(2, kept).to(acc)
+    v_kept = v.index_select(2, kept).to(acc)
+    if mean:
+        k_mean, v_mean = dropped_means(k, v, dropped, num_dropped)
+    out = torch.empty_like(q)
+    chunk = max(1, max_logits // max(1, B * H * (kept.numel() + 2)))
+    for start in range(0, T, chunk):
+        rows = slice(start, min(T, start + chunk))
+        q_c = q[:, :, rows].to(acc)
+        columns = [torch.matmul(q_c, k_kept.transpose(-1, -2)) * scale]
+        if diagonal:
+            columns.append(diagonal_logits(q_c, k[:, :, rows].to(acc), dropped[rows], scale).unsqueeze(-1))
+        if mean:
+            columns.append(mean_logits(q_c, k_mean, scale, num_dropped, count).unsqueeze(-1))
+        probs = torch.softmax(torch.cat(columns, dim=-1), dim=-1)
+        o = torch.matmul(probs[..., : kept.numel()], v_kept)
+        if diagonal:
+            o = o + probs[..., kept.numel(), None] * v[:, :, rows].to(acc)
+        if mean:
+            o = o + probs[..., -1:] * v_mean.unsqueeze(-2)
+        out[:, :, rows] = o.to(q.dtype)
+    return out
