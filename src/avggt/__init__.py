@@ -1,0 +1,30 @@
+"""avggt: training-free AVGGT acceleration of VGGT and pi3, patched in place.
+
+>>> import avggt
+>>> avggt.patch_model(model, sigma=4)   # doctest: +SKIP
+"""
+
+from .config import AVGGTConfig, available_configs, get_preset, sigma_to_strides
+from .kernels import BackendUnavailable, available_backends, subsampled_attention
+from .patch import is_patched, patch_config, patch_model, unpatch_model
+from .selection import Layout, Selection, register_selection, select_tokens
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "AVGGTConfig",
+    "BackendUnavailable",
+    "Layout",
+    "Selection",
+    "available_backends",
+    "available_configs",
+    "get_preset",
+    "is_patched",
+    "patch_config",
+    "patch_model",
+    "register_selection",
+    "select_tokens",
+    "sigma_to_strides",
+    "subsampled_attention",
+    "unpatch_model",
+]

@@ -1,0 +1,55 @@
+"""pi3 and Pi3X (yyfz/Pi3): ``decode`` runs 36 decoder blocks, odd ones global (g = i // 2)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..selection import Layout
+from .base import FamilyAdapter
+
+
+class Pi3Adapter(FamilyAdapter):
+    family = "pi3"
+    entry_method = "decode"
+    pos_name = "xpos"
+
+    @classmethod
+    def matches(cls, model: nn.Module) -> bool:
+        return all(hasattr(model, n) for n in ("decoder", "register_token", "patch_start_idx", "patch_size", "decode")) and isinstance(
+            model.decoder, nn.ModuleList
+        )
+
+    def family_of(self) -> str:
+        return "pi3x" if any(c.__name__.startswith("Pi3X") for c in type(self.model).__mro__) else "pi3"
+
+    def entry(self) -> nn.Module:
+        return self.model
+
+    def global_blocks(self) -> list[nn.Module]:
+        return list(self.model.decoder)[1::2]
+
+    def call_layout(self, args: tuple, kwargs: dict[str, Any]) -> tuple[Layout, torch.device]:
+        names = ("hidden", "N", "H", "W")
+        values = dict(zip(names, args))
+        values.update({n: kwargs[n] for n in names if n in kwargs})
+        hidden, N, H, W = (values[n] for n in names)
+        B = hidden.shape[0] if hidden.ndim == 4 else hidden.shape[0] // N
+        return self.grid_layout(B, N, H, W, self.model.patch_start_idx, self.model.patch_size), hidden.device
+
+    def attention_pos(self, args: tuple, kwargs: dict[str, Any]) -> torch.Tensor | None:
+        # FlashAttentionRope.forward(x, attn_bias=None, xpos=None)
+        if kwargs.get("attn_bias", args[0] if args else None) is not None:
+            raise ValueError("avggt's subsampled attention does not support attn_bias")
+        return kwargs.get("xpos", args[1] if len(args) > 1 else None)
+
+    def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
+        B, N, C = x.shape
+        qkv = attn.qkv(x).reshape(B, N, 3, attn.num_heads, C // attn.num_heads).transpose(1, 3)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        q, k = attn.q_norm(q).to(v.dtype), attn.k_norm(k).to(v.dtype)
+        if attn.rope is not None:
+            q, k = attn.rope(q, pos), attn.rope(k, pos)
+        return q, k, v

@@ -1,0 +1,213 @@
+"""``patch_model`` / ``unpatch_model``: AVGGT in place, by swapping module classes.
+
+As in tomesd, each touched module gets a generated subclass of its own class (remembering
+the parent), so parameters, buffers and ``state_dict`` keys never change and unpatching
+restores the original classes exactly. Three kinds of module are swapped:
+
+- the *entry* module (VGGT's aggregator, pi3's top module), whose trunk-running method
+  records the call's token layout in a context variable, so concurrent calls of one model
+  on different shapes (threads) never share layout state;
+- global blocks with ``g < t_early`` or ``g > t_end`` (G2F): run per frame;
+- the attention of every other global block (SGA): the same q/k/v and projection, with the
+  softmax of :func:`avggt.kernels.subsampled_attention`.
+"""
+
+from __future__ import annotations
+
+from contextvars import ContextVar
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from torch import nn
+
+from .adapters import FamilyAdapter, detect
+from .config import AVGGTConfig, Sigma, get_preset
+from .kernels import subsampled_attention
+from .selection import Layout, Selection, select_tokens
+
+_STATE = "_avggt_state"
+_INDEX = "_avggt_global_index"
+
+
+@dataclass
+class PatchState:
+    """One patch of one model: its resolved config, adapter and the classes it replaced."""
+
+    config: AVGGTConfig
+    adapter: FamilyAdapter
+    swapped: list[tuple[nn.Module, type]] = field(default_factory=list)
+
+    @property
+    def whole_frames(self) -> tuple[int, ...]:
+        return (0,) if self.config.keep_first_frame else ()
+
+
+@dataclass(frozen=True)
+class _Call:
+    state: PatchState
+    layout: Layout
+    selection: Selection
+
+
+_CALL: ContextVar[_Call | None] = ContextVar("avggt_call", default=None)
+
+
+def _current_call(module: nn.Module) -> _Call:
+    call = _CALL.get()
+    if call is None or call.state is not getattr(module, _STATE):
+        raise RuntimeError(
+            f"avggt: global layer {getattr(module, _INDEX)} was called outside a forward of the model it was "
+            f"patched in, so its token layout is unknown; call the model (or its "
+            f"'{getattr(module, _STATE).adapter.entry_method}' method) instead"
+        )
+    return call
+
+
+def _check_tokens(module: nn.Module, x: Any, layout: Layout) -> None:
+    if x.ndim != 3 or x.shape[0] != layout.batch or x.shape[1] != layout.num_tokens:
+        raise ValueError(
+            f"avggt: global layer {getattr(module, _INDEX)} received tokens of shape {tuple(x.shape)}, but this "
+            f"call's layout is {layout.describe()}, so it expects [{layout.batch}, {layout.num_tokens}, C]"
+        )
+
+
+class _FrameBlock:
+    """G2F: the block's own forward, run on the per-frame layout ``(B*S, P, C)``."""
+
+    def forward(self, x, *args, **kwargs):
+        call = _current_call(self)
+        layout = call.layout
+        _check_tokens(self, x, layout)
+        frames, per_frame = layout.batch * layout.frames, layout.tokens_per_frame
+        adapter = call.state.adapter
+        pos = adapter.block_pos(args, kwargs)
+        frame_pos = None if pos is None else pos.reshape(frames, per_frame, pos.shape[-1])
+        out = super().forward(x.reshape(frames, per_frame, x.shape[-1]), **{adapter.pos_name: frame_pos})
+        return out.reshape(x.shape)
+
+
+class _SubsampledAttention:
+    """SGA: the attention's own q/k/v and projection around the subsampled softmax."""
+
+    def forward(self, x, *args, **kwargs):
+        call = _current_call(self)
+        _check_tokens(self, x, call.layout)
+        cfg, adapter = call.state.config, call.state.adapter
+        q, k, v = adapter.attention_qkv(self, x, adapter.attention_pos(args, kwargs))
+        out = subsampled_attention(
+            q, k, v, call.selection.kept, call.selection.dropped,
+            diagonal=cfg.diagonal, mean=cfg.mean, mean_weight=cfg.mean_weight, scale=self.scale, backend=cfg.backend,
+        )
+        return self.proj_drop(self.proj(out.transpose(1, 2).reshape(x.shape[0], x.shape[1], -1)))
+
+
+def _entry_mixin(method: str) -> type:
+    def run(self, *args, **kwargs):
+        state: PatchState = getattr(self, _STATE)
+        layout, device = state.adapter.call_layout(args, kwargs)
+        cfg = state.config
+        selection = select_tokens(layout, cfg.strides, state.whole_frames, cfg.selection, device)
+        token = _CALL.set(_Call(state, layout, selection))
+        try:
+            return getattr(super(mixin, self), method)(*args, **kwargs)
+        finally:
+            _CALL.reset(token)
+
+    run.__name__ = method
+    mixin = type(f"_Entry_{method}", (), {method: run})
+    return mixin
+
+
+_CLASSES: dict[tuple[type, type], type] = {}
+_ENTRY_MIXINS: dict[str, type] = {}
+
+
+def _swap(module: nn.Module, mixin: type, state: PatchState, index: int | None = None) -> None:
+    parent = type(module)
+    key = (parent, mixin)
+    if key not in _CLASSES:
+        _CLASSES[key] = type(f"AVGGT{parent.__name__}", (mixin, parent), {"_avggt_parent": parent})
+    state.swapped.append((module, parent))
+    module.__class__ = _CLASSES[key]
+    setattr(module, _STATE, state)
+    if index is not None:
+        setattr(module, _INDEX, index)
+
+
+def _base_config(config: AVGGTConfig | str | Path | None, family: str) -> AVGGTConfig:
+    if config is None:
+        return get_preset(family)
+    if isinstance(config, AVGGTConfig):
+        return config
+    if isinstance(config, (str, Path)):
+        return AVGGTConfig.from_file(config)
+    raise TypeError(f"config must be an AVGGTConfig, a config file path or a name in configs/; got {type(config).__name__}")
+
+
+def patch_model(
+    model: nn.Module,
+    sigma: Sigma | None = None,
+    *,
+    config: AVGGTConfig | str | Path | None = None,
+    t_early: int | None = None,
+    t_end: int | None = None,
+    keep_first_frame: bool | None = None,
+    diagonal: bool | None = None,
+    mean: bool | None = None,
+    mean_weight: str | None = None,
+    backend: str | None = None,
+    selection: str | None = None,
+) -> nn.Module:
+    """Make ``model`` (VGGT or its Aggregator, Pi3, Pi3X) an AVGGT model in place and return it.
+
+    Settings come from ``config`` (an :class:`AVGGTConfig`, a JSON path or a name in
+    ``configs/``; by default the family's preset), then from the keywords that are not
+    ``None``. A model patched before is unpatched first; bad settings raise before anything
+    changes.
+    """
+    adapter = detect(model)
+    family = adapter.family_of()
+    blocks = adapter.global_blocks()
+    overrides = dict(
+        sigma=sigma, t_early=t_early, t_end=t_end, keep_first_frame=keep_first_frame, diagonal=diagonal,
+        mean=mean, mean_weight=mean_weight, backend=backend, selection=selection,
+    )
+    cfg = _base_config(config, family).replace(**{k: v for k, v in overrides.items() if v is not None})
+    cfg = cfg.resolve(family, len(blocks))
+
+    unpatch_model(model)
+    state = PatchState(cfg, adapter)
+    entry = adapter.entry()
+    method = adapter.entry_method
+    _swap(entry, _ENTRY_MIXINS.setdefault(method, _entry_mixin(method)), state)
+    for g, block in enumerate(blocks):
+        if g < cfg.t_early or (cfg.t_end is not None and g > cfg.t_end):
+            _swap(block, _FrameBlock, state, g)
+        else:
+            _swap(block.attn, _SubsampledAttention, state, g)
+    return model
+
+
+def unpatch_model(model: nn.Module) -> nn.Module:
+    """Undo :func:`patch_model` on ``model`` (a no-op if it is not patched) and return it."""
+    states = {id(s): s for m in model.modules() if (s := getattr(m, _STATE, None)) is not None}
+    for state in states.values():
+        for module, parent in reversed(state.swapped):
+            module.__class__ = parent
+            for attr in (_STATE, _INDEX):
+                module.__dict__.pop(attr, None)
+    return model
+
+
+def is_patched(model: nn.Module) -> bool:
+    """Whether ``model`` or any of its submodules carries an avggt patch."""
+    return any(getattr(m, _STATE, None) is not None for m in model.modules())
+
+
+def patch_config(model: nn.Module) -> AVGGTConfig | None:
+    """The resolved config of the patch on ``model``, or ``None`` if it is not patched."""
+    for m in model.modules():
+        if (state := getattr(m, _STATE, None)) is not None:
+            return state.config
+    return None
