@@ -1,0 +1,42 @@
+"""Small random-weight stand-ins for VGGT, pi3 and Pi3X, for tests, benchmarks and the demo.
+
+They mirror the upstream module trees and forward semantics (so ``patch_model`` treats
+them as it treats the real classes) and are written here; no upstream code is used.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .pi3 import Pi3, Pi3X
+from .vggt import VGGT, Aggregator
+
+__all__ = ["Aggregator", "Pi3", "Pi3X", "VGGT", "build", "make_sensitive", "random_images"]
+
+
+def build(family: str, **kwargs) -> nn.Module:
+    """A stand-in model of ``family`` ("vggt", "vggt_aggregator", "pi3", "pi3x") in eval mode."""
+    classes = {"vggt": VGGT, "vggt_aggregator": Aggregator, "pi3": Pi3, "pi3x": Pi3X}
+    if family not in classes:
+        raise ValueError(f"family must be one of {sorted(classes)}; got {family!r}")
+    return classes[family](**kwargs).eval()
+
+
+@torch.no_grad()
+def make_sensitive(model: nn.Module, gamma: float = 0.5, special_std: float = 1.0) -> nn.Module:
+    """Raise every layer-scale gain to ``gamma`` and give special tokens unit scale, so every
+    layer (and the first-frame tokens) visibly changes the output; upstream's 0.01 gains make
+    a random model nearly the identity and hide attention bugs."""
+    for name, param in model.named_parameters():
+        if name.endswith(("ls1.gamma", "ls2.gamma")):
+            param.fill_(gamma)
+        elif name.split(".")[-1] in ("camera_token", "register_token"):
+            param.normal_(std=special_std)
+    return model
+
+
+def random_images(batch: int, frames: int, height: int, width: int, seed: int = 0, dtype=torch.float32) -> torch.Tensor:
+    """Images in [0, 1], ``[batch, frames, 3, height, width]``."""
+    gen = torch.Generator().manual_seed(seed)
+    return torch.rand(batch, frames, 3, height, width, generator=gen).to(dtype)

@@ -1,0 +1,125 @@
+"""Parts shared by the stand-in models: written here, mirroring the upstream interfaces."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class LayerScale(nn.Module):
+    """Per-channel residual gain ``gamma`` (upstream initialises it at 0.01)."""
+
+    def __init__(self, dim: int, init_values: float = 0.01) -> None:
+        super().__init__()
+        self.gamma = nn.Parameter(torch.full((dim,), float(init_values)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.gamma
+
+
+class Mlp(nn.Module):
+    def __init__(self, in_features: int, hidden_features: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(in_features, hidden_features)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden_features, in_features)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class RoPE2D(nn.Module):
+    """2D rotary embedding: the first half of each head is rotated by the row index, the
+    second half by the column index (rotate-half convention), as VGGT and pi3 do."""
+
+    def __init__(self, frequency: float = 100.0) -> None:
+        super().__init__()
+        self.frequency = frequency
+
+    def _rotate(self, x: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+        dim = x.shape[-1]
+        work = torch.promote_types(x.dtype, torch.float32)
+        inv_freq = self.frequency ** (-torch.arange(0, dim, 2, device=x.device, dtype=work) / dim)
+        angle = position.to(work)[..., None] * inv_freq
+        angle = torch.cat([angle, angle], dim=-1)[:, None]
+        first, second = x.chunk(2, dim=-1)
+        turned = torch.cat([-second, first], dim=-1)
+        return x * angle.cos().to(x.dtype) + turned * angle.sin().to(x.dtype)
+
+    def forward(self, tokens: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+        """``tokens [B, heads, N, D]``, ``positions [B, N, 2]`` as (row, column)."""
+        rows, cols = tokens.chunk(2, dim=-1)
+        return torch.cat([self._rotate(rows, positions[..., 0]), self._rotate(cols, positions[..., 1])], dim=-1)
+
+
+class PositionGetter:
+    """``(row, column)`` grid index of every patch, ``[batch, h * w, 2]``."""
+
+    def __call__(self, batch: int, height: int, width: int, device: torch.device) -> torch.Tensor:
+        grid = torch.stack(torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij"), dim=-1)
+        return grid.reshape(1, height * width, 2).to(device).expand(batch, -1, -1).clone()
+
+
+def special_positions(patch_pos: torch.Tensor, specials: int) -> torch.Tensor:
+    """Patch positions shifted by one, with ``(0, 0)`` for the special tokens in front."""
+    zeros = torch.zeros(patch_pos.shape[0], specials, 2, dtype=patch_pos.dtype, device=patch_pos.device)
+    return torch.cat([zeros, patch_pos + 1], dim=1)
+
+
+class PatchEmbed(nn.Module):
+    """Conv patch embedding ``[N, 3, H, W] -> [N, h * w, C]``; sides must be multiples of the patch."""
+
+    def __init__(self, patch_size: int, embed_dim: int) -> None:
+        super().__init__()
+        self.patch_size = patch_size
+        self.proj = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        H, W = x.shape[-2:]
+        if H % self.patch_size or W % self.patch_size:
+            raise ValueError(f"image size {H}x{W} is not a multiple of the patch size {self.patch_size}")
+        return self.proj(x).flatten(2).transpose(1, 2)
+
+
+class RopeAttention(nn.Module):
+    """Multi-head self-attention with q/k LayerNorm and 2D RoPE, fed to fused SDPA."""
+
+    def __init__(self, dim: int, num_heads: int, rope: RoPE2D | None) -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.head_dim = dim // num_heads
+        self.scale = self.head_dim**-0.5
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.q_norm = nn.LayerNorm(self.head_dim)
+        self.k_norm = nn.LayerNorm(self.head_dim)
+        self.attn_drop = nn.Dropout(0.0)
+        self.proj = nn.Linear(dim, dim)
+        self.proj_drop = nn.Dropout(0.0)
+        self.rope = rope
+
+    def _attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, pos: torch.Tensor | None) -> torch.Tensor:
+        if self.rope is not None:
+            q, k = self.rope(q, pos), self.rope(k, pos)
+        out = F.scaled_dot_product_attention(q, k, v)
+        B, _, N, _ = out.shape
+        return self.proj_drop(self.proj(out.transpose(1, 2).reshape(B, N, -1)))
+
+
+class RopeBlock(nn.Module):
+    """Pre-norm transformer block with layer scale: ``x + ls1(attn(norm1 x)) + ls2(mlp(norm2 x))``."""
+
+    pos_name = "pos"
+
+    def __init__(self, dim: int, num_heads: int, attn: nn.Module, mlp_ratio: float, init_values: float) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=1e-6)
+        self.attn = attn
+        self.ls1 = LayerScale(dim, init_values)
+        self.norm2 = nn.LayerNorm(dim, eps=1e-6)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio))
+        self.ls2 = LayerScale(dim, init_values)
+
+    def _run(self, x: torch.Tensor, **attn_kwargs) -> torch.Tensor:
+        x = x + self.ls1(self.attn(self.norm1(x), **attn_kwargs))
+        return x + self.ls2(self.mlp(self.norm2(x)))

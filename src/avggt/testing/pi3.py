@@ -1,0 +1,133 @@
+"""A small pi3 / Pi3X written from scratch: upstream's decoder layout (36 ``BlockRope``,
+frame attention at even indices, global at odd), register tokens and ``decode`` /
+``forward`` semantics, with a light patch encoder and heads standing in for DINOv2 and the
+point / confidence / camera decoders."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .layers import PatchEmbed, PositionGetter, RoPE2D, RopeAttention, RopeBlock, special_positions
+
+
+class FlashAttentionRope(RopeAttention):
+    """``qkv -> (B, heads, 3, N, head_dim)``, q/k norm cast to v's dtype, RoPE at ``xpos``."""
+
+    def forward(self, x: torch.Tensor, attn_bias=None, xpos: torch.Tensor | None = None) -> torch.Tensor:
+        B, N, C = x.shape
+        qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, C // self.num_heads).transpose(1, 3)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        return self._attend(self.q_norm(q).to(v.dtype), self.k_norm(k).to(v.dtype), v, xpos)
+
+
+class BlockRope(RopeBlock):
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0, init_values: float = 0.01, rope=None) -> None:
+        super().__init__(dim, num_heads, FlashAttentionRope(dim, num_heads, rope), mlp_ratio, init_values)
+
+    def forward(self, x: torch.Tensor, xpos: torch.Tensor | None = None) -> torch.Tensor:
+        return self._run(x, xpos=xpos)
+
+
+class PatchEncoder(nn.Module):
+    """Stands in for DINOv2: conv patches, one plain block; a dict when ``is_training``."""
+
+    def __init__(self, patch_size: int, embed_dim: int, num_heads: int) -> None:
+        super().__init__()
+        self.patch_embed = PatchEmbed(patch_size, embed_dim)
+        self.blocks = nn.ModuleList([BlockRope(embed_dim, num_heads, init_values=1.0)])
+        self.norm = nn.LayerNorm(embed_dim)
+
+    def forward(self, x: torch.Tensor, is_training: bool = False):
+        tokens = self.patch_embed(x)
+        for blk in self.blocks:
+            tokens = blk(tokens)
+        tokens = self.norm(tokens)
+        return {"x_norm_patchtokens": tokens} if is_training else tokens
+
+
+def _pose_from_vector(vec: torch.Tensor) -> torch.Tensor:
+    """9 numbers -> camera-to-world ``[..., 4, 4]``: 6D rotation (Gram-Schmidt) + translation."""
+    a, b, t = vec[..., 0:3], vec[..., 3:6], vec[..., 6:9]
+    x = F.normalize(a + torch.tensor([1.0, 0, 0], dtype=vec.dtype, device=vec.device), dim=-1)
+    y = F.normalize(b + torch.tensor([0, 1.0, 0], dtype=vec.dtype, device=vec.device) - (x * b).sum(-1, keepdim=True) * x, dim=-1)
+    rot = torch.stack([x, y, torch.cross(x, y, dim=-1)], dim=-1)
+    pose = torch.zeros(*vec.shape[:-1], 4, 4, dtype=vec.dtype, device=vec.device)
+    pose[..., :3, :3], pose[..., :3, 3], pose[..., 3, 3] = rot, t, 1
+    return pose
+
+
+class Pi3(nn.Module):
+    """``forward(imgs [B, N, 3, H, W])`` -> points, local_points, conf, camera_poses."""
+
+    def __init__(self, embed_dim: int = 32, num_heads: int = 2, dec_depth: int = 36, init_values: float = 0.01) -> None:
+        super().__init__()
+        self.encoder = PatchEncoder(14, embed_dim, num_heads)
+        self.patch_size = 14
+        self.pos_type = "rope100"
+        self.rope = RoPE2D(100.0)
+        self.position_getter = PositionGetter()
+        self.decoder = nn.ModuleList(
+            [BlockRope(embed_dim, num_heads, init_values=init_values, rope=self.rope) for _ in range(dec_depth)]
+        )
+        self.dec_embed_dim = embed_dim
+        self.patch_start_idx = 5
+        self.register_token = nn.Parameter(torch.randn(1, 1, 5, embed_dim) * 1e-6)
+        area = self.patch_size**2
+        self.point_head = nn.Linear(2 * embed_dim, 3 * area)
+        self.conf_head = nn.Linear(2 * embed_dim, area)
+        self.camera_head = nn.Linear(2 * embed_dim, 9)
+        self.register_buffer("image_mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
+        self.register_buffer("image_std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
+
+    def decode(self, hidden: torch.Tensor, N: int, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Decoder trunk: returns the last two blocks' tokens side by side, ``[B*N, hw, 2C]``, and positions."""
+        B = hidden.shape[0] // N
+        registers = self.register_token.repeat(B, N, 1, 1).reshape(B * N, *self.register_token.shape[-2:])
+        hidden = torch.cat([registers, hidden.reshape(B * N, -1, hidden.shape[-1])], dim=1)
+        hw = hidden.shape[1]
+        grid = self.position_getter(B * N, H // self.patch_size, W // self.patch_size, hidden.device)
+        pos = special_positions(grid, self.patch_start_idx)
+        final = []
+        for i, blk in enumerate(self.decoder):
+            shape = (B * N, hw) if i % 2 == 0 else (B, N * hw)
+            hidden = blk(hidden.reshape(*shape, -1), xpos=pos.reshape(*shape, -1))
+            if i + 1 >= len(self.decoder) - 1:
+                final.append(hidden.reshape(B * N, hw, -1))
+        return torch.cat(final, dim=-1), pos.reshape(B * N, hw, -1)
+
+    def _heads(self, hidden: torch.Tensor, B: int, N: int, H: int, W: int) -> dict[str, torch.Tensor]:
+        patches = hidden[:, self.patch_start_idx :].float()
+        h, w, p = H // self.patch_size, W // self.patch_size, self.patch_size
+
+        def unpatchify(x: torch.Tensor, c: int) -> torch.Tensor:
+            return x.reshape(B, N, h, w, p, p, c).permute(0, 1, 2, 4, 3, 5, 6).reshape(B, N, H, W, c)
+
+        xy, z = unpatchify(self.point_head.float()(patches), 3).split([2, 1], dim=-1)
+        z = z.exp()
+        local_points = torch.cat([xy * z, z], dim=-1)
+        conf = unpatchify(self.conf_head.float()(patches), 1)
+        camera_poses = _pose_from_vector(self.camera_head.float()(patches.mean(1))).reshape(B, N, 4, 4)
+        homogeneous = torch.cat([local_points, torch.ones_like(z)], dim=-1)
+        points = torch.einsum("bnij,bnhwj->bnhwi", camera_poses, homogeneous)[..., :3]
+        return dict(points=points, local_points=local_points, conf=conf, camera_poses=camera_poses)
+
+    def forward(self, imgs: torch.Tensor) -> dict[str, torch.Tensor]:
+        B, N, _, H, W = imgs.shape
+        x = ((imgs.reshape(B * N, 3, H, W) - self.image_mean) / self.image_std).to(self.image_mean.dtype)
+        hidden = self.encoder(x, is_training=True)["x_norm_patchtokens"]
+        hidden, _ = self.decode(hidden, N, H, W)
+        return self._heads(hidden, B, N, H, W)
+
+
+class Pi3X(Pi3):
+    """Pi3X's decoder pattern and call signature; the multimodal conditions are not modelled."""
+
+    def decode(self, hidden, N, H, W, poses=None, use_pose_mask=None):  # noqa: D102
+        return super().decode(hidden, N, H, W)
+
+    def forward(self, imgs, depths=None, intrinsics=None, rays=None, poses=None, with_prior=True, **masks):
+        if any(c is not None for c in (depths, intrinsics, rays, poses)):
+            raise NotImplementedError("the Pi3X stand-in models no depth / ray / pose conditions")
+        return super().forward(imgs)
