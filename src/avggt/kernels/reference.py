@@ -32,7 +32,7 @@ def reference_attention(
     v_kept = v.index_select(2, kept).to(acc)
     if mean:
         k_mean, v_mean = dropped_means(k, v, dropped, num_dropped)
-    out = torch.empty_like(q)
+    out = torch.full_like(q, float("nan"))  # an element the loop misses stays NaN
     chunk = max(1, max_logits // max(1, B * H * (kept.numel() + 2)))
     for start in range(0, T, chunk):
         rows = slice(start, min(T, start + chunk))
