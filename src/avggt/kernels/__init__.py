@@ -91,8 +91,12 @@ def subsampled_attention(
     ``q, k, v``: ``[B, heads, T, head_dim]``; ``kept``: sorted int64 indices into ``T``;
     ``dropped``: bool ``[T]``, the complement of ``kept``. The mean is taken per scene
     (batch element) and head; ``mean_weight="count"`` adds ``log|D|`` to its logit.
-    With nothing dropped this is exactly ``F.scaled_dot_product_attention``.
+    With nothing dropped this is exactly ``F.scaled_dot_product_attention``. Under
+    ``torch.autocast`` the inputs are cast to the autocast dtype, as SDPA's are.
     """
+    if torch.is_autocast_enabled(q.device.type):
+        dtype = torch.get_autocast_dtype(q.device.type)
+        q, k, v = q.to(dtype), k.to(dtype), v.to(dtype)
     _check_inputs(q, k, v, kept, dropped)
     if mean_weight not in MEAN_WEIGHTS:
         raise ValueError(f"mean_weight must be one of {', '.join(map(repr, MEAN_WEIGHTS))}; got {mean_weight!r}")
