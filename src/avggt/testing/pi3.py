@@ -98,17 +98,17 @@ class Pi3(nn.Module):
         return torch.cat(final, dim=-1), pos.reshape(B * N, hw, -1)
 
     def _heads(self, hidden: torch.Tensor, B: int, N: int, H: int, W: int) -> dict[str, torch.Tensor]:
-        patches = hidden[:, self.patch_start_idx :].float()
+        patches = hidden[:, self.patch_start_idx :]
         h, w, p = H // self.patch_size, W // self.patch_size, self.patch_size
 
         def unpatchify(x: torch.Tensor, c: int) -> torch.Tensor:
             return x.reshape(B, N, h, w, p, p, c).permute(0, 1, 2, 4, 3, 5, 6).reshape(B, N, H, W, c)
 
-        xy, z = unpatchify(self.point_head.float()(patches), 3).split([2, 1], dim=-1)
+        xy, z = unpatchify(self.point_head(patches), 3).split([2, 1], dim=-1)
         z = z.exp()
         local_points = torch.cat([xy * z, z], dim=-1)
-        conf = unpatchify(self.conf_head.float()(patches), 1)
-        camera_poses = _pose_from_vector(self.camera_head.float()(patches.mean(1))).reshape(B, N, 4, 4)
+        conf = unpatchify(self.conf_head(patches), 1)
+        camera_poses = _pose_from_vector(self.camera_head(patches.mean(1))).reshape(B, N, 4, 4)
         homogeneous = torch.cat([local_points, torch.ones_like(z)], dim=-1)
         points = torch.einsum("bnij,bnhwj->bnhwi", camera_poses, homogeneous)[..., :3]
         return dict(points=points, local_points=local_points, conf=conf, camera_poses=camera_poses)
