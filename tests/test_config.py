@@ -1,0 +1,83 @@
+"""Config parsing, presets and the shipped config files."""
+
+import json
+
+import pytest
+
+import avggt
+from avggt import AVGGTConfig, get_preset, sigma_to_strides
+
+
+def test_paper_sigma_mapping():
+    assert {s: sigma_to_strides(s) for s in (1, 2, 4, 6, 9)} == {1: (1, 1), 2: (1, 2), 4: (2, 2), 6: (2, 3), 9: (3, 3)}
+
+
+@pytest.mark.parametrize("sigma,strides", [(8, (2, 4)), (12, (3, 4)), (7, (1, 7)), (16, (4, 4)), ((3, 2), (3, 2)), ([1, 5], (1, 5))])
+def test_other_sigmas(sigma, strides):
+    assert sigma_to_strides(sigma) == strides
+
+
+@pytest.mark.parametrize("bad", [0, -4, 2.5, "4", True, (2, 0), (1, 2, 3), None])
+def test_bad_sigma_is_named(bad):
+    with pytest.raises(ValueError, match="sigma must be a positive int .* or a pair"):
+        AVGGTConfig(sigma=bad)
+
+
+def test_presets_are_the_papers():
+    vggt, pi3, pi3x = (get_preset(f) for f in ("vggt", "pi3", "pi3x"))
+    assert (vggt.t_early, vggt.keep_first_frame, vggt.sigma) == (9, True, 4)
+    for p in (pi3, pi3x):
+        assert (p.t_early, p.keep_first_frame, p.sigma) == (10, False, 4)
+    for p in (vggt, pi3, pi3x):
+        assert (p.diagonal, p.mean, p.mean_weight, p.t_end) == (True, True, "single", None)
+
+
+def test_every_shipped_config_loads_and_ablation_rows_exist():
+    names = avggt.available_configs()
+    for name in names:
+        AVGGTConfig.from_file(name)
+    rows = {
+        "vggt_sigma2": dict(sigma=2), "vggt_sigma4": dict(sigma=4), "vggt_sigma6": dict(sigma=6), "vggt_sigma9": dict(sigma=9),
+        "pi3_sigma9": dict(sigma=9, family="pi3"), "vggt_g2f_only": dict(sigma=1), "vggt_sigma2_minus": dict(sigma=2, t_end=19),
+        "vggt_subsample_only": dict(diagonal=False, mean=False), "vggt_with_diagonal": dict(diagonal=True, mean=False),
+        "vggt_with_mean": dict(diagonal=False, mean=True), "vggt_fully_subsample": dict(keep_first_frame=False),
+    }
+    for name, fields in rows.items():
+        cfg = AVGGTConfig.from_file(name)
+        assert all(getattr(cfg, k) == v for k, v in fields.items()), name
+
+
+def test_from_file_rejects_unknown_keys(tmp_path):
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"sigma": 4, "stride": 2}))
+    with pytest.raises(ValueError, match=r"unknown config keys \['stride'\]"):
+        AVGGTConfig.from_file(path)
+    with pytest.raises(FileNotFoundError, match="neither a file nor one of"):
+        AVGGTConfig.from_file("no_such_config")
+
+
+def test_round_trip_and_resolve(tmp_path):
+    cfg = AVGGTConfig(sigma=(2, 3), mean_weight="count")
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps(cfg.to_dict()))
+    assert AVGGTConfig.from_file(path) == cfg
+    resolved = cfg.resolve("vggt", 24)
+    assert (resolved.t_early, resolved.keep_first_frame, resolved.family) == (9, True, "vggt")
+    with pytest.raises(ValueError, match=r"t_early must be in 0..24"):
+        cfg.replace(t_early=25).resolve("vggt", 24)
+    with pytest.raises(ValueError, match=r"t_end must be in 0..17"):
+        cfg.replace(t_end=18).resolve("pi3", 18)
+    with pytest.raises(ValueError, match="config is for family 'vggt' but the model is 'pi3'"):
+        get_preset("vggt").resolve("pi3", 18)
+
+
+@pytest.mark.parametrize(
+    "field,value,message",
+    [("mean_weight", "sum", "mean_weight must be one of 'single', 'count'"),
+     ("backend", "cuda", "backend must be one of 'auto', 'reference', 'sdpa', 'flash_attn'"),
+     ("t_early", -1, "t_early must be a non-negative int"), ("diagonal", 1, "diagonal must be True or False"),
+     ("family", "dust3r", "family must be one of 'vggt', 'pi3', 'pi3x'")],
+)
+def test_bad_fields_are_named(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        AVGGTConfig(**{field: value})

@@ -1,0 +1,118 @@
+"""The fused and reference kernels against a float64 dense masked brute force."""
+
+import itertools
+
+import pytest
+import torch
+
+from avggt import BackendUnavailable, select_tokens, sigma_to_strides, subsampled_attention
+from avggt.kernels.reference import reference_attention
+from avggt.selection import Layout
+from oracle import dense_sga, kept_mask_loop
+
+SIGMAS = [1, 2, 4, 6, 9, (3, 2)]
+
+
+def make_case(batch, frames, grid, sigma, whole=(0,), heads=2, head_dim=8, seed=0, specials=5):
+    layout = Layout(batch=batch, frames=frames, grid=grid, specials=specials)
+    strides = sigma_to_strides(sigma)
+    sel = select_tokens(layout, strides, whole)
+    gen = torch.Generator().manual_seed(seed)
+    q, k, v = (torch.randn(batch, heads, layout.num_tokens, head_dim, generator=gen, dtype=torch.float64) for _ in range(3))
+    keep = kept_mask_loop(frames, grid, specials, strides, whole)
+    return q, k, v, sel, keep
+
+
+def check_all_backends(q, k, v, sel, keep, tol32=2e-6, **flags):
+    count = flags.get("mean_weight") == "count"
+    expected = dense_sga(q, k, v, keep, diagonal=flags["diagonal"], mean=flags["mean"], count=count)
+    for backend in ("reference", "sdpa"):
+        out64 = subsampled_attention(q, k, v, sel.kept, sel.dropped, backend=backend, **flags)
+        assert torch.isfinite(out64).all()
+        torch.testing.assert_close(out64, expected, atol=1e-12, rtol=1e-10)
+        out32 = subsampled_attention(q.float(), k.float(), v.float(), sel.kept, sel.dropped, backend=backend, **flags)
+        assert out32.dtype == torch.float32 and torch.isfinite(out32).all()
+        torch.testing.assert_close(out32.double(), expected, atol=tol32, rtol=0)
+
+
+@pytest.mark.parametrize("sigma", SIGMAS)
+@pytest.mark.parametrize(
+    "diagonal,mean,mean_weight",
+    [(d, m, w) for d, m, w in itertools.product([True, False], [True, False], ["single", "count"])],
+)
+def test_every_flag_combination_matches_dense_formula(sigma, diagonal, mean, mean_weight):
+    q, k, v, sel, keep = make_case(batch=2, frames=2, grid=(5, 7), sigma=sigma)
+    check_all_backends(q, k, v, sel, keep, diagonal=diagonal, mean=mean, mean_weight=mean_weight)
+
+
+@pytest.mark.parametrize("grid", [(4, 4), (5, 7), (7, 5), (6, 9)])
+@pytest.mark.parametrize("batch", [1, 2])
+@pytest.mark.parametrize("frames", [1, 2, 7])
+@pytest.mark.parametrize("sigma,whole", [((3, 2), (0,)), (4, ()), (9, (0,))])
+def test_shapes_batches_and_frame_counts(grid, batch, frames, sigma, whole):
+    q, k, v, sel, keep = make_case(batch, frames, grid, sigma, whole, seed=frames)
+    check_all_backends(q, k, v, sel, keep, diagonal=True, mean=True, mean_weight="count")
+
+
+def test_vggt_resolution_grid():
+    """518 x 392 images: a 37 x 28 patch grid, not divisible by stride 2 in one side nor by 3."""
+    q, k, v, sel, keep = make_case(batch=1, frames=2, grid=(37, 28), sigma=9, heads=1, head_dim=8)
+    check_all_backends(q, k, v, sel, keep, tol32=5e-6, diagonal=True, mean=True, mean_weight="single")
+
+
+@pytest.mark.parametrize("max_logits", [1, 37, 1000])
+def test_reference_chunking_covers_every_query(max_logits):
+    q, k, v, sel, keep = make_case(batch=2, frames=3, grid=(5, 7), sigma=4)
+    out = reference_attention(q, k, v, sel.kept, sel.dropped, diagonal=True, mean=True, count=True, scale=8**-0.5, max_logits=max_logits)
+    torch.testing.assert_close(out, dense_sga(q, k, v, keep, count=True), atol=1e-12, rtol=1e-10)
+
+
+def test_nothing_dropped_is_plain_attention():
+    q, k, v, sel, _ = make_case(batch=2, frames=3, grid=(5, 7), sigma=1)
+    assert sel.num_dropped == 0
+    for backend in ("reference", "sdpa"):
+        out = subsampled_attention(q, k, v, sel.kept, sel.dropped, backend=backend, mean_weight="count")
+        torch.testing.assert_close(out, torch.nn.functional.scaled_dot_product_attention(q, k, v), atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("backend", ["reference", "sdpa", "auto"])
+def test_bfloat16_within_stated_tolerance(backend):
+    """bf16 inputs (merged in float32) stay within 8e-3 (about two bf16 steps at the output scale) of the float64 result on the same inputs."""
+    q, k, v, sel, keep = make_case(batch=2, frames=3, grid=(5, 7), sigma=4, head_dim=16)
+    qb, kb, vb = (t.bfloat16() for t in (q, k, v))
+    expected = dense_sga(qb.double(), kb.double(), vb.double(), keep, count=True)
+    out = subsampled_attention(qb, kb, vb, sel.kept, sel.dropped, mean_weight="count", backend=backend)
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out.double(), expected, atol=8e-3, rtol=0)
+
+
+def test_each_term_moves_the_output_beyond_the_tolerance():
+    """The float32 tolerance above (2e-6) is far below the effect of every term, so a wrong
+    or missing term cannot pass."""
+    q, k, v, sel, keep = make_case(batch=2, frames=3, grid=(5, 7), sigma=4)
+    full = dense_sga(q, k, v, keep, count=True)
+    for flags in (dict(diagonal=False), dict(mean=False)):
+        changed = subsampled_attention(q, k, v, sel.kept, sel.dropped, mean_weight="count", backend="sdpa", **flags)
+        assert (changed - full).abs().max() > 1e-2
+
+
+def test_bad_arguments_are_named():
+    q, k, v, sel, _ = make_case(batch=1, frames=2, grid=(4, 4), sigma=4)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        subsampled_attention(q, k, v, sel.kept, sel.dropped, backend="triton")
+    with pytest.raises(ValueError, match="mean_weight must be one of 'single', 'count'"):
+        subsampled_attention(q, k, v, sel.kept, sel.dropped, mean_weight="sum")
+    with pytest.raises(ValueError, match="share one floating dtype"):
+        subsampled_attention(q, k.float(), v, sel.kept, sel.dropped)
+    with pytest.raises(ValueError, match="share one shape"):
+        subsampled_attention(q, k[:, :, :-1], v, sel.kept, sel.dropped)
+    with pytest.raises(ValueError, match="kept is on meta"):
+        subsampled_attention(q, k, v, sel.kept.to("meta"), sel.dropped)
+    with pytest.raises(ValueError, match="dropped must be a bool mask"):
+        subsampled_attention(q, k, v, sel.kept, sel.dropped[:-1])
+
+
+def test_unavailable_backend_is_refused_with_the_reason():
+    q, k, v, sel, _ = make_case(batch=1, frames=2, grid=(4, 4), sigma=4)
+    with pytest.raises(BackendUnavailable, match="backend 'flash_attn' cannot run on cpu torch.float64"):
+        subsampled_attention(q, k, v, sel.kept, sel.dropped, backend="flash_attn")
