@@ -19,6 +19,7 @@ from .selection import selection_rules
 FAMILIES = ("vggt", "pi3", "pi3x")
 MEAN_WEIGHTS = ("single", "count")
 BACKENDS = ("auto", "reference", "sdpa", "flash_attn")
+KEEP_INTERMEDIATES = ("all", "heads")
 
 Sigma = Union[int, tuple[int, int]]
 
@@ -55,6 +56,7 @@ class AVGGTConfig:
 
     ``t_early`` and ``keep_first_frame`` may stay ``None``: :meth:`resolve` fills them from
     the model family's preset. ``t_end=None`` converts no late layers.
+    ``keep_intermediates="heads"`` keeps only the trunk outputs the heads read (VGGT).
     """
 
     sigma: Sigma = 4
@@ -66,6 +68,7 @@ class AVGGTConfig:
     mean_weight: str = "single"
     backend: str = "auto"
     selection: str = "grid"
+    keep_intermediates: str = "all"
     family: str | None = None
 
     def __post_init__(self) -> None:
@@ -83,6 +86,7 @@ class AVGGTConfig:
         _check_choice("mean_weight", self.mean_weight, MEAN_WEIGHTS)
         _check_choice("backend", self.backend, BACKENDS)
         _check_choice("selection", self.selection, selection_rules())
+        _check_choice("keep_intermediates", self.keep_intermediates, KEEP_INTERMEDIATES)
         if self.family is not None:
             _check_choice("family", self.family, FAMILIES)
 

@@ -110,7 +110,7 @@ def _entry_mixin(method: str) -> type:
         selection = select_tokens(layout, cfg.strides, state.whole_frames, cfg.selection, device)
         token = _CALL.set(_Call(state, layout, selection))
         try:
-            return getattr(super(mixin, self), method)(*args, **kwargs)
+            return state.adapter.run_entry(getattr(super(mixin, self), method), args, kwargs, cfg)
         finally:
             _CALL.reset(token)
 
@@ -158,6 +158,7 @@ def patch_model(
     mean_weight: str | None = None,
     backend: str | None = None,
     selection: str | None = None,
+    keep_intermediates: str | None = None,
 ) -> nn.Module:
     """Make ``model`` (VGGT or its Aggregator, Pi3, Pi3X) an AVGGT model in place and return it.
 
@@ -172,6 +173,7 @@ def patch_model(
     overrides = dict(
         sigma=sigma, t_early=t_early, t_end=t_end, keep_first_frame=keep_first_frame, diagonal=diagonal,
         mean=mean, mean_weight=mean_weight, backend=backend, selection=selection,
+        keep_intermediates=keep_intermediates,
     )
     cfg = _base_config(config, family).replace(**{k: v for k, v in overrides.items() if v is not None})
     cfg = cfg.resolve(family, len(blocks))

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import nn
 
+from ..config import AVGGTConfig
 from ..selection import Layout
 
 
@@ -43,6 +44,10 @@ class FamilyAdapter:
     def call_layout(self, args: tuple, kwargs: dict[str, Any]) -> tuple[Layout, torch.device]:
         """The layout and device of one call of the entry method."""
         raise NotImplementedError
+
+    def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
+        """Run the entry method; a family may run a leaner equivalent (see ``keep_intermediates``)."""
+        return method(*args, **kwargs)
 
     def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
         """``q, k, v`` as ``[B, heads, N, head_dim]``, exactly as the family's attention feeds its softmax."""

@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import nn
 
+from ..config import AVGGTConfig
 from ..selection import Layout
 from .base import FamilyAdapter
+
+DPT_LAYERS = (4, 11, 17, 23)
+
+
+class _Embedded(Exception):
+    """Raised by a pre-hook on the first trunk block once upstream has built the tokens."""
 
 
 def _is_aggregator(module: nn.Module) -> bool:
@@ -46,3 +53,59 @@ class VGGTAdapter(FamilyAdapter):
         if attn.rope is not None:
             q, k = attn.rope(q, pos), attn.rope(k, pos)
         return q, k, v
+
+    def head_layers(self) -> set[int]:
+        """Aggregator outputs the heads read: each DPT head's ``intermediate_layer_idx``
+        (upstream's default 4, 11, 17, 23 when no head says) and the last (camera head)."""
+        entry = self.entry()
+        trunk = {id(m) for m in entry.modules()}
+        read = [set(m.intermediate_layer_idx) for m in self.model.modules() if id(m) not in trunk and hasattr(m, "intermediate_layer_idx")]
+        return (set().union(*read) if read else set(DPT_LAYERS)) | {len(entry.global_blocks) - 1}
+
+    def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
+        entry = self.entry()
+        if config.keep_intermediates != "heads" or entry.training:
+            return method(*args, **kwargs)
+        return self._trimmed_forward(method, args, kwargs, self.head_layers())
+
+    def _trimmed_forward(self, method, args, kwargs, keep: set[int]) -> tuple[list[torch.Tensor | None], int]:
+        """Upstream's aggregator, keeping only the outputs in ``keep`` (``None`` elsewhere).
+
+        Upstream's own forward builds the tokens and positions; a pre-hook on the first
+        block takes them and stops it there, and the block loop runs here.
+        """
+        agg = self.entry()
+        captured: dict[str, Any] = {}
+
+        def grab(module, hook_args, hook_kwargs):
+            captured["tokens"] = hook_args[0]
+            captured["pos"] = hook_kwargs.get("pos", hook_args[1] if len(hook_args) > 1 else None)
+            raise _Embedded
+
+        first = {"frame": agg.frame_blocks[0], "global": agg.global_blocks[0]}[agg.aa_order[0]]
+        handle = first.register_forward_pre_hook(grab, with_kwargs=True)
+        try:
+            method(*args, **kwargs)
+        except _Embedded:
+            pass
+        finally:
+            handle.remove()
+        tokens, pos = captured["tokens"], captured["pos"]
+        images = args[0] if args else kwargs["images"]
+        B, S = images.shape[:2]
+        P, C = tokens.shape[-2:]
+        shapes = {"frame": (B * S, P), "global": (B, S * P)}
+        blocks = {"frame": iter(agg.frame_blocks), "global": iter(agg.global_blocks)}
+        outputs: list[torch.Tensor | None] = []
+        for _ in range(len(agg.global_blocks) // agg.aa_block_size):
+            stage: dict[str, list[torch.Tensor]] = {}
+            for kind in agg.aa_order:
+                tokens = tokens.reshape(*shapes[kind], C)
+                kind_pos = None if pos is None else pos.reshape(*shapes[kind], 2)
+                stage[kind] = []
+                for _ in range(agg.aa_block_size):
+                    tokens = next(blocks[kind])(tokens, pos=kind_pos)
+                    stage[kind].append(tokens.reshape(B, S, P, C))
+            for frame_out, global_out in zip(stage["frame"], stage["global"]):
+                outputs.append(torch.cat([frame_out, global_out], dim=-1) if len(outputs) in keep else None)
+        return outputs, agg.patch_start_idx

@@ -118,6 +118,7 @@ class DenseHead(nn.Module):
         self.patch_size = patch_size
         self.output_dim = output_dim
         self.activation = activation
+        self.intermediate_layer_idx = list(HEAD_LAYERS)
         self.fc = nn.Linear(len(HEAD_LAYERS) * dim_in, output_dim * patch_size * patch_size)
 
     def forward(self, tokens_list, images: torch.Tensor, patch_start_idx: int):

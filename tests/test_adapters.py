@@ -1,0 +1,75 @@
+"""Family detection and the family-specific parts: global block order, trimmed intermediates."""
+
+import pytest
+import torch
+
+import avggt
+from avggt.adapters import Pi3Adapter, VGGTAdapter, detect
+from avggt.testing import build, make_sensitive, random_images
+
+
+@pytest.mark.parametrize("family,adapter,name", [
+    ("vggt", VGGTAdapter, "vggt"), ("vggt_aggregator", VGGTAdapter, "vggt"),
+    ("pi3", Pi3Adapter, "pi3"), ("pi3x", Pi3Adapter, "pi3x"),
+])
+def test_detection_by_structure(family, adapter, name):
+    found = detect(build(family))
+    assert isinstance(found, adapter) and found.family_of() == name
+
+
+def test_global_blocks_in_depth_order():
+    vggt, pi3 = build("vggt"), build("pi3")
+    assert detect(vggt).global_blocks() == list(vggt.aggregator.global_blocks)
+    assert detect(pi3).global_blocks() == [pi3.decoder[i] for i in range(1, 36, 2)]
+
+
+def model_and_images():
+    torch.manual_seed(0)
+    return make_sensitive(build("vggt")).requires_grad_(False), random_images(1, 3, 70, 98)
+
+
+def test_keep_intermediates_heads_keeps_only_what_the_heads_read():
+    model, images = model_and_images()
+    avggt.patch_model(model)
+    full = model(images)
+    tokens_all, _ = model.aggregator(images)
+    avggt.patch_model(model, keep_intermediates="heads")
+    trimmed = model(images)
+    tokens, start = model.aggregator(images)
+    assert start == 5 and len(tokens) == 24
+    assert [i for i, t in enumerate(tokens) if t is not None] == [4, 11, 17, 23]
+    for i in (4, 11, 17, 23):
+        assert torch.equal(tokens[i], tokens_all[i])
+    for key, value in full.items():
+        if torch.is_tensor(value):
+            assert torch.equal(trimmed[key], value), key
+
+
+def test_keep_intermediates_on_a_bare_aggregator_keeps_the_dpt_layers_and_the_last():
+    torch.manual_seed(0)
+    agg = avggt.patch_model(build("vggt_aggregator"), keep_intermediates="heads")
+    tokens, _ = agg(random_images(1, 2, 56, 56))
+    assert [i for i, t in enumerate(tokens) if t is not None] == [4, 11, 17, 23]
+
+
+def test_keep_intermediates_is_off_in_training_and_a_no_op_for_pi3():
+    model, images = model_and_images()
+    avggt.patch_model(model, keep_intermediates="heads")
+    model.aggregator.train()
+    with torch.no_grad():
+        tokens, _ = model.aggregator(images)
+    assert all(t is not None for t in tokens)
+
+    torch.manual_seed(0)
+    pi3 = make_sensitive(build("pi3"))
+    x = random_images(1, 3, 70, 98)
+    avggt.patch_model(pi3)
+    want = pi3(x)
+    avggt.patch_model(pi3, keep_intermediates="heads")
+    got = pi3(x)
+    assert all(torch.equal(got[k], want[k]) for k in want)
+
+
+def test_keep_intermediates_value_is_checked():
+    with pytest.raises(ValueError, match="keep_intermediates must be one of 'all', 'heads'"):
+        avggt.patch_model(build("vggt"), keep_intermediates="some")
