@@ -1,0 +1,79 @@
+"""Measuring helpers shared by the demo, the CLI and the benchmarks: wall time, FLOPs, memory."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import torch
+from torch.utils import flop_counter
+
+_CPU_FLASH = getattr(torch.ops.aten, "_scaled_dot_product_flash_attention_for_cpu", None)
+if _CPU_FLASH is not None and _CPU_FLASH not in flop_counter.flop_registry:
+    # Older PyTorch counts no FLOPs for its CPU flash kernel; count it as the CUDA ones are.
+    @flop_counter.register_flop_formula(_CPU_FLASH)
+    def _cpu_flash_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+        return flop_counter.sdpa_flop_count(query_shape, key_shape, value_shape)
+
+
+@dataclass
+class Measurement:
+    """Median wall time over ``times``, FLOPs of one call and the output of the last call."""
+
+    seconds: float
+    times: list[float]
+    flops: int
+    output: Any
+    peak_bytes: int | None = None
+
+
+def synchronize(device: torch.device | str | None) -> None:
+    if device is not None and torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def count_flops(fn: Callable[[], Any]) -> tuple[int, Any]:
+    """FLOPs of one call of ``fn`` (matmuls, convolutions and attention), and its output."""
+    with flop_counter.FlopCounterMode(display=False) as counter:
+        out = fn()
+    return counter.get_total_flops(), out
+
+
+@torch.no_grad()
+def measure(fn: Callable[[], Any], repeats: int = 3, device: torch.device | str | None = None) -> Measurement:
+    """Count FLOPs on a first (warm-up, untimed) call, then time ``repeats`` calls."""
+    flops, out = count_flops(fn)
+    cuda = device is not None and torch.device(device).type == "cuda"
+    if cuda:
+        torch.cuda.reset_peak_memory_stats(device)
+    times = []
+    for _ in range(repeats):
+        synchronize(device)
+        start = time.perf_counter()
+        out = fn()
+        synchronize(device)
+        times.append(time.perf_counter() - start)
+    peak = torch.cuda.max_memory_allocated(device) if cuda else None
+    return Measurement(statistics.median(times), times, flops, out, peak)
+
+
+def max_deviation(output: torch.Tensor, reference: torch.Tensor) -> float:
+    """``max |output - reference| / max |reference|``: the largest change, in units of the reference scale."""
+    reference = reference.double()
+    return ((output.double() - reference).abs().max() / reference.abs().max()).item()
+
+
+def format_table(rows: list[dict[str, Any]], columns: list[str] | None = None) -> str:
+    """A Markdown table of ``rows`` (dicts), floats in 4 significant digits."""
+    columns = columns or list(rows[0])
+
+    def cell(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return str(v)
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + "|".join("---" for _ in columns) + "|"]
+    lines += ["| " + " | ".join(cell(r.get(c, "")) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
