@@ -1,0 +1,124 @@
+"""``avggt run`` end to end on stand-in models and checkpoints written here; ``avggt demo`` in small."""
+
+import argparse
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from safetensors.torch import load_file, save_file
+
+import avggt
+from avggt.cli import main
+from avggt.demo import run_demo
+from avggt.inference import predict
+from avggt.io import load_images
+from avggt.testing import build
+
+
+@pytest.fixture()
+def scene(tmp_path):
+    rng = np.random.default_rng(0)
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for i in range(3):
+        Image.fromarray((rng.random((100, 150, 3)) * 255).astype("uint8")).save(folder / f"frame_{i}.png")
+    torch.manual_seed(0)
+    save_file(build("vggt").state_dict(), tmp_path / "vggt.safetensors")
+    torch.manual_seed(1)
+    torch.save(build("pi3").state_dict(), tmp_path / "pi3.pt")
+    return tmp_path
+
+
+def run_cli(*args):
+    return main([str(a) for a in args])
+
+
+def test_run_vggt_writes_what_the_patched_model_predicts(scene, capsys):
+    out, ply = scene / "r.npz", scene / "p.ply"
+    rc = run_cli("run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", scene / "vggt.safetensors",
+                 "--images", scene / "images", "--width", 70, "--out", out, "--ply", ply, "--compare", "--sigma", 2)
+    assert rc == 0
+    saved = np.load(out)
+    assert saved["depth"].shape == (3, 42, 70) and saved["points"].shape == (3, 42, 70, 3)
+    assert saved["extrinsic"].shape == (3, 3, 4) and saved["intrinsic"].shape == (3, 3, 3)
+
+    torch.manual_seed(0)
+    model = build("vggt")
+    model.load_state_dict(load_file(scene / "vggt.safetensors"))
+    avggt.patch_model(model, sigma=2)
+    images = load_images(sorted((scene / "images").iterdir()), width=70)
+    want = predict(model, "vggt", images)
+    np.testing.assert_allclose(saved["depth"], want["depth"].numpy(), rtol=1e-5)
+    np.testing.assert_allclose(saved["extrinsic"], want["extrinsic"].numpy(), rtol=1e-5, atol=1e-6)
+
+    header = ply.read_bytes().split(b"end_header\n")[0].decode()
+    count = int(header.split("element vertex ")[1].split()[0])
+    assert 0 < count <= 3 * 42 * 70 and len(ply.read_bytes()) == len(header) + len("end_header\n") + 15 * count
+    printed = capsys.readouterr().out
+    assert "speedup" in printed and "| depth |" in printed
+
+
+def test_run_pi3_from_a_pt_checkpoint_and_a_glob(scene):
+    out = scene / "pi3.npz"
+    rc = run_cli("run", "--model", "pi3", "--model-class", "avggt.testing:Pi3", "--weights", scene / "pi3.pt",
+                 "--images", scene / "images" / "*.png", "--width", 70, "--out", out, "--config", "pi3_sigma9")
+    assert rc == 0
+    saved = np.load(out)
+    assert saved["points"].shape == (3, 42, 70, 3) and saved["camera_to_world"].shape == (3, 4, 4)
+
+
+@pytest.mark.parametrize("case,message", [
+    ("no_images", "no images"),
+    ("bad_image", "cannot read image"),
+    ("mixed_sizes", "images must all have one size; got 2 sizes"),
+    ("wrong_weights", "do not fit VGGT"),
+    ("missing_weights", "does not exist"),
+    ("pickle", "not a plain-tensor checkpoint"),
+    ("no_package", "cannot import vggt.models.vggt"),
+    ("bad_width", "width must be a multiple of 14"),
+])
+def test_run_errors_are_clear(scene, capsys, case, message):
+    images, weights, extra = scene / "images", scene / "vggt.safetensors", []
+    model_class = ["--model-class", "avggt.testing:VGGT"]
+    if case == "no_images":
+        images = scene / "nowhere"
+    elif case == "bad_image":
+        (images / "zz.png").write_bytes(b"not a png")
+    elif case == "mixed_sizes":
+        Image.new("RGB", (80, 60)).save(images / "small.png")
+    elif case == "wrong_weights":
+        weights = scene / "pi3.pt"
+    elif case == "missing_weights":
+        weights = scene / "nothing.safetensors"
+    elif case == "pickle":
+        weights = scene / "evil.pt"
+        torch.save({"model": {"w": torch.zeros(1)}, "extra": argparse.Namespace(run="code")}, weights)
+    elif case == "no_package":
+        model_class = []
+    elif case == "bad_width":
+        extra = ["--width", 75]
+    rc = run_cli("run", "--model", "vggt", *model_class, "--weights", weights, "--images", images, "--width", 70, *extra)
+    assert rc == 2
+    assert message in capsys.readouterr().err
+
+
+def test_unknown_model_name_is_refused(scene):
+    with pytest.raises(SystemExit):
+        run_cli("run", "--model", "dust3r", "--weights", scene / "vggt.safetensors", "--images", scene / "images")
+
+
+def test_python_dash_m_works():
+    done = subprocess.run([sys.executable, "-m", "avggt", "--help"], capture_output=True, text=True)
+    assert done.returncode == 0 and "demo" in done.stdout and "run" in done.stdout
+
+
+def test_demo_rows_in_small():
+    rows = run_demo(frames=(2,), size=28, sigmas=(4, 9), repeats=1, progress=False)
+    assert [r["method"] for r in rows] == ["original", "AVGGT(4)", "AVGGT(9)"]
+    base, *patched = rows
+    assert base["speedup"] == 1 and base["max deviation"] == 0
+    for r in patched:
+        assert r["FLOP-predicted"] > 1 and r["GFLOPs"] < base["GFLOPs"] and 0 < r["max deviation"] < 0.5
