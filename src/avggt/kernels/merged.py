@@ -26,27 +26,30 @@ def merged_attention(
     attend: AttentionWithLSE,
 ) -> torch.Tensor:
     num_dropped = q.shape[-2] - kept.numel()
-    out_kept, lse = attend(q, k.index_select(2, kept), v.index_select(2, kept), scale)
     diagonal = diagonal and num_dropped > 0
     mean = mean and num_dropped > 0
-    if not (diagonal or mean):
-        return out_kept
-    acc = accumulation_dtype(q.dtype)
-    lse = lse.to(acc)
+    keys, values = k.index_select(2, kept), v.index_select(2, kept)
+    if mean:
+        k_mean, v_mean = dropped_means(k, v, dropped, num_dropped)
+    if mean and not count:
+        # An unweighted mean column is just one more key of the fused call.
+        keys = torch.cat([keys, k_mean.to(k.dtype).unsqueeze(2)], dim=2)
+        values = torch.cat([values, v_mean.to(v.dtype).unsqueeze(2)], dim=2)
+    out_kept, lse = attend(q, keys, values, scale)
     extra: list[tuple[torch.Tensor, torch.Tensor]] = []  # (logit [B,H,T], value [B,H,T|1,D])
     if diagonal:
         extra.append((diagonal_logits(q, k, dropped, scale), v))
-    if mean:
-        k_mean, v_mean = dropped_means(k, v, dropped, num_dropped)
+    if mean and count:
         extra.append((mean_logits(q, k_mean, scale, num_dropped, count), v_mean.unsqueeze(-2)))
+    if not extra:
+        return out_kept
+    lse = lse.to(accumulation_dtype(q.dtype))
     top = lse
     for logit, _ in extra:
         top = torch.maximum(top, logit)
-    weight = torch.exp(lse - top)
-    out = out_kept * weight.unsqueeze(-1)
-    total = weight
-    for logit, value in extra:
-        weight = torch.exp(logit - top)
-        out = out.addcmul_(weight.unsqueeze(-1), value)
-        total = total + weight
-    return out.div_(total.unsqueeze(-1)).to(q.dtype)
+    weights = [torch.exp(lse - top)] + [torch.exp(logit - top) for logit, _ in extra]
+    total = sum(weights)
+    out = out_kept * (weights[0] / total).unsqueeze(-1)
+    for weight, (_, value) in zip(weights[1:], extra):
+        out = out.addcmul_((weight / total).unsqueeze(-1), value)
+    return out.to(q.dtype)
