@@ -1,0 +1,141 @@
+"""Speed, FLOPs and peak memory vs frame count for the VGGT and pi3 trunks (random weights).
+
+Each (family, frames, method) runs in its own subprocess, so peak RSS on CPU belongs to that
+run alone; on CUDA the peak is ``torch.cuda.max_memory_allocated``. Writes speed.csv,
+speed.md and (with matplotlib) speed.png: time vs frames, and measured beside
+FLOP-predicted speedup vs frames.
+
+    python benchmarks/speed.py                                   # CPU defaults (width 256)
+    python benchmarks/speed.py --full --frames 32 --methods original sigma4 sigma4-reference
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import resource
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import METHOD_HELP, Method, build_trunk, trunk_call  # noqa: E402
+
+from avggt.bench import format_table  # noqa: E402
+
+COLUMNS = ["family", "frames", "method", "seconds", "GFLOPs", "speedup", "FLOP-predicted", "efficiency", "peak MB", "forward MB"]
+
+
+def worker(spec: dict) -> dict:
+    import torch
+
+    from avggt.bench import measure
+    from avggt.inference import DTYPES
+
+    model = build_trunk(spec["family"], spec["width"], spec["heads"], DTYPES[spec["dtype"]], spec["device"])
+    Method.parse(spec["method"]).apply(model)
+    call = trunk_call(model, spec["family"], spec["frames"], spec["size"], spec["size"])
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    m = measure(call, spec["repeats"], spec["device"])
+    if torch.device(spec["device"]).type == "cuda":
+        peak, forward = m.peak_bytes / 2**20, m.peak_bytes / 2**20
+    else:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        forward = peak - before
+    return {"seconds": m.seconds, "flops": m.flops, "peak MB": peak, "forward MB": forward}
+
+
+def run_one(spec: dict) -> dict:
+    done = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"benchmark worker failed for {spec}:\n{done.stderr}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def plot(rows: list[dict], path: Path) -> bool:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    families = sorted({r["family"] for r in rows})
+    fig, axes = plt.subplots(len(families), 2, figsize=(11, 4 * len(families)), squeeze=False)
+    for (ax_t, ax_s), family in zip(axes, families):
+        for method in dict.fromkeys(r["method"] for r in rows if r["family"] == family):
+            sel = [r for r in rows if r["family"] == family and r["method"] == method]
+            frames = [r["frames"] for r in sel]
+            line = ax_t.plot(frames, [r["seconds"] for r in sel], marker="o", label=method)[0]
+            if method != "original":
+                ax_s.plot(frames, [r["speedup"] for r in sel], marker="o", color=line.get_color(), label=f"{method} measured")
+                ax_s.plot(frames, [r["FLOP-predicted"] for r in sel], ls="--", color=line.get_color(), label=f"{method} FLOP-predicted")
+        ax_t.set(title=f"{family}: time per forward", xlabel="frames", ylabel="seconds", xscale="log", yscale="log")
+        ax_s.set(title=f"{family}: speedup over original", xlabel="frames", ylabel="x", xscale="log")
+        ax_t.legend(fontsize=8)
+        ax_s.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return True
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, epilog=METHOD_HELP)
+    p.add_argument("--families", nargs="+", default=["vggt", "pi3"], choices=["vggt", "pi3"])
+    p.add_argument("--frames", type=int, nargs="+", default=[4, 8, 16, 32])
+    p.add_argument("--methods", nargs="+", default=["original", "g2f", "sigma2", "sigma4", "sigma9"])
+    p.add_argument("--size", type=int, default=224, help="square image side (multiple of 14)")
+    p.add_argument("--width", type=int, default=256)
+    p.add_argument("--heads", type=int, default=4)
+    p.add_argument("--full", action="store_true", help="the real width: 1024 channels, 16 heads")
+    p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16", "fp16"])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--out", default="benchmarks/results")
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return
+    if args.full:
+        args.width, args.heads = 1024, 16
+    methods = [Method.parse(m).name for m in args.methods]
+    if "original" not in methods:
+        methods.insert(0, "original")
+
+    rows = []
+    for family in args.families:
+        for frames in args.frames:
+            base = None
+            for method in methods:
+                if family != "vggt" and method.endswith("-heads"):
+                    continue
+                spec = dict(family=family, frames=frames, method=method, size=args.size, width=args.width,
+                            heads=args.heads, dtype=args.dtype, device=args.device, repeats=args.repeats)
+                result = run_one(spec)
+                base = base or result
+                row = {"family": family, "frames": frames, "method": method, "seconds": result["seconds"],
+                       "GFLOPs": result["flops"] / 1e9, "speedup": base["seconds"] / result["seconds"],
+                       "FLOP-predicted": base["flops"] / result["flops"], "peak MB": result["peak MB"],
+                       "forward MB": result["forward MB"]}
+                row["efficiency"] = row["speedup"] / row["FLOP-predicted"]
+                rows.append(row)
+                print(format_table([row], COLUMNS).splitlines()[-1], flush=True)
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "speed.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+    table = format_table(rows, COLUMNS)
+    (out / "speed.md").write_text(table + "\n")
+    plotted = plot(rows, out / "speed.png")
+    print(f"\nwidth {args.width}, {args.heads} heads, {args.size}x{args.size}, {args.dtype} on {args.device}\n{table}")
+    print(f"wrote {out / 'speed.csv'}, {out / 'speed.md'}" + (f", {out / 'speed.png'}" if plotted else " (no plot: pip install matplotlib)"))
+
+
+if __name__ == "__main__":
+    main()
