@@ -1,7 +1,9 @@
 """Speed, FLOPs and peak memory vs frame count for the VGGT and pi3 trunks (random weights).
 
-Each (family, frames, method) runs in its own subprocess, so peak RSS on CPU belongs to that
-run alone; on CUDA the peak is ``torch.cuda.max_memory_allocated``. Writes speed.csv,
+For each (family, frames) one subprocess counts every method's FLOPs and then times the
+methods in turn, ``--repeats`` rounds (medians), so drifts of a shared machine hit them
+alike. Peak memory comes from one forward per method in a subprocess of its own (CPU: peak
+RSS; CUDA: ``torch.cuda.max_memory_allocated``). Writes speed.csv,
 speed.md and (with matplotlib) speed.png: time vs frames, and measured beside
 FLOP-predicted speedup vs frames.
 
@@ -28,27 +30,64 @@ from avggt.bench import format_table  # noqa: E402
 COLUMNS = ["family", "frames", "method", "seconds", "GFLOPs", "speedup", "FLOP-predicted", "efficiency", "peak MB", "forward MB"]
 
 
-def worker(spec: dict) -> dict:
-    import torch
-
-    from avggt.bench import measure
+def _setup(spec: dict):
     from avggt.inference import DTYPES
 
     model = build_trunk(spec["family"], spec["width"], spec["heads"], DTYPES[spec["dtype"]], spec["device"])
+    return model, trunk_call(model, spec["family"], spec["frames"], spec["size"], spec["size"])
+
+
+def timing_worker(spec: dict) -> dict:
+    """FLOPs of each method, then ``repeats`` rounds that time every method once in turn, so
+    a slow spell of a shared machine hits all methods alike; medians per method."""
+    import statistics
+    import time
+
+    import torch
+
+    from avggt.bench import count_flops, synchronize
+
+    model, call = _setup(spec)
+    methods = [Method.parse(m) for m in spec["methods"]]
+    flops, times = {}, {m.name: [] for m in methods}
+    with torch.no_grad():
+        for m in methods:
+            m.apply(model)
+            flops[m.name] = count_flops(call)[0]
+        for _ in range(spec["repeats"]):
+            for m in methods:
+                m.apply(model)
+                synchronize(spec["device"])
+                start = time.perf_counter()
+                call()
+                synchronize(spec["device"])
+                times[m.name].append(time.perf_counter() - start)
+    return {name: {"seconds": statistics.median(t), "flops": flops[name]} for name, t in times.items()}
+
+
+def memory_worker(spec: dict) -> dict:
+    """Peak memory of one forward of one method in a fresh process: CUDA
+    ``max_memory_allocated``, else the process's peak RSS and its growth during the forward."""
+    import torch
+
+    model, call = _setup(spec)
     Method.parse(spec["method"]).apply(model)
-    call = trunk_call(model, spec["family"], spec["frames"], spec["size"], spec["size"])
+    cuda = torch.device(spec["device"]).type == "cuda"
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    m = measure(call, spec["repeats"], spec["device"])
-    if torch.device(spec["device"]).type == "cuda":
-        peak, forward = m.peak_bytes / 2**20, m.peak_bytes / 2**20
-    else:
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        forward = peak - before
-    return {"seconds": m.seconds, "flops": m.flops, "peak MB": peak, "forward MB": forward}
+    with torch.no_grad():
+        call()
+    if cuda:
+        peak = torch.cuda.max_memory_allocated(spec["device"]) / 2**20
+        return {"peak MB": peak, "forward MB": peak}
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"peak MB": peak, "forward MB": peak - before}
 
 
-def run_one(spec: dict) -> dict:
-    done = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], capture_output=True, text=True)
+WORKERS = {"timing": timing_worker, "memory": memory_worker}
+
+
+def run_worker(kind: str, spec: dict) -> dict:
+    done = subprocess.run([sys.executable, __file__, "--worker", json.dumps({"kind": kind, **spec})], capture_output=True, text=True)
     if done.returncode != 0:
         raise SystemExit(f"benchmark worker failed for {spec}:\n{done.stderr}")
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -92,12 +131,14 @@ def main(argv=None) -> None:
     p.add_argument("--full", action="store_true", help="the real width: 1024 channels, 16 heads")
     p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16", "fp16"])
     p.add_argument("--device", default="cpu")
-    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=3, help="timing rounds (each times every method once)")
+    p.add_argument("--no-memory", action="store_true", help="skip the per-method peak-memory runs")
     p.add_argument("--out", default="benchmarks/results")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
-        print(json.dumps(worker(json.loads(args.worker))))
+        spec = json.loads(args.worker)
+        print(json.dumps(WORKERS[spec.pop("kind")](spec)))
         return
     if args.full:
         args.width, args.heads = 1024, 16
@@ -107,19 +148,18 @@ def main(argv=None) -> None:
 
     rows = []
     for family in args.families:
+        usable = [m for m in methods if family == "vggt" or not m.endswith("-heads")]
         for frames in args.frames:
-            base = None
-            for method in methods:
-                if family != "vggt" and method.endswith("-heads"):
-                    continue
-                spec = dict(family=family, frames=frames, method=method, size=args.size, width=args.width,
-                            heads=args.heads, dtype=args.dtype, device=args.device, repeats=args.repeats)
-                result = run_one(spec)
-                base = base or result
-                row = {"family": family, "frames": frames, "method": method, "seconds": result["seconds"],
-                       "GFLOPs": result["flops"] / 1e9, "speedup": base["seconds"] / result["seconds"],
-                       "FLOP-predicted": base["flops"] / result["flops"], "peak MB": result["peak MB"],
-                       "forward MB": result["forward MB"]}
+            spec = dict(family=family, frames=frames, size=args.size, width=args.width, heads=args.heads,
+                        dtype=args.dtype, device=args.device)
+            timing = run_worker("timing", {**spec, "methods": usable, "repeats": args.repeats})
+            base = timing["original"]
+            for method in usable:
+                memory = {} if args.no_memory else run_worker("memory", {**spec, "method": method})
+                t = timing[method]
+                row = {"family": family, "frames": frames, "method": method, "seconds": t["seconds"],
+                       "GFLOPs": t["flops"] / 1e9, "speedup": base["seconds"] / t["seconds"],
+                       "FLOP-predicted": base["flops"] / t["flops"], **memory}
                 row["efficiency"] = row["speedup"] / row["FLOP-predicted"]
                 rows.append(row)
                 print(format_table([row], COLUMNS).splitlines()[-1], flush=True)
