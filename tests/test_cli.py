@@ -122,3 +122,24 @@ def test_demo_rows_in_small():
     assert base["speedup"] == 1 and base["max deviation"] == 0
     for r in patched:
         assert r["FLOP-predicted"] > 1 and r["GFLOPs"] < base["GFLOPs"] and 0 < r["max deviation"] < 0.5
+
+
+def test_hub_id_downloads_safetensors_else_pt(scene, monkeypatch):
+    """No network here: hf_hub_download is replaced by a stand-in serving this folder."""
+    import huggingface_hub
+    from huggingface_hub.errors import EntryNotFoundError
+
+    from avggt.io import load_state_dict
+
+    asked = []
+
+    def fake_download(repo_id, filename):
+        asked.append((repo_id, filename))
+        if filename == "model.safetensors":
+            raise EntryNotFoundError("no such file")
+        return str(scene / "pi3.pt")
+
+    monkeypatch.setattr(huggingface_hub, "hf_hub_download", fake_download)
+    state = load_state_dict("someone/Pi3")
+    assert asked == [("someone/Pi3", "model.safetensors"), ("someone/Pi3", "model.pt")]
+    assert set(state) == set(build("pi3").state_dict())

@@ -75,29 +75,46 @@ def load_images(files: list[Path], width: int = 518, patch: int = 14) -> torch.T
         listing = ", ".join(f"{f.name} {im.size[0]}x{im.size[1]}" for f, im in zip(files, opened))
         raise ValueError(f"images must all have one size; got {len(sizes)} sizes: {listing}")
     (w0, h0), = sizes
-    height = max(patch, round(h0 * width / w0 / patch) * patch)
+    height, top, rows = resize_plan(w0, h0, width, patch)
     frames = []
     for im in opened:
         arr = np.asarray(im.resize((width, height), Image.Resampling.BICUBIC), dtype=np.float32) / 255.0
         frames.append(torch.from_numpy(arr).permute(2, 0, 1))
-    images = torch.stack(frames).clamp(0, 1)
-    if height > width:
-        top = (height - width) // 2
-        images = images[:, :, top : top + width]
-    return images
+    return torch.stack(frames).clamp(0, 1)[:, :, top : top + rows]
 
 
-def load_state_dict(weights: str | Path, filename: str = "model.safetensors") -> dict[str, torch.Tensor]:
+def resize_plan(w0: int, h0: int, width: int = 518, patch: int = 14) -> tuple[int, int, int]:
+    """How :func:`load_images` maps a ``w0 x h0`` image: resized height, first kept row and
+    number of kept rows (so ground truth can be mapped the same way)."""
+    height = max(patch, round(h0 * width / w0 / patch) * patch)
+    rows = min(height, width)
+    return height, (height - rows) // 2, rows
+
+
+HUB_FILENAMES = ("model.safetensors", "model.pt")
+
+
+def _download(repo_id: str) -> Path:
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import EntryNotFoundError
+
+    for filename in HUB_FILENAMES:
+        try:
+            return Path(hf_hub_download(repo_id=repo_id, filename=filename))
+        except EntryNotFoundError:
+            continue
+    raise FileNotFoundError(f"Hugging Face repository {repo_id!r} has none of {HUB_FILENAMES}")
+
+
+def load_state_dict(weights: str | Path) -> dict[str, torch.Tensor]:
     """Weights from a local ``.safetensors`` / ``.pt`` / ``.pth`` file, or from a Hugging Face
-    repository id (downloads ``filename`` through ``huggingface_hub``). ``.pt`` files are read
-    with ``weights_only=True``: no arbitrary objects are unpickled."""
+    repository id (its ``model.safetensors``, else ``model.pt``, through ``huggingface_hub``).
+    ``.pt`` files are read with ``weights_only=True``: no arbitrary objects are unpickled."""
     path = Path(weights)
     if not path.exists():
         if path.suffix in (".safetensors", ".pt", ".pth", ".bin") or str(weights).startswith((".", "/")):
             raise FileNotFoundError(f"weights file {str(weights)!r} does not exist")
-        from huggingface_hub import hf_hub_download
-
-        path = Path(hf_hub_download(repo_id=str(weights), filename=filename))
+        path = _download(str(weights))
     if path.suffix == ".safetensors":
         from safetensors.torch import load_file
 
