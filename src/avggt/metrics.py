@@ -1,0 +1,184 @@
+"""Pose and point-map metrics of the pi3 / VGGT evaluation protocol, in torch (any device).
+
+Conventions: ``w2c`` are world-to-camera and ``c2w`` camera-to-world matrices, ``[N, 4, 4]``
+(``[N, 3, 4]`` is accepted); angles are in degrees.
+
+- Relative errors are over all frame pairs ``i < j``: the relative pose ``P_j P_i^-1``;
+  rotation error is the angle of ``R_rel_pred^T R_rel_gt``, translation error the angle
+  between the relative translation directions, folded as ``min(e, 180 - e)`` as VGGT's
+  evaluation does. Both are invariant to the global frame and scale.
+- ``ate`` follows evo's APE (translation part) after a Sim(3) Umeyama alignment of the
+  predicted camera positions to the ground truth (``evo_ape --align --correct_scale``).
+- ``rpe`` follows evo's RPE with ``delta = 1`` frame after the same alignment.
+- Point maps are compared after a Sim(3) Umeyama alignment of the predicted points to the
+  ground-truth points at the same pixels (no ICP refinement).
+"""
+
+from __future__ import annotations
+
+import torch
+
+_EPS = 1e-12
+
+
+def _as_4x4(pose: torch.Tensor) -> torch.Tensor:
+    pose = torch.as_tensor(pose, dtype=torch.float64)
+    if pose.shape[-2:] == (4, 4):
+        return pose
+    if pose.shape[-2:] != (3, 4):
+        raise ValueError(f"poses must be [N, 4, 4] or [N, 3, 4]; got {tuple(pose.shape)}")
+    bottom = torch.tensor([0, 0, 0, 1], dtype=pose.dtype).expand(*pose.shape[:-2], 1, 4)
+    return torch.cat([pose, bottom], dim=-2)
+
+
+def rotation_angle(rotation: torch.Tensor) -> torch.Tensor:
+    """Angle in degrees of rotation matrices ``[..., 3, 3]``, as ``atan2(sin, cos)`` so that
+    small angles stay accurate (an arccos of the trace alone loses them near 0)."""
+    cos = (rotation.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    skew = rotation - rotation.transpose(-1, -2)
+    sin = skew.flatten(-2).norm(dim=-1) / (2 * 2**0.5)
+    return torch.rad2deg(torch.atan2(sin, cos))
+
+
+def _direction_angle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    cos = (a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1)).clamp_min(_EPS)
+    return torch.rad2deg(torch.arccos(cos.clamp(-1, 1)))
+
+
+def relative_pose_errors(pred_w2c: torch.Tensor, gt_w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotation and translation-direction errors (degrees) of every frame pair ``i < j``."""
+    pred, gt = _as_4x4(pred_w2c), _as_4x4(gt_w2c)
+    if pred.shape != gt.shape or pred.shape[0] < 2:
+        raise ValueError(f"need two pose sets of one shape [N>=2, 4, 4]; got {tuple(pred.shape)} and {tuple(gt.shape)}")
+    i, j = torch.triu_indices(len(pred), len(pred), offset=1)
+    rel_pred = pred[j] @ torch.linalg.inv(pred[i])
+    rel_gt = gt[j] @ torch.linalg.inv(gt[i])
+    rot_err = rotation_angle(rel_pred[:, :3, :3].transpose(-1, -2) @ rel_gt[:, :3, :3])
+    trans_err = _direction_angle(rel_pred[:, :3, 3], rel_gt[:, :3, 3])
+    return rot_err, torch.minimum(trans_err, 180 - trans_err)
+
+
+def rra(rot_err: torch.Tensor, threshold: float) -> float:
+    """Relative rotation accuracy: percent of pairs with rotation error below ``threshold``."""
+    return 100.0 * (torch.as_tensor(rot_err) < threshold).double().mean().item()
+
+
+def rta(trans_err: torch.Tensor, threshold: float) -> float:
+    """Relative translation accuracy: percent of pairs with direction error below ``threshold``."""
+    return 100.0 * (torch.as_tensor(trans_err) < threshold).double().mean().item()
+
+
+def pose_auc(rot_err: torch.Tensor, trans_err: torch.Tensor, max_threshold: int) -> float:
+    """Percent: the share of pairs with ``max(rot, trans)`` under each integer threshold
+    1..``max_threshold``, averaged (the area under the accuracy curve)."""
+    worst = torch.maximum(torch.as_tensor(rot_err), torch.as_tensor(trans_err)).double()
+    thresholds = torch.arange(1, int(max_threshold) + 1, dtype=torch.float64)
+    return 100.0 * (worst[None, :] < thresholds[:, None]).double().mean().item()
+
+
+def umeyama(source: torch.Tensor, target: torch.Tensor, with_scale: bool = True) -> tuple[float, torch.Tensor, torch.Tensor]:
+    """``s, R, t`` minimising ``sum ||target - (s R source + t)||^2`` for points ``[N, 3]`` (Umeyama 1991)."""
+    source, target = torch.as_tensor(source, dtype=torch.float64), torch.as_tensor(target, dtype=torch.float64)
+    mu_s, mu_t = source.mean(0), target.mean(0)
+    xs, xt = source - mu_s, target - mu_t
+    cov = xt.T @ xs / len(source)
+    U, S, Vh = torch.linalg.svd(cov)
+    sign = torch.ones(3, dtype=torch.float64)
+    if torch.linalg.det(U) * torch.linalg.det(Vh) < 0:
+        sign[-1] = -1
+    rotation = U @ torch.diag(sign) @ Vh
+    variance = xs.pow(2).sum() / len(source)
+    scale = float((S * sign).sum() / variance) if with_scale else 1.0
+    return scale, rotation, mu_t - scale * rotation @ mu_s
+
+
+def align_trajectory(pred_c2w: torch.Tensor, gt_c2w: torch.Tensor, with_scale: bool = True) -> torch.Tensor:
+    """``pred_c2w`` moved by the Sim(3) that best maps its camera positions onto ``gt_c2w``'s."""
+    pred, gt = _as_4x4(pred_c2w), _as_4x4(gt_c2w)
+    s, R, t = umeyama(pred[:, :3, 3], gt[:, :3, 3], with_scale)
+    aligned = pred.clone()
+    aligned[:, :3, :3] = R @ pred[:, :3, :3]
+    aligned[:, :3, 3] = s * pred[:, :3, 3] @ R.T + t
+    return aligned
+
+
+def ate(pred_c2w: torch.Tensor, gt_c2w: torch.Tensor) -> float:
+    """Absolute trajectory error: RMSE of camera positions after Sim(3) alignment."""
+    aligned, gt = align_trajectory(pred_c2w, gt_c2w), _as_4x4(gt_c2w)
+    return (aligned[:, :3, 3] - gt[:, :3, 3]).pow(2).sum(-1).mean().sqrt().item()
+
+
+def rpe(pred_c2w: torch.Tensor, gt_c2w: torch.Tensor) -> tuple[float, float]:
+    """Relative pose error between consecutive frames after Sim(3) alignment:
+    (translation RMSE, rotation RMSE in degrees)."""
+    pred, gt = align_trajectory(pred_c2w, gt_c2w), _as_4x4(gt_c2w)
+    rel_pred = torch.linalg.inv(pred[:-1]) @ pred[1:]
+    rel_gt = torch.linalg.inv(gt[:-1]) @ gt[1:]
+    error = torch.linalg.inv(rel_gt) @ rel_pred
+    trans = error[:, :3, 3].norm(dim=-1)
+    rot = rotation_angle(error[:, :3, :3])
+    return trans.pow(2).mean().sqrt().item(), rot.pow(2).mean().sqrt().item()
+
+
+def normals_from_point_map(points: torch.Tensor) -> torch.Tensor:
+    """Unit normals ``[..., H, W, 3]`` of a point map from the cross product of its central
+    differences along the image axes (one-sided at the borders)."""
+    points = torch.as_tensor(points)
+    du = torch.gradient(points, dim=-2)[0]
+    dv = torch.gradient(points, dim=-3)[0]
+    return torch.nn.functional.normalize(torch.cross(du, dv, dim=-1), dim=-1)
+
+
+def nearest_neighbours(query: torch.Tensor, points: torch.Tensor, chunk: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distance to, and index of, the nearest of ``points [M, 3]`` for each of ``query [N, 3]``.
+
+    Brute force in chunks of ``chunk`` queries with ``torch.cdist`` on the tensors' device:
+    no extra dependency, runs on the GPU next to the model, memory ``chunk x M``. For
+    millions of points on a CPU a KD-tree (``scipy.spatial.cKDTree``) would be faster.
+    """
+    dists, index = [], []
+    for start in range(0, len(query), chunk):
+        d, i = torch.cdist(query[start : start + chunk], points).min(dim=1)
+        dists.append(d)
+        index.append(i)
+    return torch.cat(dists), torch.cat(index)
+
+
+def point_cloud_metrics(
+    pred_xyz: torch.Tensor,
+    gt_xyz: torch.Tensor,
+    pred_normals: torch.Tensor | None = None,
+    gt_normals: torch.Tensor | None = None,
+) -> dict[str, float]:
+    """Accuracy (pred -> gt nearest distance), completion (gt -> pred) and, given normals,
+    normal consistency ``|n_pred . n_gt|`` of nearest pairs averaged over both directions;
+    means and medians. Clouds are ``[N, 3]`` and ``[M, 3]`` (already aligned)."""
+    pred = torch.as_tensor(pred_xyz, dtype=torch.float64).reshape(-1, 3)
+    gt = torch.as_tensor(gt_xyz, dtype=torch.float64).reshape(-1, 3).to(pred.device)
+    acc, to_gt = nearest_neighbours(pred, gt)
+    comp, to_pred = nearest_neighbours(gt, pred)
+    out = {"acc_mean": acc.mean().item(), "acc_median": acc.median().item(),
+           "comp_mean": comp.mean().item(), "comp_median": comp.median().item()}
+    if pred_normals is not None and gt_normals is not None:
+        n_pred = torch.as_tensor(pred_normals, dtype=torch.float64).reshape(-1, 3).to(pred.device)
+        n_gt = torch.as_tensor(gt_normals, dtype=torch.float64).reshape(-1, 3).to(pred.device)
+        nc_acc = (n_pred * n_gt[to_gt]).sum(-1).abs()
+        nc_comp = (n_gt * n_pred[to_pred]).sum(-1).abs()
+        out["nc_mean"] = ((nc_acc.mean() + nc_comp.mean()) / 2).item()
+        out["nc_median"] = ((nc_acc.median() + nc_comp.median()) / 2).item()
+    return out
+
+
+def align_point_maps(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """``pred`` points moved by the Sim(3) that best maps them onto ``gt`` at the same pixels."""
+    pred64, gt64 = torch.as_tensor(pred, dtype=torch.float64), torch.as_tensor(gt, dtype=torch.float64)
+    mask = torch.ones(pred64.shape[:-1], dtype=torch.bool) if valid is None else torch.as_tensor(valid, dtype=torch.bool)
+    s, R, t = umeyama(pred64[mask], gt64[mask])
+    return s * pred64 @ R.T + t
+
+
+__all__ = [
+    "align_point_maps", "align_trajectory", "ate", "nearest_neighbours",
+    "normals_from_point_map", "point_cloud_metrics", "pose_auc", "relative_pose_errors", "rotation_angle",
+    "rpe", "rra", "rta", "umeyama",
+]

@@ -1,0 +1,156 @@
+"""Pose and point metrics: against evo, hand-computed cases, and invariances."""
+
+import math
+
+import pytest
+import torch
+
+from avggt import metrics
+from avggt.geometry import quaternion_to_matrix
+
+
+def rot_z(deg):
+    a = math.radians(deg)
+    return torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]], dtype=torch.float64)
+
+
+def pose(R, t):
+    P = torch.eye(4, dtype=torch.float64)
+    P[:3, :3], P[:3, 3] = R, torch.as_tensor(t, dtype=torch.float64)
+    return P
+
+
+def random_rotations(n, gen):
+    return quaternion_to_matrix(torch.randn(n, 4, generator=gen, dtype=torch.float64))
+
+
+def trajectory(n=20, seed=0):
+    """A smooth random camera-to-world trajectory: small rotation steps, unit position steps."""
+    gen = torch.Generator().manual_seed(seed)
+    steps = 0.1 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    angles = torch.cumsum(steps, 0)
+    skew = torch.zeros(n, 3, 3, dtype=torch.float64)
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -angles[:, 2], angles[:, 1], -angles[:, 0]
+    rots = random_rotations(1, gen)[0] @ torch.linalg.matrix_exp(skew - skew.transpose(-1, -2))
+    out = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+    out[:, :3, :3] = rots
+    out[:, :3, 3] = torch.cumsum(torch.randn(n, 3, generator=gen, dtype=torch.float64), 0)
+    return out
+
+
+def noisy_similar(c2w, scale=2.5, noise=0.05, seed=1):
+    """``c2w`` moved by a random Sim(3), with noise on rotations and positions."""
+    gen = torch.Generator().manual_seed(seed)
+    R = random_rotations(1, gen)[0]
+    t = torch.randn(3, generator=gen, dtype=torch.float64)
+    out = c2w.clone()
+    jitter = quaternion_to_matrix(torch.cat([noise * torch.randn(len(c2w), 3, generator=gen, dtype=torch.float64),
+                                             torch.ones(len(c2w), 1, dtype=torch.float64)], -1))
+    out[:, :3, :3] = R @ c2w[:, :3, :3] @ jitter
+    out[:, :3, 3] = scale * (c2w[:, :3, 3] + noise * torch.randn(len(c2w), 3, generator=gen, dtype=torch.float64)) @ R.T + t
+    return out
+
+
+def test_ate_and_rpe_match_evo():
+    from evo.core import metrics as em  # a test dependency, an independent implementation
+    from evo.core.trajectory import PosePath3D
+    from evo.core.units import Unit
+
+    gt = trajectory()
+    pred = noisy_similar(gt)
+    ref = PosePath3D(poses_se3=[p.numpy() for p in gt])
+    est = PosePath3D(poses_se3=[p.numpy() for p in pred])
+    est.align(ref, correct_scale=True)
+    ape = em.APE(em.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    rpe_t = em.RPE(em.PoseRelation.translation_part, delta=1, delta_unit=Unit.frames, all_pairs=False)
+    rpe_t.process_data((ref, est))
+    rpe_r = em.RPE(em.PoseRelation.rotation_angle_deg, delta=1, delta_unit=Unit.frames, all_pairs=False)
+    rpe_r.process_data((ref, est))
+    assert metrics.ate(pred, gt) == pytest.approx(ape.get_statistic(em.StatisticsType.rmse), rel=1e-9)
+    ours_t, ours_r = metrics.rpe(pred, gt)
+    assert ours_t == pytest.approx(rpe_t.get_statistic(em.StatisticsType.rmse), rel=1e-9)
+    assert ours_r == pytest.approx(rpe_r.get_statistic(em.StatisticsType.rmse), rel=1e-7)
+    assert metrics.ate(pred, gt) > 0.01
+
+
+def test_ate_is_zero_for_a_similar_trajectory():
+    gt = trajectory()
+    assert metrics.ate(noisy_similar(gt, noise=0.0), gt) < 1e-9
+    assert metrics.rpe(noisy_similar(gt, noise=0.0), gt)[0] < 1e-9
+
+
+def test_umeyama_recovers_a_similarity():
+    gen = torch.Generator().manual_seed(3)
+    src = torch.randn(50, 3, generator=gen, dtype=torch.float64)
+    R = random_rotations(1, gen)[0]
+    dst = 1.7 * src @ R.T + torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+    s, R_hat, t = metrics.umeyama(src, dst)
+    assert s == pytest.approx(1.7) and torch.allclose(R_hat, R) and torch.allclose(t, torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64))
+
+
+def test_relative_errors_hand_computed():
+    # Three w2c cameras: rotation about z by 0, 90, 180 degrees, translations along x.
+    gt = torch.stack([pose(rot_z(0), [0, 0, 0]), pose(rot_z(90), [1, 0, 0]), pose(rot_z(180), [2, 0, 0])])
+    pred = torch.stack([pose(rot_z(0), [0, 0, 0]), pose(rot_z(80), [1, 0, 0]), pose(rot_z(180), [2, 0, 0])])
+    rot, _ = metrics.relative_pose_errors(pred, gt)
+    assert rot.tolist() == pytest.approx([10.0, 0.0, 10.0], abs=1e-9)  # pairs (0,1), (0,2), (1,2)
+
+    # Identity rotations: the relative translation is t_j - t_i; direction errors 30 and 170 -> 10 folded.
+    gt_t = torch.stack([pose(torch.eye(3), [0, 0, 0]), pose(torch.eye(3), [1, 0, 0])])
+    for deg, want in ((30, 30), (170, 10)):
+        a = math.radians(deg)
+        pred_t = torch.stack([pose(torch.eye(3), [0, 0, 0]), pose(torch.eye(3), [math.cos(a), math.sin(a), 0])])
+        assert metrics.relative_pose_errors(pred_t, gt_t)[1].item() == pytest.approx(want, abs=1e-9)
+
+
+def test_accuracies_and_auc_hand_computed():
+    rot = torch.tensor([0.5, 2.5, 10.0])
+    trans = torch.tensor([0.2, 0.1, 40.0])
+    assert metrics.rra(rot, 3) == pytest.approx(200 / 3)
+    assert metrics.rta(trans, 1) == pytest.approx(200 / 3)
+    # max errors 0.5, 2.5, 40: under 1 -> 1/3, under 2 -> 1/3, under 3 -> 2/3
+    assert metrics.pose_auc(rot, trans, 3) == pytest.approx(100 * (1 / 3 + 1 / 3 + 2 / 3) / 3)
+    assert metrics.pose_auc(rot, trans, 30) == pytest.approx(100 * (30 + 28) / (3 * 30))  # 0.5 under all 30, 2.5 under 3..30
+
+
+def test_relative_errors_are_invariant_to_the_global_frame():
+    c2w = trajectory(8)
+    pred_c2w = noisy_similar(c2w, scale=1.0, noise=0.1, seed=4)
+    moved = noisy_similar(pred_c2w, scale=3.0, noise=0.0, seed=5)  # a global Sim(3) of the prediction
+    w2c = torch.linalg.inv
+    a = metrics.relative_pose_errors(w2c(pred_c2w), w2c(c2w))
+    b = metrics.relative_pose_errors(w2c(moved), w2c(c2w))
+    for x, y in zip(a, b):
+        torch.testing.assert_close(x, y, atol=1e-6, rtol=0)
+    assert a[0].max() > 1
+
+
+def test_point_metrics_identical_and_shifted():
+    grid = torch.stack(torch.meshgrid(torch.arange(6.0), torch.arange(6.0), torch.arange(6.0), indexing="ij"), -1).reshape(-1, 3)
+    same = metrics.point_cloud_metrics(grid, grid)
+    assert all(same[k] == 0 for k in ("acc_mean", "acc_median", "comp_mean", "comp_median"))
+    shifted = metrics.point_cloud_metrics(grid + torch.tensor([0.2, 0, 0]), grid)
+    assert shifted["acc_mean"] == pytest.approx(0.2) and shifted["comp_median"] == pytest.approx(0.2)
+    # Completion is larger: the slab x = 0 has no predicted neighbour closer than 0.2, x = 5 none closer than 0.2 either.
+    assert shifted["comp_mean"] == pytest.approx(0.2)
+
+
+def test_normals_and_normal_consistency_of_a_plane():
+    v, u = torch.meshgrid(torch.arange(8.0), torch.arange(10.0), indexing="ij")
+    plane = torch.stack([u, v, 0.3 * u + 0.1 * v], -1)
+    normals = metrics.normals_from_point_map(plane)
+    want = torch.nn.functional.normalize(torch.tensor([-0.3, -0.1, 1.0]), dim=0)
+    assert torch.allclose(normals.abs(), want.abs().expand_as(normals), atol=1e-6)
+    flipped = metrics.point_cloud_metrics(plane.reshape(-1, 3), plane.reshape(-1, 3), -normals, normals)
+    assert flipped["nc_mean"] == pytest.approx(1.0) and flipped["nc_median"] == pytest.approx(1.0)
+    tilted = metrics.normals_from_point_map(torch.stack([u, v, 0 * u], -1))
+    assert metrics.point_cloud_metrics(plane.reshape(-1, 3), plane.reshape(-1, 3), tilted, normals)["nc_mean"] == pytest.approx(want[2].item())
+
+
+def test_align_point_maps_undoes_a_similarity():
+    gen = torch.Generator().manual_seed(7)
+    gt = torch.randn(2, 4, 5, 3, generator=gen, dtype=torch.float64)
+    R = random_rotations(1, gen)[0]
+    pred = 0.5 * gt @ R.T + 3.0
+    torch.testing.assert_close(metrics.align_point_maps(pred, gt), gt)
