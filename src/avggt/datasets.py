@@ -1,0 +1,196 @@
+"""Readers for the local benchmark folders the paper evaluates on: frames and ground truth.
+
+Every reader returns :class:`Scene` objects with camera-to-world poses (OpenCV axes, as
+the datasets store them or converted), per-frame intrinsics and depth files where the
+format has them. Frame sampling (``stride``, ``max_frames``) is applied by the readers.
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .geometry import quaternion_to_matrix
+from .io import IMAGE_SUFFIXES
+
+FORMATS = ("7scenes", "tum", "colmap", "images")
+SEVEN_SCENES_INTRINSICS = (585.0, 585.0, 320.0, 240.0)  # fx, fy, cx, cy of the dataset's Kinect
+
+
+@dataclass
+class Scene:
+    """One sequence: image files and whatever ground truth the format provides."""
+
+    name: str
+    images: list[Path]
+    c2w: torch.Tensor | None = None  # [N, 4, 4] float64
+    intrinsics: torch.Tensor | None = None  # [N, 3, 3] float64, pixels of the original images
+    depths: list[Path] | None = None
+    depth_scale: float = 1.0  # stored depth units per metre
+    points: np.ndarray | None = field(default=None, repr=False)  # [M, 3] sparse points (COLMAP)
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+
+def sample_frames(count: int, stride: int = 1, max_frames: int | None = None) -> list[int]:
+    """Indices ``0, stride, 2*stride, ...``, at most ``max_frames`` of them (the paper takes
+    333 of 1000 frames with stride 3)."""
+    if stride < 1 or (max_frames is not None and max_frames < 1):
+        raise ValueError(f"stride and max_frames must be positive; got {stride}, {max_frames}")
+    return list(range(0, count, stride))[:max_frames]
+
+
+def _intrinsic(fx: float, fy: float, cx: float, cy: float) -> torch.Tensor:
+    return torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=torch.float64)
+
+
+def _pose(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
+    pose = torch.eye(4, dtype=torch.float64)
+    pose[:3, :3], pose[:3, 3] = rotation, translation
+    return pose
+
+
+def read_7scenes(folder: Path, stride: int = 1, max_frames: int | None = None) -> list[Scene]:
+    """7-Scenes: ``seq-XX/frame-XXXXXX.color.png`` with ``.pose.txt`` (4x4 camera-to-world)
+    and ``.depth.png`` (millimetres, 65535 invalid). ``folder`` is one sequence or a scene
+    holding several ``seq-*`` folders."""
+    sequences = sorted(p for p in folder.glob("seq-*") if p.is_dir()) or [folder]
+    scenes = []
+    for seq in sequences:
+        colors = sorted(seq.glob("frame-*.color.png"))
+        if not colors:
+            continue
+        colors = [colors[i] for i in sample_frames(len(colors), stride, max_frames)]
+        stems = [c.name[: -len(".color.png")] for c in colors]
+        poses = torch.stack([torch.from_numpy(np.loadtxt(seq / f"{s}.pose.txt").reshape(4, 4)) for s in stems])
+        depths = [seq / f"{s}.depth.png" for s in stems]
+        scenes.append(Scene(
+            name=f"{folder.name}/{seq.name}" if seq != folder else folder.name, images=colors, c2w=poses.double(),
+            intrinsics=_intrinsic(*SEVEN_SCENES_INTRINSICS).expand(len(colors), 3, 3).clone(),
+            depths=depths if all(d.exists() for d in depths) else None, depth_scale=1000.0,
+        ))
+    if not scenes:
+        raise FileNotFoundError(f"no 7-Scenes frames (frame-XXXXXX.color.png) under {folder}")
+    return scenes
+
+
+def _read_timestamped(path: Path) -> list[list[str]]:
+    rows = []
+    for line in path.read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            rows.append(line.split())
+    return rows
+
+
+def _associate(stamps: list[float], targets: list[float], max_diff: float) -> list[int | None]:
+    """For each stamp, the index of the nearest target stamp within ``max_diff`` seconds."""
+    order = sorted(range(len(targets)), key=targets.__getitem__)
+    sorted_targets = [targets[i] for i in order]
+    found: list[int | None] = []
+    for t in stamps:
+        k = bisect.bisect_left(sorted_targets, t)
+        near = [c for c in (k - 1, k) if 0 <= c < len(sorted_targets)]
+        best = min(near, key=lambda c: abs(sorted_targets[c] - t), default=None)
+        found.append(order[best] if best is not None and abs(sorted_targets[best] - t) <= max_diff else None)
+    return found
+
+
+def read_tum(folder: Path, stride: int = 1, max_frames: int | None = None, max_diff: float = 0.02) -> list[Scene]:
+    """TUM RGB-D: ``rgb.txt`` (timestamp, file), ``groundtruth.txt`` (timestamp tx ty tz qx
+    qy qz qw, camera-to-world) and optionally ``depth.txt``; each colour frame takes the
+    nearest ground-truth pose (and depth frame) within ``max_diff`` seconds, as TUM's
+    ``associate.py`` does, and frames without a pose are skipped."""
+    rgb = _read_timestamped(folder / "rgb.txt")
+    truth = _read_timestamped(folder / "groundtruth.txt")
+    stamps = [float(r[0]) for r in rgb]
+    pose_index = _associate(stamps, [float(t[0]) for t in truth], max_diff)
+    depth_rows = _read_timestamped(folder / "depth.txt") if (folder / "depth.txt").exists() else None
+    depth_index = _associate(stamps, [float(d[0]) for d in depth_rows], max_diff) if depth_rows else None
+    frames = [i for i, p in enumerate(pose_index) if p is not None and (depth_index is None or depth_index[i] is not None)]
+    if not frames:
+        raise FileNotFoundError(f"no colour frame of {folder / 'rgb.txt'} has a ground-truth pose within {max_diff} s")
+    frames = [frames[i] for i in sample_frames(len(frames), stride, max_frames)]
+    poses = []
+    for i in frames:
+        values = torch.tensor([float(v) for v in truth[pose_index[i]][1:8]], dtype=torch.float64)
+        poses.append(_pose(quaternion_to_matrix(values[3:7]), values[:3]))
+    depths = [folder / depth_rows[depth_index[i]][1] for i in frames] if depth_rows else None
+    return [Scene(name=folder.name, images=[folder / rgb[i][1] for i in frames], c2w=torch.stack(poses),
+                  depths=depths, depth_scale=5000.0)]
+
+
+def _colmap_intrinsic(model: str, params: list[float]) -> torch.Tensor:
+    if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE"):
+        f, cx, cy = params[:3]
+        return _intrinsic(f, f, cx, cy)
+    if model in ("PINHOLE", "OPENCV", "OPENCV_FISHEYE", "FULL_OPENCV", "FOV", "THIN_PRISM_FISHEYE"):
+        return _intrinsic(*params[:4])
+    raise ValueError(f"unsupported COLMAP camera model {model!r}")
+
+
+def read_colmap(folder: Path, stride: int = 1, max_frames: int | None = None) -> list[Scene]:
+    """A COLMAP text model (``cameras.txt``, ``images.txt``, ``points3D.txt``) in ``folder``,
+    ``folder/sparse`` or ``folder/sparse/0``; images in ``folder/images`` (or ``folder``).
+    COLMAP stores world-to-camera poses (qw qx qy qz tx ty tz); they are inverted here."""
+    model_dir = next((d for d in (folder, folder / "sparse", folder / "sparse" / "0") if (d / "images.txt").exists()), None)
+    if model_dir is None:
+        raise FileNotFoundError(f"no COLMAP text model (images.txt) in {folder}, {folder / 'sparse'} or {folder / 'sparse/0'}")
+    cameras = {}
+    for row in _read_timestamped(model_dir / "cameras.txt"):
+        cameras[row[0]] = _colmap_intrinsic(row[1], [float(v) for v in row[4:]])
+    lines = [line for line in (model_dir / "images.txt").read_text().splitlines() if not line.startswith("#")]
+    entries = []
+    for header in lines[0::2]:  # each image is a pose line followed by a 2D-points line
+        if header.strip():
+            entries.append(header.split())
+    entries.sort(key=lambda e: e[9])
+    entries = [entries[i] for i in sample_frames(len(entries), stride, max_frames)]
+    image_dir = folder / "images" if (folder / "images").is_dir() else folder
+    poses, intrinsics = [], []
+    for e in entries:
+        qw, qx, qy, qz, tx, ty, tz = (float(v) for v in e[1:8])
+        w2c = _pose(quaternion_to_matrix(torch.tensor([qx, qy, qz, qw], dtype=torch.float64)), torch.tensor([tx, ty, tz], dtype=torch.float64))
+        poses.append(torch.linalg.inv(w2c))
+        intrinsics.append(cameras[e[8]])
+    points_file = model_dir / "points3D.txt"
+    points = None
+    if points_file.exists():
+        rows = _read_timestamped(points_file)
+        points = np.array([[float(v) for v in r[1:4]] for r in rows], dtype=np.float64).reshape(-1, 3)
+    return [Scene(name=folder.name, images=[image_dir / e[9] for e in entries], c2w=torch.stack(poses),
+                  intrinsics=torch.stack(intrinsics), points=points)]
+
+
+def read_images(folder: Path, stride: int = 1, max_frames: int | None = None) -> list[Scene]:
+    """A plain folder of images: frames only, for agreement with the unpatched model."""
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise FileNotFoundError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
+    return [Scene(name=folder.name, images=[files[i] for i in sample_frames(len(files), stride, max_frames)])]
+
+
+READERS = {"7scenes": read_7scenes, "tum": read_tum, "colmap": read_colmap, "images": read_images}
+
+
+def load_scenes(folder: str | Path, format: str, stride: int = 1, max_frames: int | None = None) -> list[Scene]:
+    """The scenes of ``folder`` read as ``format`` (one of :data:`FORMATS`)."""
+    if format not in READERS:
+        raise ValueError(f"format must be one of {', '.join(FORMATS)}; got {format!r}")
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"dataset folder {folder} does not exist")
+    return READERS[format](folder, stride=stride, max_frames=max_frames)
+
+
+def load_depth(path: Path, scale: float) -> torch.Tensor:
+    """A depth PNG in metres (0 where the sensor gave nothing, or 65535 in 7-Scenes)."""
+    from PIL import Image
+
+    raw = np.asarray(Image.open(path)).astype(np.float64)
+    raw[raw >= 65535] = 0
+    return torch.from_numpy(raw / scale)
