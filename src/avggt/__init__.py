@@ -5,6 +5,7 @@
 """
 
 from .config import AVGGTConfig, available_configs, get_preset, sigma_to_strides
+from .eval import compare
 from .kernels import BackendUnavailable, available_backends, subsampled_attention
 from .patch import is_patched, patch_config, patch_model, unpatch_model
 from .selection import Layout, Selection, register_selection, select_tokens
@@ -18,6 +19,7 @@ __all__ = [
     "Selection",
     "available_backends",
     "available_configs",
+    "compare",
     "get_preset",
     "is_patched",
     "patch_config",

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -26,14 +28,102 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _instantiate(cls, state, args: argparse.Namespace):
+    from .io import load_weights
+
+    model = cls()
+    load_weights(model, state, args.weights)
+    return model.to(args.device).eval().requires_grad_(False)
+
+
+def _check_device(device: str) -> None:
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("--device cuda was asked for but CUDA is not available")
+
+
+def _eval(args: argparse.Namespace) -> int:
+    """Scenes, configs, the model class and weights are all checked before the model is built."""
+    import csv
+
+    from .datasets import load_scenes
+    from .eval import compare, evaluate, report
+    from .io import load_images, load_state_dict, model_class
+
+    _check_device(args.device)
+    cls = model_class(args.model, args.model_class)
+    scenes = load_scenes(args.dataset, args.format, stride=args.stride, max_frames=args.max_frames)
+    for config in args.configs:
+        AVGGTConfig.from_file(config)
+    configs = args.configs
+    state = load_state_dict(args.weights)
+    model = _instantiate(cls, state, args)
+    if args.format == "images":
+        rows = []
+        for scene in scenes:
+            images = load_images(scene.images, width=args.width).to(args.device)
+            rows += [{"scene": scene.name, **r} for r in compare(model, images, configs, dtype=args.dtype, repeats=args.repeats)]
+    else:
+        rows = evaluate(model, scenes, configs, width=args.width, dtype=args.dtype, device=args.device, repeats=args.repeats)
+    print(report(rows))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    columns = list(dict.fromkeys(k for r in rows for k in r))
+    with open(out.with_suffix(".csv"), "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+    out.with_suffix(".json").write_text(json.dumps(rows, indent=2))
+    print(f"wrote {out.with_suffix('.csv')}, {out.with_suffix('.json')}")
+    return 0
+
+
+def _analyze(args: argparse.Namespace) -> int:
+    from . import analysis
+    from .io import find_images, load_images, load_state_dict, model_class
+
+    _check_device(args.device)
+    cls = model_class(args.model, args.model_class)
+    files = find_images(args.images)[: args.max_frames]
+    images = load_images(files, width=args.width).to(args.device)
+    sweeps = [analysis.parse_sweep(spec) for spec in args.sweep]
+    state = load_state_dict(args.weights)
+    model = _instantiate(cls, state, args)
+
+    patches = len(files) * (images.shape[-2] // 14) * (images.shape[-1] // 14)
+    stats = analysis.capture(model, images, args.layers, args.topk, full=bool(args.plots) and patches <= analysis.MAX_FULL_TOKENS)
+    plan = analysis.suggest_schedule(stats)
+    fields = ["layer", "peak", "entropy", "self_share", "same_position_share", "same_row_share", "other_share", "distinct_keys"]
+    summary = [{f: getattr(s, f) for f in fields} for s in stats]
+    print(format_table(summary))
+    print("\n".join(plan["reasons"]))
+    report = {"layers": summary, "suggestion": plan}
+    if args.rotation:
+        rotation = [vars(r) for r in analysis.rotation_test(model, images, args.layers, args.topk)]
+        print(format_table(rotation))
+        report["rotation"] = rotation
+    for name, values in sweeps:
+        rows = analysis.sweep(model, images, name, values)
+        print(format_table(rows))
+        report[f"sweep_{name}"] = rows
+    if args.plots:
+        folder = Path(args.plots)
+        folder.mkdir(parents=True, exist_ok=True)
+        written = [analysis.plot_layer_curves(stats, folder / "layers.png", plan["t_early"], plan["t_end"])]
+        for s in stats:
+            written.append(analysis.plot_layer_attention(s, images.cpu(), folder / f"layer_{s.layer:02d}.png"))
+        print("wrote " + ", ".join(map(str, written)))
+    Path(args.out).write_text(json.dumps(report, indent=2, default=str))
+    print(f"wrote {args.out}")
+    return 0
+
+
 def _run(args: argparse.Namespace) -> int:
     """Every check that can fail (device, model class, images, config, weights) runs before the model is built."""
     from .inference import predict
-    from .io import find_images, load_images, load_state_dict, load_weights, model_class, to_numpy, write_ply
+    from .io import find_images, load_images, load_state_dict, model_class, to_numpy, write_ply
     from .patch import patch_model
 
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError("--device cuda was asked for but CUDA is not available")
+    _check_device(args.device)
     cls = model_class(args.model, args.model_class)
     files = find_images(args.images)
     images = load_images(files, width=args.width)
@@ -41,9 +131,7 @@ def _run(args: argparse.Namespace) -> int:
     state = load_state_dict(args.weights)
     print(f"{len(files)} images -> {tuple(images.shape[-2:])} pixels", file=sys.stderr)
 
-    model = cls()
-    load_weights(model, state, args.weights)
-    model = model.to(args.device).eval().requires_grad_(False)
+    model = _instantiate(cls, state, args)
     images = images.to(args.device)
     reference = None
     if args.compare:
@@ -85,21 +173,49 @@ def parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_demo)
 
     run = sub.add_parser("run", help="run a VGGT / pi3 / Pi3X model patched with AVGGT on a folder of images")
-    run.add_argument("--model", required=True, choices=["vggt", "pi3", "pi3x"])
-    run.add_argument("--weights", required=True, help="Hugging Face repo id, or a local .safetensors / .pt file")
+    _model_arguments(run)
     run.add_argument("--images", required=True, help="a folder of images or a glob pattern")
     run.add_argument("--sigma", type=int, default=None, help="AVGGT sigma (default: the preset's, 4)")
     run.add_argument("--config", default=None, help=f"config file or name ({', '.join(available_configs())})")
     run.add_argument("--out", default="result.npz", help="output .npz (default result.npz)")
     run.add_argument("--ply", default=None, help="also write a coloured point cloud here")
-    run.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    run.add_argument("--dtype", default="bf16" if torch.cuda.is_available() else "fp32", choices=["fp32", "bf16", "fp16"])
-    run.add_argument("--width", type=int, default=518, help="image width after resizing, a multiple of 14 (default 518)")
     run.add_argument("--compare", action="store_true", help="also run the unpatched model; print agreement and speedup")
     run.add_argument("--keep-all", action="store_true", help="keep all 24 VGGT aggregator outputs (more memory)")
-    run.add_argument("--model-class", default=None, help="use this class instead of upstream's, as 'package.module:Class'")
     run.set_defaults(func=_run)
+
+    ev = sub.add_parser("eval", help="paper-style metrics of the original model and AVGGT configs on a dataset folder")
+    ev.add_argument("--dataset", required=True, help="the dataset folder (one scene / sequence, or a 7-Scenes scene)")
+    ev.add_argument("--format", required=True, choices=["7scenes", "tum", "colmap", "images"],
+                    help="'images' has no ground truth: agreement with the unpatched model only")
+    ev.add_argument("--configs", nargs="+", default=["vggt_sigma4"], help="config names or files to compare with the original")
+    ev.add_argument("--stride", type=int, default=1, help="take every stride-th frame (the paper: 3)")
+    ev.add_argument("--max-frames", type=int, default=None, help="at most this many frames per scene")
+    ev.add_argument("--repeats", type=int, default=1, help="timed runs per setting after the FLOP-counting one")
+    ev.add_argument("--out", default="eval", help="writes OUT.csv and OUT.json (default eval)")
+    _model_arguments(ev)
+    ev.set_defaults(func=_eval)
+
+    an = sub.add_parser("analyze", help="per-layer attention statistics, rotation test, suggested t_early, ablation sweeps")
+    an.add_argument("--images", required=True, help="a folder of images or a glob pattern (a few frames)")
+    an.add_argument("--max-frames", type=int, default=4, help="use at most this many images (default 4)")
+    an.add_argument("--layers", type=int, nargs="+", default=None, help="global layers to analyse (default all)")
+    an.add_argument("--topk", type=int, default=50)
+    an.add_argument("--rotation", action="store_true", help="also run the 180-degree rotation test")
+    an.add_argument("--sweep", action="append", default=[], help="e.g. t_early=0..12 or sigma=1,2,4,6,9 (repeatable)")
+    an.add_argument("--plots", default=None, help="write PNG plots into this folder (needs matplotlib)")
+    an.add_argument("--out", default="analysis.json")
+    _model_arguments(an)
+    an.set_defaults(func=_analyze)
     return top
+
+
+def _model_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", required=True, choices=["vggt", "pi3", "pi3x"])
+    p.add_argument("--weights", required=True, help="Hugging Face repo id, or a local .safetensors / .pt file")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--dtype", default="bf16" if torch.cuda.is_available() else "fp32", choices=["fp32", "bf16", "fp16"])
+    p.add_argument("--width", type=int, default=518, help="image width after resizing, a multiple of 14 (default 518)")
+    p.add_argument("--model-class", default=None, help="use this class instead of upstream's, as 'package.module:Class'")
 
 
 def main(argv: list[str] | None = None) -> int:

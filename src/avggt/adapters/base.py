@@ -61,6 +61,14 @@ class FamilyAdapter:
         """Positions passed to an attention's ``forward``; by default as for blocks."""
         return self.block_pos(args, kwargs)
 
+    def image_layout(self, images: torch.Tensor) -> Layout:
+        """The layout of a call on ``images [B, S, 3, H, W]`` (or ``[S, 3, H, W]``)."""
+        if images.ndim == 4:
+            images = images.unsqueeze(0)
+        B, S, _, H, W = images.shape
+        entry = self.entry()
+        return self.grid_layout(B, S, H, W, entry.patch_start_idx, entry.patch_size)
+
     def grid_layout(self, batch: int, frames: int, height: int, width: int, specials: int, patch: int) -> Layout:
         if height % patch or width % patch:
             raise ValueError(

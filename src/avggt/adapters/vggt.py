@@ -42,9 +42,7 @@ class VGGTAdapter(FamilyAdapter):
         images = args[0] if args else kwargs["images"]
         if images.ndim != 5:
             raise ValueError(f"images must be [B, S, 3, H, W] at the aggregator; got shape {tuple(images.shape)}")
-        B, S, _, H, W = images.shape
-        entry = self.entry()
-        return self.grid_layout(B, S, H, W, entry.patch_start_idx, entry.patch_size), images.device
+        return self.image_layout(images), images.device
 
     def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
         B, N, _ = x.shape
