@@ -71,8 +71,8 @@ def global_blocks_of(model):
 @contextmanager
 def reference_model(model, modes, frames, grid, specials, keep=None, diagonal=True, mean=True, count=False):
     """While active, global block ``g`` of the (unpatched) ``model`` runs as ``modes[g]``:
-    ``"global"`` (untouched), ``"frame"`` (per-frame layout) or ``"sga"`` (the dense masked
-    formula with the per-scene kept mask ``keep``)."""
+    ``"global"`` (untouched), ``"frame"`` (per-frame layout), ``"mean"`` (G2M: every query
+    gets the mean value) or ``"sga"`` (the dense masked formula with the kept mask ``keep``)."""
     P = specials + grid[0] * grid[1]
 
     def hook_for(mode):
@@ -80,6 +80,8 @@ def reference_model(model, modes, frames, grid, specials, keep=None, diagonal=Tr
             x = args[0]
             pos = kwargs.get("pos", kwargs.get("xpos"))
             B = x.shape[0]
+            if mode == "mean":
+                return block_by_hand(block, x, pos, lambda q, k, v: v.mean(2, keepdim=True).expand_as(v))
             if mode == "frame":
                 out = block_by_hand(
                     block, x.reshape(B * frames, P, -1), pos.reshape(B * frames, P, 2), F.scaled_dot_product_attention

@@ -325,3 +325,24 @@ def test_blocks_in_depth_order_are_the_global_ones():
     assert frame_block_types == {"BlockRope"}
     assert [type(b).__name__ for b in list(model.decoder)[1:9:2]] == ["AVGGTBlockRope"] * 4
     assert type(model.decoder[9].attn).__name__ == "AVGGTFlashAttentionRope"
+
+
+def test_g2m_early_layers_give_every_token_the_mean_value():
+    model = make("vggt").double()
+    images = random_images(1, 3, *SIZE, dtype=torch.float64)
+    modes = ["mean"] * 4 + ["global"] * 20
+    with reference_model(model, modes, 3, (5, 7), 5):
+        want = trunk_outputs(model, images)[0]
+    avggt.patch_model(model, sigma=1, t_early=4, early="mean")
+    assert rel(trunk_outputs(model, images)[0], want) < 1e-12
+
+
+@pytest.mark.parametrize("selection", ["random", "norm_high", "norm_low", "cell_mean"])
+def test_other_selections_run_in_the_model_and_change_the_result(selection):
+    model = make("pi3")
+    images = random_images(2, 3, *SIZE)
+    avggt.patch_model(model)
+    grid = trunk_outputs(model, images)[0]
+    avggt.patch_model(model, selection=selection)
+    other = trunk_outputs(model, images)[0]
+    assert torch.isfinite(other).all() and rel(other, grid) > 1e-4

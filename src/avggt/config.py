@@ -20,6 +20,7 @@ FAMILIES = ("vggt", "pi3", "pi3x")
 MEAN_WEIGHTS = ("single", "count")
 BACKENDS = ("auto", "reference", "sdpa", "flash_attn")
 KEEP_INTERMEDIATES = ("all", "heads")
+EARLY_MODES = ("frame", "mean")
 
 Sigma = Union[int, tuple[int, int]]
 
@@ -57,6 +58,8 @@ class AVGGTConfig:
     ``t_early`` and ``keep_first_frame`` may stay ``None``: :meth:`resolve` fills them from
     the model family's preset. ``t_end=None`` converts no late layers.
     ``keep_intermediates="heads"`` keeps only the trunk outputs the heads read (VGGT).
+    ``early="mean"`` runs the converted layers as G2M (one mean key/value for the whole
+    sequence) instead of frame attention; ``selection_seed`` seeds ``selection="random"``.
     """
 
     sigma: Sigma = 4
@@ -68,6 +71,8 @@ class AVGGTConfig:
     mean_weight: str = "single"
     backend: str = "auto"
     selection: str = "grid"
+    selection_seed: int = 0
+    early: str = "frame"
     keep_intermediates: str = "all"
     family: str | None = None
 
@@ -87,6 +92,9 @@ class AVGGTConfig:
         _check_choice("backend", self.backend, BACKENDS)
         _check_choice("selection", self.selection, selection_rules())
         _check_choice("keep_intermediates", self.keep_intermediates, KEEP_INTERMEDIATES)
+        _check_choice("early", self.early, EARLY_MODES)
+        if not isinstance(self.selection_seed, int) or isinstance(self.selection_seed, bool):
+            raise ValueError(f"selection_seed must be an int; got {self.selection_seed!r}")
         if self.family is not None:
             _check_choice("family", self.family, FAMILIES)
 

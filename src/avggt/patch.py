@@ -7,7 +7,8 @@ restores the original classes exactly. Three kinds of module are swapped:
 - the *entry* module (VGGT's aggregator, pi3's top module), whose trunk-running method
   records the call's token layout in a context variable, so concurrent calls of one model
   on different shapes (threads) never share layout state;
-- global blocks with ``g < t_early`` or ``g > t_end`` (G2F): run per frame;
+- global blocks with ``g < t_early`` or ``g > t_end`` (G2F): run per frame (or, with
+  ``early="mean"``, their attention swapped for G2M's single mean key);
 - the attention of every other global block (SGA): the same q/k/v and projection, with the
   softmax of :func:`avggt.kernels.subsampled_attention`.
 """
@@ -24,7 +25,7 @@ from torch import nn
 from .adapters import FamilyAdapter, detect
 from .config import AVGGTConfig, Sigma, get_preset
 from .kernels import subsampled_attention
-from .selection import Layout, Selection, select_tokens
+from .selection import Layout, Selection, prepare_tokens, select_tokens
 
 _STATE = "_avggt_state"
 _INDEX = "_avggt_global_index"
@@ -95,10 +96,23 @@ class _SubsampledAttention:
         _check_tokens(self, x, call.layout)
         cfg, adapter = call.state.config, call.state.adapter
         q, k, v = adapter.attention_qkv(self, x, adapter.attention_pos(args, kwargs))
-        out = subsampled_attention(
+        q, k, v, restore = prepare_tokens(cfg.selection, q, k, v, call.layout, cfg.strides, call.state.whole_frames)
+        out = restore(subsampled_attention(
             q, k, v, call.selection.kept, call.selection.dropped,
             diagonal=cfg.diagonal, mean=cfg.mean, mean_weight=cfg.mean_weight, scale=self.scale, backend=cfg.backend,
-        )
+        ))
+        return self.proj_drop(self.proj(out.transpose(1, 2).reshape(x.shape[0], x.shape[1], -1)))
+
+
+class _MeanAttention:
+    """G2M: every query attends to one key, the sequence's mean, so it receives the mean value."""
+
+    def forward(self, x, *args, **kwargs):
+        call = _current_call(self)
+        _check_tokens(self, x, call.layout)
+        adapter = call.state.adapter
+        _, _, v = adapter.attention_qkv(self, x, adapter.attention_pos(args, kwargs))
+        out = v.mean(dim=2, keepdim=True).expand_as(v)
         return self.proj_drop(self.proj(out.transpose(1, 2).reshape(x.shape[0], x.shape[1], -1)))
 
 
@@ -107,7 +121,7 @@ def _entry_mixin(method: str) -> type:
         state: PatchState = getattr(self, _STATE)
         layout, device = state.adapter.call_layout(args, kwargs)
         cfg = state.config
-        selection = select_tokens(layout, cfg.strides, state.whole_frames, cfg.selection, device)
+        selection = select_tokens(layout, cfg.strides, state.whole_frames, cfg.selection, device, cfg.selection_seed)
         token = _CALL.set(_Call(state, layout, selection))
         try:
             return state.adapter.run_entry(getattr(super(mixin, self), method), args, kwargs, cfg)
@@ -159,6 +173,7 @@ def patch_model(
     backend: str | None = None,
     selection: str | None = None,
     keep_intermediates: str | None = None,
+    early: str | None = None,
 ) -> nn.Module:
     """Make ``model`` (VGGT or its Aggregator, Pi3, Pi3X) an AVGGT model in place and return it.
 
@@ -173,7 +188,7 @@ def patch_model(
     overrides = dict(
         sigma=sigma, t_early=t_early, t_end=t_end, keep_first_frame=keep_first_frame, diagonal=diagonal,
         mean=mean, mean_weight=mean_weight, backend=backend, selection=selection,
-        keep_intermediates=keep_intermediates,
+        keep_intermediates=keep_intermediates, early=early,
     )
     cfg = _base_config(config, family).replace(**{k: v for k, v in overrides.items() if v is not None})
     cfg = cfg.resolve(family, len(blocks))
@@ -184,7 +199,10 @@ def patch_model(
     method = adapter.entry_method
     _swap(entry, _ENTRY_MIXINS.setdefault(method, _entry_mixin(method)), state)
     for g, block in enumerate(blocks):
-        if g < cfg.t_early or (cfg.t_end is not None and g > cfg.t_end):
+        converted = g < cfg.t_early or (cfg.t_end is not None and g > cfg.t_end)
+        if converted and cfg.early == "mean":
+            _swap(block.attn, _MeanAttention, state, g)
+        elif converted:
             _swap(block, _FrameBlock, state, g)
         else:
             _swap(block.attn, _SubsampledAttention, state, g)

@@ -57,12 +57,12 @@ class Selection:
         return self.dropped.numel() - self.kept.numel()
 
 
-SelectionRule = Callable[[Layout, tuple[int, int], tuple[int, ...], torch.device], torch.Tensor]
+SelectionRule = Callable[..., torch.Tensor]
 _RULES: dict[str, SelectionRule] = {}
 
 
 def register_selection(name: str) -> Callable[[SelectionRule], SelectionRule]:
-    """Register a rule that returns the ``[S, P]`` bool keep-mask of a layout."""
+    """Register a rule ``(layout, strides, whole_frames, device, seed) -> [S, P]`` bool keep-mask."""
 
     def add(rule: SelectionRule) -> SelectionRule:
         _RULES[name] = rule
@@ -72,23 +72,52 @@ def register_selection(name: str) -> Callable[[SelectionRule], SelectionRule]:
 
 
 def selection_rules() -> tuple[str, ...]:
-    return tuple(_RULES)
+    """Every accepted ``selection``: layout rules, then the data-dependent ones."""
+    return tuple(_RULES) + tuple(_DATA_RULES)
+
+
+def _whole_frames(layout: Layout, whole_frames: tuple[int, ...]) -> list[int]:
+    return [f - layout.frame_offset for f in whole_frames if 0 <= f - layout.frame_offset < layout.frames]
+
+
+def _with_specials(patch_keep: torch.Tensor, layout: Layout, whole_frames: tuple[int, ...]) -> torch.Tensor:
+    """``[S, n_h*n_w]`` patch keep-mask -> ``[S, P]`` with the specials and whole frames kept."""
+    specials = torch.ones(layout.frames, layout.specials, dtype=torch.bool, device=patch_keep.device)
+    keep = torch.cat([specials, patch_keep], dim=1)
+    keep[_whole_frames(layout, whole_frames)] = True
+    return keep
 
 
 @register_selection("grid")
 def grid_keep_mask(
-    layout: Layout, strides: tuple[int, int], whole_frames: tuple[int, ...], device: torch.device
+    layout: Layout, strides: tuple[int, int], whole_frames: tuple[int, ...], device: torch.device, seed: int = 0
 ) -> torch.Tensor:
     """Keep all specials, the first patch of every ``s_h x s_w`` window, and whole frames."""
     n_h, n_w = layout.grid
     s_h, s_w = strides
     cell = torch.arange(n_h * n_w, device=device)
     patch_keep = ((cell // n_w) % s_h == 0) & ((cell % n_w) % s_w == 0)
-    frame_keep = torch.cat([torch.ones(layout.specials, dtype=torch.bool, device=device), patch_keep])
-    keep = frame_keep.expand(layout.frames, -1).clone()
-    local = [f - layout.frame_offset for f in whole_frames if 0 <= f - layout.frame_offset < layout.frames]
-    keep[local] = True
-    return keep
+    return _with_specials(patch_keep.expand(layout.frames, -1), layout, whole_frames)
+
+
+@register_selection("random")
+def random_keep_mask(
+    layout: Layout, strides: tuple[int, int], whole_frames: tuple[int, ...], device: torch.device, seed: int = 0
+) -> torch.Tensor:
+    """Keep one patch drawn at random (generator seeded with ``seed``) in every window of
+    every frame; frames are drawn in the numbering of the whole sequence."""
+    n_h, n_w = layout.grid
+    s_h, s_w = strides
+    rows, cols = -(-n_h // s_h), -(-n_w // s_w)
+    gen = torch.Generator().manual_seed(seed)
+    draws = torch.rand(layout.frame_offset + layout.frames, rows, cols, 2, generator=gen)[layout.frame_offset :]
+    heights = (n_h - torch.arange(rows) * s_h).clamp(max=s_h)
+    widths = (n_w - torch.arange(cols) * s_w).clamp(max=s_w)
+    r = torch.arange(rows)[:, None] * s_h + (draws[..., 0] * heights[:, None]).long()
+    c = torch.arange(cols)[None, :] * s_w + (draws[..., 1] * widths[None, :]).long()
+    patch_keep = torch.zeros(layout.frames, n_h * n_w, dtype=torch.bool)
+    patch_keep.scatter_(1, (r * n_w + c).reshape(layout.frames, -1), True)
+    return _with_specials(patch_keep.to(device), layout, whole_frames)
 
 
 @functools.lru_cache(maxsize=64)
@@ -98,9 +127,99 @@ def select_tokens(
     whole_frames: tuple[int, ...] = (),
     rule: str = "grid",
     device: torch.device | str = "cpu",
+    seed: int = 0,
 ) -> Selection:
-    """The kept/dropped split of ``layout`` under ``rule``; cached, so callers must not modify it."""
-    if rule not in _RULES:
-        raise ValueError(f"selection must be one of {', '.join(map(repr, _RULES))}; got {rule!r}")
-    keep = _RULES[rule](layout, strides, whole_frames, torch.device(device)).reshape(-1)
+    """The kept/dropped split of ``layout`` under ``rule``; cached, so callers must not modify it.
+    Data-dependent rules (:func:`prepare_tokens`) start from the grid split."""
+    if rule not in selection_rules():
+        raise ValueError(f"selection must be one of {', '.join(map(repr, selection_rules()))}; got {rule!r}")
+    make = _RULES.get(rule, grid_keep_mask)
+    keep = make(layout, strides, whole_frames, torch.device(device), seed=seed).reshape(-1)
     return Selection(kept=keep.nonzero().squeeze(1), dropped=~keep)
+
+
+def _windows(layout: Layout, strides: tuple[int, int], whole_frames: tuple[int, ...], device: torch.device):
+    """For the patches of subsampled frames: token index ``[M]``, window id ``[M]`` and the
+    token index of each window's grid (first) patch ``[W]``."""
+    n_h, n_w = layout.grid
+    s_h, s_w = strides
+    per_frame = layout.tokens_per_frame
+    cols = -(-n_w // s_w)
+    windows_per_frame = -(-n_h // s_h) * cols
+    whole = set(_whole_frames(layout, whole_frames))
+    frames = torch.tensor([f for f in range(layout.frames) if f not in whole], dtype=torch.long, device=device)
+    cell = torch.arange(n_h * n_w, device=device)
+    r, c = cell // n_w, cell % n_w
+    window_in_frame = (r // s_h) * cols + c // s_w
+    token = (frames[:, None] * per_frame + layout.specials + cell).reshape(-1)
+    window = (torch.arange(len(frames), device=device)[:, None] * windows_per_frame + window_in_frame).reshape(-1)
+    first = ((r % s_h == 0) & (c % s_w == 0)).expand(len(frames), -1).reshape(-1)
+    grid_token = torch.empty(len(frames) * windows_per_frame, dtype=torch.long, device=device)
+    grid_token[window[first]] = token[first]
+    return token, window, grid_token
+
+
+def _norm_permutation(k: torch.Tensor, layout, strides, whole_frames, highest: bool):
+    """Per scene, the permutation of tokens that swaps each window's highest- (lowest-) norm
+    key into the window's grid position."""
+    token, window, grid_token = _windows(layout, strides, whole_frames, k.device)
+    score = k[:, :, token].float().pow(2).sum(dim=(1, 3))  # [B, M]: squared key norm over heads
+    score = score if highest else -score
+    best = torch.full((k.shape[0], len(grid_token)), float("-inf"), device=k.device)
+    best = best.scatter_reduce(1, window.expand_as(score), score, reduce="amax")
+    is_best = score == best.gather(1, window.expand_as(score))
+    # one winner per window: the first member reaching the maximum
+    rank = torch.where(is_best, torch.arange(len(token), device=k.device), len(token))
+    winner = torch.full_like(best, len(token), dtype=torch.long).scatter_reduce(1, window.expand_as(rank), rank, reduce="amin")
+    chosen = token[winner]  # [B, W]
+    perm = torch.arange(k.shape[2], device=k.device).expand(k.shape[0], -1).clone()
+    targets = grid_token.expand_as(chosen)
+    perm.scatter_(1, targets, chosen)
+    perm.scatter_(1, chosen, targets)
+    return perm
+
+
+def _gather_tokens(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    return t.gather(2, index[:, None, :, None].expand(-1, t.shape[1], -1, t.shape[3]))
+
+
+def _norm_rule(highest: bool):
+    def prepare(q, k, v, layout, strides, whole_frames):
+        perm = _norm_permutation(k, layout, strides, whole_frames, highest)
+        inverse = torch.argsort(perm, dim=1)
+        moved = tuple(_gather_tokens(t, perm) for t in (q, k, v))
+        return (*moved, lambda out: _gather_tokens(out, inverse))
+
+    return prepare
+
+
+def _cell_mean(q, k, v, layout, strides, whole_frames):
+    """Each window's grid position holds the mean key and value of the window."""
+    token, window, grid_token = _windows(layout, strides, whole_frames, k.device)
+
+    counts = torch.bincount(window, minlength=len(grid_token))[:, None]
+
+    def pooled(t):
+        sums = torch.zeros(t.shape[0], t.shape[1], len(grid_token), t.shape[3], dtype=t.dtype, device=t.device)
+        out = t.clone()
+        out[:, :, grid_token] = sums.index_add_(2, window, t[:, :, token]) / counts.to(t.dtype)
+        return out
+
+    return q, pooled(k), pooled(v), lambda out: out
+
+
+_DATA_RULES = {"norm_high": _norm_rule(True), "norm_low": _norm_rule(False), "cell_mean": _cell_mean}
+
+
+def prepare_tokens(rule: str, q, k, v, layout: Layout, strides: tuple[int, int], whole_frames: tuple[int, ...]):
+    """For data-dependent rules, ``q, k, v`` rearranged so that the grid split keeps what the
+    rule keeps, and a function mapping the attention output back; identity otherwise.
+
+    ``norm_high`` / ``norm_low`` keep, per scene and window, the patch whose key (over all
+    heads) has the highest / lowest norm: the tokens are permuted so that it sits at the
+    window's grid position, which is exact for every term. ``cell_mean`` puts the window's
+    mean key and value at the grid position (the grid patch's own key is then not kept).
+    """
+    if rule not in _DATA_RULES:
+        return q, k, v, lambda out: out
+    return _DATA_RULES[rule](q, k, v, layout, strides, whole_frames)
