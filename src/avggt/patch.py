@@ -88,32 +88,35 @@ class _FrameBlock:
         return out.reshape(x.shape)
 
 
-class _SubsampledAttention:
-    """SGA: the attention's own q/k/v and projection around the subsampled softmax."""
-
-    def forward(self, x, *args, **kwargs):
-        call = _current_call(self)
-        _check_tokens(self, x, call.layout)
-        cfg, adapter = call.state.config, call.state.adapter
-        q, k, v = adapter.attention_qkv(self, x, adapter.attention_pos(args, kwargs))
-        q, k, v, restore = prepare_tokens(cfg.selection, q, k, v, call.layout, cfg.strides, call.state.whole_frames)
-        out = restore(subsampled_attention(
-            q, k, v, call.selection.kept, call.selection.dropped,
-            diagonal=cfg.diagonal, mean=cfg.mean, mean_weight=cfg.mean_weight, scale=self.scale, backend=cfg.backend,
-        ))
-        return self.proj_drop(self.proj(out.transpose(1, 2).reshape(x.shape[0], x.shape[1], -1)))
-
-
-class _MeanAttention:
-    """G2M: every query attends to one key, the sequence's mean, so it receives the mean value."""
+class _PatchedAttention:
+    """The attention's own q/k/v and output projection around a replaced softmax."""
 
     def forward(self, x, *args, **kwargs):
         call = _current_call(self)
         _check_tokens(self, x, call.layout)
         adapter = call.state.adapter
-        _, _, v = adapter.attention_qkv(self, x, adapter.attention_pos(args, kwargs))
-        out = v.mean(dim=2, keepdim=True).expand_as(v)
+        q, k, v = adapter.attention_qkv(self, x, adapter.attention_pos(args, kwargs))
+        out = self._avggt_attend(call, q, k, v)
         return self.proj_drop(self.proj(out.transpose(1, 2).reshape(x.shape[0], x.shape[1], -1)))
+
+
+class _SubsampledAttention(_PatchedAttention):
+    """SGA: the subsampled softmax of :func:`avggt.kernels.subsampled_attention`."""
+
+    def _avggt_attend(self, call: _Call, q, k, v):
+        cfg = call.state.config
+        q, k, v, restore = prepare_tokens(cfg.selection, q, k, v, call.layout, cfg.strides, call.state.whole_frames)
+        return restore(subsampled_attention(
+            q, k, v, call.selection.kept, call.selection.dropped,
+            diagonal=cfg.diagonal, mean=cfg.mean, mean_weight=cfg.mean_weight, scale=self.scale, backend=cfg.backend,
+        ))
+
+
+class _MeanAttention(_PatchedAttention):
+    """G2M: every query attends to one key, the sequence's mean, so it receives the mean value."""
+
+    def _avggt_attend(self, call: _Call, q, k, v):
+        return v.mean(dim=2, keepdim=True).expand_as(v)
 
 
 def _entry_mixin(method: str) -> type:
