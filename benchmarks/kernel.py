@@ -7,7 +7,6 @@
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 
@@ -17,7 +16,7 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import avggt  # noqa: E402
-from avggt.bench import format_table, measure  # noqa: E402
+from avggt.bench import format_table, measure, write_rows  # noqa: E402
 from avggt.inference import DTYPES  # noqa: E402
 
 
@@ -60,16 +59,9 @@ def main(argv=None) -> None:
         rows.append(row)
         print(format_table([row]), flush=True)
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "kernel.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    table = format_table(rows)
-    (out / "kernel.md").write_text(table + "\n")
+    written = write_rows(rows, Path(args.out) / "kernel")
     print(f"\n{args.heads} heads x {args.head_dim}, grid {args.grid[0]}x{args.grid[1]} + {args.specials} specials, "
-          f"sigma {args.sigma}, {args.dtype} on {args.device}\n{table}\nwrote {out / 'kernel.csv'}, {out / 'kernel.md'}")
+          f"sigma {args.sigma}, {args.dtype} on {args.device}\n{format_table(rows)}\nwrote " + ", ".join(map(str, written)))
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ FLOP-predicted speedup vs frames.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import resource
 import subprocess
@@ -25,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import METHOD_HELP, Method, build_trunk, trunk_call  # noqa: E402
 
-from avggt.bench import format_table  # noqa: E402
+from avggt.bench import format_table, write_rows  # noqa: E402
 
 COLUMNS = ["family", "frames", "method", "seconds", "GFLOPs", "speedup", "FLOP-predicted", "efficiency", "peak MB", "forward MB"]
 
@@ -165,16 +164,11 @@ def main(argv=None) -> None:
                 print(format_table([row], COLUMNS).splitlines()[-1], flush=True)
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "speed.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=COLUMNS)
-        writer.writeheader()
-        writer.writerows(rows)
-    table = format_table(rows, COLUMNS)
-    (out / "speed.md").write_text(table + "\n")
-    plotted = plot(rows, out / "speed.png")
-    print(f"\nwidth {args.width}, {args.heads} heads, {args.size}x{args.size}, {args.dtype} on {args.device}\n{table}")
-    print(f"wrote {out / 'speed.csv'}, {out / 'speed.md'}" + (f", {out / 'speed.png'}" if plotted else " (no plot: pip install matplotlib)"))
+    written = write_rows(rows, out / "speed", COLUMNS)
+    if plot(rows, out / "speed.png"):
+        written.append(out / "speed.png")
+    print(f"\nwidth {args.width}, {args.heads} heads, {args.size}x{args.size}, {args.dtype} on {args.device}\n{format_table(rows, COLUMNS)}")
+    print("wrote " + ", ".join(map(str, written)) + ("" if len(written) == 3 else " (no plot: pip install matplotlib)"))
 
 
 if __name__ == "__main__":

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import csv
 import statistics
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 import torch
@@ -77,3 +79,18 @@ def format_table(rows: list[dict[str, Any]], columns: list[str] | None = None) -
     lines = ["| " + " | ".join(columns) + " |", "|" + "|".join("---" for _ in columns) + "|"]
     lines += ["| " + " | ".join(cell(r.get(c, "")) for c in columns) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def write_rows(rows: list[dict[str, Any]], path: str | Path, columns: list[str] | None = None) -> list[Path]:
+    """``rows`` as ``PATH.csv`` and ``PATH.md`` (columns: the union of the rows' keys by default)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    columns = columns or list(dict.fromkeys(k for r in rows for k in r))
+    written = [path.with_suffix(".csv"), path.with_suffix(".md")]
+    with open(written[0], "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    written[1].write_text(format_table(rows, columns) + "\n")
+    return written
+

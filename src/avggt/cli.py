@@ -1,4 +1,5 @@
-"""The ``avggt`` command line: ``demo`` (no downloads) and ``run`` (a user's model and images)."""
+"""The ``avggt`` command line: ``demo`` (no downloads), ``run`` (a user's model on images),
+``eval`` (metrics on a dataset folder) and ``analyze`` (per-layer attention analysis)."""
 
 from __future__ import annotations
 
@@ -43,8 +44,7 @@ def _check_device(device: str) -> None:
 
 def _eval(args: argparse.Namespace) -> int:
     """Scenes, configs, the model class and weights are all checked before the model is built."""
-    import csv
-
+    from .bench import write_rows
     from .datasets import load_scenes
     from .eval import compare, evaluate, report
     from .io import load_images, load_state_dict, model_class
@@ -52,9 +52,9 @@ def _eval(args: argparse.Namespace) -> int:
     _check_device(args.device)
     cls = model_class(args.model, args.model_class)
     scenes = load_scenes(args.dataset, args.format, stride=args.stride, max_frames=args.max_frames)
-    for config in args.configs:
-        AVGGTConfig.from_file(config)
     configs = args.configs
+    for config in configs:
+        AVGGTConfig.from_file(config)
     state = load_state_dict(args.weights)
     model = _instantiate(cls, state, args)
     if args.format == "images":
@@ -65,15 +65,10 @@ def _eval(args: argparse.Namespace) -> int:
     else:
         rows = evaluate(model, scenes, configs, width=args.width, dtype=args.dtype, device=args.device, repeats=args.repeats)
     print(report(rows))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    columns = list(dict.fromkeys(k for r in rows for k in r))
-    with open(out.with_suffix(".csv"), "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=columns)
-        writer.writeheader()
-        writer.writerows(rows)
-    out.with_suffix(".json").write_text(json.dumps(rows, indent=2))
-    print(f"wrote {out.with_suffix('.csv')}, {out.with_suffix('.json')}")
+    written = write_rows(rows, args.out)
+    written.append(Path(args.out).with_suffix(".json"))
+    written[-1].write_text(json.dumps(rows, indent=2))
+    print("wrote " + ", ".join(map(str, written)))
     return 0
 
 
@@ -111,6 +106,8 @@ def _analyze(args: argparse.Namespace) -> int:
         written = [analysis.plot_layer_curves(stats, folder / "layers.png", plan["t_early"], plan["t_end"])]
         for s in stats:
             written.append(analysis.plot_layer_attention(s, images.cpu(), folder / f"layer_{s.layer:02d}.png"))
+        for name, _ in sweeps:
+            written.append(analysis.plot_sweep(report[f"sweep_{name}"], name, folder / f"sweep_{name}.png"))
         print("wrote " + ", ".join(map(str, written)))
     Path(args.out).write_text(json.dumps(report, indent=2, default=str))
     print(f"wrote {args.out}")
@@ -191,7 +188,7 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--stride", type=int, default=1, help="take every stride-th frame (the paper: 3)")
     ev.add_argument("--max-frames", type=int, default=None, help="at most this many frames per scene")
     ev.add_argument("--repeats", type=int, default=1, help="timed runs per setting after the FLOP-counting one")
-    ev.add_argument("--out", default="eval", help="writes OUT.csv and OUT.json (default eval)")
+    ev.add_argument("--out", default="eval", help="writes OUT.csv, OUT.md and OUT.json (default eval)")
     _model_arguments(ev)
     ev.set_defaults(func=_eval)
 
