@@ -183,3 +183,32 @@ def test_plots_write_pngs_of_the_expected_size(tmp_path):
     for path, size in ((curves, (1200, 400)), (layer, (1400, 400))):
         with Image.open(path) as im:
             assert im.size == size and path.stat().st_size > 5000
+
+
+def test_analyze_cli_end_to_end(tmp_path, capsys):
+    import json
+
+    import numpy as np
+    from safetensors.torch import save_file
+
+    from avggt.cli import main
+
+    folder = tmp_path / "images"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        Image.fromarray((rng.random((40, 60, 3)) * 255).astype("uint8")).save(folder / f"{i}.png")
+    torch.manual_seed(0)
+    save_file(make_sensitive(build("vggt")).state_dict(), tmp_path / "w.safetensors")
+    rc = main(["analyze", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", str(tmp_path / "w.safetensors"),
+               "--images", str(folder), "--width", "56", "--layers", "0", "9", "12", "--topk", "10", "--rotation",
+               "--sweep", "t_early=0..1", "--plots", str(tmp_path / "plots"), "--out", str(tmp_path / "a.json")])
+    assert rc == 0
+    report = json.loads((tmp_path / "a.json").read_text())
+    assert [row["layer"] for row in report["layers"]] == [0, 9, 12]
+    assert {"t_early", "t_end", "reasons"} <= set(report["suggestion"])
+    assert [r["layer"] for r in report["rotation"]] == [0, 9, 12]
+    assert [r["config"] for r in report["sweep_t_early"]] == ["original", "t_early=0", "t_early=1"]
+    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
+        "layer_00.png", "layer_09.png", "layer_12.png", "layers.png", "sweep_t_early.png"]
+    assert "suggest" not in capsys.readouterr().err

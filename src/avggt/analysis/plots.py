@@ -78,3 +78,25 @@ def plot_layer_attention(stats: LayerStats, images: torch.Tensor, path: str | Pa
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return Path(path)
+
+
+def plot_sweep(rows: list[dict], param: str, path: str | Path) -> Path:
+    """A sweep (:func:`avggt.analysis.sweep`): deviation from the unpatched model and speedup
+    against the swept value."""
+    plt = _pyplot()
+    swept = [r for r in rows if r.get("config") != "original"]
+    labels = [str(r[param]) for r in swept]
+    deviations = [k for k in ("points_rel", "depth_rel", "ate", "rot_err") if k in swept[0]]
+    fig, (ax_dev, ax_speed) = plt.subplots(1, 2, figsize=(11, 4))
+    for key in deviations:
+        ax_dev.plot(labels, [r[key] for r in swept], marker="o", label=key)
+    ax_dev.set(title="deviation from the unpatched model", xlabel=param, yscale="log")
+    ax_dev.legend(fontsize=8)
+    ax_speed.plot(labels, [r["speedup"] for r in swept], marker="o", label="measured")
+    ax_speed.plot(labels, [rows[0]["GFLOPs"] / r["GFLOPs"] for r in swept], ls="--", marker="s", label="FLOP-predicted")
+    ax_speed.set(title="speedup", xlabel=param)
+    ax_speed.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
