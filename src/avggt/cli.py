@@ -163,10 +163,10 @@ def parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="original vs AVGGT(2/4/9) on a random-weight VGGT aggregator (no downloads)")
     demo.add_argument("--frames", type=int, nargs="+", default=[4, 8, 16, 32], help="frame counts (default: 4 8 16 32)")
-    demo.add_argument("--size", type=int, default=224, help="square image side in pixels, a multiple of 14 (default 224)")
+    demo.add_argument("--size", type=int, default=196, help="square image side in pixels, a multiple of 14 (default 196)")
     demo.add_argument("--sigmas", type=int, nargs="+", default=[2, 4, 9], help="AVGGT sigmas to compare (default 2 4 9)")
     demo.add_argument("--full", action="store_true", help="VGGT's real width: 1024 channels, 16 heads")
-    demo.add_argument("--repeats", type=int, default=1, help="timed runs per setting after the FLOP-counting one")
+    demo.add_argument("--repeats", type=int, default=1, help="timed rounds after the FLOP-counting one (default 1)")
     demo.set_defaults(func=_demo)
 
     run = sub.add_parser("run", help="run a VGGT / pi3 / Pi3X model patched with AVGGT on a folder of images")

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import statistics
+import time
 from typing import Iterable
 
 import torch
 from huggingface_hub.utils import tqdm
 
-from .bench import format_table, max_deviation, measure
+from .bench import count_flops, format_table, max_deviation
 from .patch import patch_model, unpatch_model
 from .testing import Aggregator, random_images
 
@@ -15,8 +17,8 @@ COLUMNS = ["frames", "method", "seconds", "GFLOPs", "speedup", "FLOP-predicted",
 
 
 def run_demo(
-    frames: Iterable[int] = (4, 8, 16),
-    size: int = 224,
+    frames: Iterable[int] = (4, 8, 16, 32),
+    size: int = 196,
     full: bool = False,
     sigmas: Iterable[int] = (2, 4, 9),
     repeats: int = 1,
@@ -25,38 +27,48 @@ def run_demo(
 ) -> list[dict]:
     """Time, FLOPs and final-token deviation of the original aggregator and of AVGGT(sigma)
     (VGGT preset) for each frame count. ``full`` uses VGGT's real width (1024, 16 heads);
-    the default width 256 with 4 heads keeps the run short on a CPU."""
+    the default width 256 with 4 heads keeps the run short on a CPU.
+
+    Per frame count every method runs once under the FLOP counter (untimed: the counter
+    changes which kernels run), then ``repeats`` timed rounds in which the methods take
+    turns, so that a drift of the machine's speed hits them alike; times are medians.
+    """
     torch.manual_seed(seed)
     width, heads = (1024, 16) if full else (256, 4)
     model = Aggregator(embed_dim=width, num_heads=heads, depth=24).eval().requires_grad_(False)
-    frames, sigmas = list(frames), list(sigmas)
+    frames, methods = list(frames), [None, *sigmas]
     rows = []
-    steps = tqdm(total=len(frames) * (1 + len(sigmas)), desc="avggt demo", disable=not progress)
-    for S in frames:
-        images = random_images(1, S, size, size, seed=seed)
-        run = lambda: model(images)[0][-1]  # noqa: E731 - the final tokens
-        base = measure(run, repeats)
-        steps.update()
-        rows.append(_row(S, "original", base, base))
-        for sigma in sigmas:
-            patch_model(model, sigma=sigma)
-            rows.append(_row(S, f"AVGGT({sigma})", measure(run, repeats), base))
-            unpatch_model(model)
-            steps.update()
+    steps = tqdm(total=len(frames) * len(methods) * (1 + repeats), desc="avggt demo", disable=not progress)
+    with torch.no_grad():
+        for S in frames:
+            images = random_images(1, S, size, size, seed=seed)
+            run = lambda: model(images)[0][-1]  # noqa: E731 - the final tokens
+            times: dict = {m: [] for m in methods}
+            flops, outputs = {}, {}
+            for round_ in range(1 + repeats):
+                for sigma in methods:
+                    if sigma is None:
+                        unpatch_model(model)
+                    else:
+                        patch_model(model, sigma=sigma)
+                    if round_ == 0:
+                        flops[sigma], outputs[sigma] = count_flops(run)
+                    else:
+                        start = time.perf_counter()
+                        run()
+                        times[sigma].append(time.perf_counter() - start)
+                    steps.update()
+            base = statistics.median(times[None])
+            for sigma in methods:
+                seconds = statistics.median(times[sigma])
+                rows.append({
+                    "frames": S, "method": "original" if sigma is None else f"AVGGT({sigma})", "seconds": seconds,
+                    "GFLOPs": flops[sigma] / 1e9, "speedup": base / seconds, "FLOP-predicted": flops[None] / flops[sigma],
+                    "max deviation": max_deviation(outputs[sigma], outputs[None]),
+                })
+    unpatch_model(model)
     steps.close()
     return rows
-
-
-def _row(frames: int, method: str, m, base) -> dict:
-    return {
-        "frames": frames,
-        "method": method,
-        "seconds": m.seconds,
-        "GFLOPs": m.flops / 1e9,
-        "speedup": base.seconds / m.seconds,
-        "FLOP-predicted": base.flops / m.flops,
-        "max deviation": max_deviation(m.output, base.output),
-    }
 
 
 def demo_table(rows: list[dict]) -> str:
