@@ -1,0 +1,35 @@
+"""The benchmark scripts run end to end at tiny sizes, so they cannot rot unnoticed."""
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(script, *args):
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *map(str, args)], capture_output=True, text=True, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+def test_kernel_benchmark(tmp_path):
+    out = run("kernel.py", "--frames", 2, "--grid", 4, 5, "--heads", 2, "--head-dim", 16, "--repeats", 1, "--out", tmp_path)
+    rows = list(csv.DictReader(open(tmp_path / "kernel.csv")))
+    assert [r["frames"] for r in rows] == ["2"] and float(rows[0]["key ratio"]) > 1
+    assert "sga-reference speedup" in rows[0] and (tmp_path / "kernel.md").exists() and "wrote" in out
+
+
+def test_speed_benchmark(tmp_path):
+    run("speed.py", "--families", "vggt", "--frames", 2, "--size", 28, "--width", 32, "--heads", 2, "--repeats", 1,
+        "--methods", "original", "sigma4", "sigma4-heads", "--out", tmp_path)
+    rows = list(csv.DictReader(open(tmp_path / "speed.csv")))
+    assert [r["method"] for r in rows] == ["original", "sigma4", "sigma4-heads"]
+    assert all(float(r["peak MB"]) > 0 for r in rows) and (tmp_path / "speed.png").stat().st_size > 1000
+
+
+def test_gpu_check_smoke_on_cpu():
+    out = run("gpu_check.py", "--smoke")
+    final_table = out.split("kernel check PASS")[1]
+    assert final_table.count("| pi3 |") == 6 and final_table.count("| vggt |") == 6  # 2 frame counts x 3 methods
