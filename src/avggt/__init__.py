@@ -4,6 +4,7 @@
 >>> avggt.patch_model(model, sigma=4)   # doctest: +SKIP
 """
 
+from . import analysis, datasets, metrics
 from .config import AVGGTConfig, available_configs, get_preset, sigma_to_strides
 from .eval import compare
 from .kernels import BackendUnavailable, available_backends, subsampled_attention
@@ -29,4 +30,7 @@ __all__ = [
     "sigma_to_strides",
     "subsampled_attention",
     "unpatch_model",
+    "analysis",
+    "datasets",
+    "metrics",
 ]
