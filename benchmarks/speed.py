@@ -37,31 +37,14 @@ def _setup(spec: dict):
 
 
 def timing_worker(spec: dict) -> dict:
-    """FLOPs of each method, then ``repeats`` rounds that time every method once in turn, so
-    a slow spell of a shared machine hits all methods alike; medians per method."""
-    import statistics
-    import time
-
-    import torch
-
-    from avggt.bench import count_flops, synchronize
+    """Every method's FLOPs and median time, the methods timed in turns over ``repeats``
+    rounds (:func:`avggt.bench.measure_in_turns`) so a slow spell hits them alike."""
+    from avggt.bench import measure_in_turns
 
     model, call = _setup(spec)
-    methods = [Method.parse(m) for m in spec["methods"]]
-    flops, times = {}, {m.name: [] for m in methods}
-    with torch.no_grad():
-        for m in methods:
-            m.apply(model)
-            flops[m.name] = count_flops(call)[0]
-        for _ in range(spec["repeats"]):
-            for m in methods:
-                m.apply(model)
-                synchronize(spec["device"])
-                start = time.perf_counter()
-                call()
-                synchronize(spec["device"])
-                times[m.name].append(time.perf_counter() - start)
-    return {name: {"seconds": statistics.median(t), "flops": flops[name]} for name, t in times.items()}
+    setups = {name: (lambda m=Method.parse(name): m.apply(model)) for name in spec["methods"]}
+    found = measure_in_turns(setups, call, spec["repeats"], spec["device"])
+    return {name: {"seconds": m.seconds, "flops": m.flops} for name, m in found.items()}
 
 
 def memory_worker(spec: dict) -> dict:

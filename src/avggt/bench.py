@@ -61,6 +61,35 @@ def measure(fn: Callable[[], Any], repeats: int = 3, device: torch.device | str 
     return Measurement(statistics.median(times), times, flops, out, peak)
 
 
+@torch.no_grad()
+def measure_in_turns(
+    setups: dict[str, Callable[[], Any]],
+    call: Callable[[], Any],
+    repeats: int = 1,
+    device: torch.device | str | None = None,
+    on_step: Callable[[], Any] | None = None,
+) -> dict[str, Measurement]:
+    """Compare settings of one model fairly: each setup (run before each of its calls) once
+    under the FLOP counter (untimed: the counter changes which kernels run), then ``repeats``
+    timed rounds in which the setups take turns, so that a drift of a shared machine's speed
+    hits them alike. Median seconds per setup; ``on_step`` is called after every call."""
+    flops, outputs, times = {}, {}, {name: [] for name in setups}
+    for round_ in range(1 + repeats):
+        for name, setup in setups.items():
+            setup()
+            if round_ == 0:
+                flops[name], outputs[name] = count_flops(call)
+            else:
+                synchronize(device)
+                start = time.perf_counter()
+                call()
+                synchronize(device)
+                times[name].append(time.perf_counter() - start)
+            if on_step is not None:
+                on_step()
+    return {name: Measurement(statistics.median(t), t, flops[name], outputs[name]) for name, t in times.items()}
+
+
 def max_deviation(output: torch.Tensor, reference: torch.Tensor) -> float:
     """``max |output - reference| / max |reference|``: the largest change, in units of the reference scale."""
     reference = reference.double()

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import statistics
-import time
 from typing import Iterable
 
 import torch
 from huggingface_hub.utils import tqdm
 
-from .bench import count_flops, format_table, max_deviation
+from .bench import format_table, max_deviation, measure_in_turns
 from .patch import patch_model, unpatch_model
 from .testing import Aggregator, random_images
 
@@ -29,43 +27,27 @@ def run_demo(
     (VGGT preset) for each frame count. ``full`` uses VGGT's real width (1024, 16 heads);
     the default width 256 with 4 heads keeps the run short on a CPU.
 
-    Per frame count every method runs once under the FLOP counter (untimed: the counter
-    changes which kernels run), then ``repeats`` timed rounds in which the methods take
-    turns, so that a drift of the machine's speed hits them alike; times are medians.
+    Methods are timed in turns (:func:`avggt.bench.measure_in_turns`), ``repeats`` rounds
+    after an untimed FLOP-counting one.
     """
     torch.manual_seed(seed)
     width, heads = (1024, 16) if full else (256, 4)
     model = Aggregator(embed_dim=width, num_heads=heads, depth=24).eval().requires_grad_(False)
-    frames, methods = list(frames), [None, *sigmas]
+    frames, sigmas = list(frames), list(sigmas)
     rows = []
-    steps = tqdm(total=len(frames) * len(methods) * (1 + repeats), desc="avggt demo", disable=not progress)
-    with torch.no_grad():
-        for S in frames:
-            images = random_images(1, S, size, size, seed=seed)
-            run = lambda: model(images)[0][-1]  # noqa: E731 - the final tokens
-            times: dict = {m: [] for m in methods}
-            flops, outputs = {}, {}
-            for round_ in range(1 + repeats):
-                for sigma in methods:
-                    if sigma is None:
-                        unpatch_model(model)
-                    else:
-                        patch_model(model, sigma=sigma)
-                    if round_ == 0:
-                        flops[sigma], outputs[sigma] = count_flops(run)
-                    else:
-                        start = time.perf_counter()
-                        run()
-                        times[sigma].append(time.perf_counter() - start)
-                    steps.update()
-            base = statistics.median(times[None])
-            for sigma in methods:
-                seconds = statistics.median(times[sigma])
-                rows.append({
-                    "frames": S, "method": "original" if sigma is None else f"AVGGT({sigma})", "seconds": seconds,
-                    "GFLOPs": flops[sigma] / 1e9, "speedup": base / seconds, "FLOP-predicted": flops[None] / flops[sigma],
-                    "max deviation": max_deviation(outputs[sigma], outputs[None]),
-                })
+    steps = tqdm(total=len(frames) * (1 + len(sigmas)) * (1 + repeats), desc="avggt demo", disable=not progress)
+    setups = {"original": lambda: unpatch_model(model)}
+    setups.update({f"AVGGT({sigma})": lambda sigma=sigma: patch_model(model, sigma=sigma) for sigma in sigmas})
+    for S in frames:
+        images = random_images(1, S, size, size, seed=seed)
+        found = measure_in_turns(setups, lambda: model(images)[0][-1], repeats, on_step=steps.update)
+        base = found["original"]
+        for method, m in found.items():
+            rows.append({
+                "frames": S, "method": method, "seconds": m.seconds, "GFLOPs": m.flops / 1e9,
+                "speedup": base.seconds / m.seconds, "FLOP-predicted": base.flops / m.flops,
+                "max deviation": max_deviation(m.output, base.output),
+            })
     unpatch_model(model)
     steps.close()
     return rows
