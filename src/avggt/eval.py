@@ -32,6 +32,12 @@ def _spearman(a: torch.Tensor, b: torch.Tensor) -> float:
     return torch.corrcoef(torch.stack(ranks))[0, 1].item()
 
 
+def _spread(points: torch.Tensor) -> float:
+    """Mean distance of ``points [N, 3]`` from their centroid: a scene's scale."""
+    points = points.reshape(-1, 3).double()
+    return max((points - points.mean(0)).norm(dim=-1).mean().item(), 1e-12)
+
+
 def agreement(output: dict[str, torch.Tensor], reference: dict[str, torch.Tensor]) -> dict[str, float]:
     """How far ``output`` is from the unpatched ``reference`` (both from
     :func:`avggt.inference.predict`): mean relative rotation / translation-direction error
@@ -41,17 +47,16 @@ def agreement(output: dict[str, torch.Tensor], reference: dict[str, torch.Tensor
     out: dict[str, float] = {}
     if len(reference["extrinsic"]) > 1:
         rot, trans = metrics.relative_pose_errors(output["extrinsic"], reference["extrinsic"])
-        extent = (reference["camera_to_world"][:, :3, 3] - reference["camera_to_world"][:, :3, 3].mean(0)).norm(dim=-1).mean()
+        extent = _spread(reference["camera_to_world"][:, :3, 3])
         out.update(rot_err=rot.mean().item(), trans_err=trans.mean().item(), auc30=metrics.pose_auc(rot, trans, 30),
-                   ate=metrics.ate(output["camera_to_world"], reference["camera_to_world"]) / max(extent.item(), 1e-12))
+                   ate=metrics.ate(output["camera_to_world"], reference["camera_to_world"]) / extent)
     depth_key = "depth" if "depth" in reference else "local_points"
     depth, ref_depth = output[depth_key], reference[depth_key]
     if depth_key == "local_points":
         depth, ref_depth = depth[..., 2], ref_depth[..., 2]
     out["depth_rel"] = ((depth - ref_depth).abs() / ref_depth.abs().clamp_min(1e-8)).mean().item()
-    ref_points = reference["points"].reshape(-1, 3).double()
-    scale = (ref_points - ref_points.mean(0)).norm(dim=-1).mean()
-    out["points_rel"] = ((output["points"].reshape(-1, 3).double() - ref_points).norm(dim=-1).mean() / scale).item()
+    error = (output["points"].double() - reference["points"].double()).norm(dim=-1).mean().item()
+    out["points_rel"] = error / _spread(reference["points"])
     out["conf_spearman"] = _spearman(output["conf"], reference["conf"])
     return out
 
