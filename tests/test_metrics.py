@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -102,6 +103,78 @@ def test_relative_errors_hand_computed():
         a = math.radians(deg)
         pred_t = torch.stack([pose(torch.eye(3), [0, 0, 0]), pose(torch.eye(3), [math.cos(a), math.sin(a), 0])])
         assert metrics.relative_pose_errors(pred_t, gt_t)[1].item() == pytest.approx(want, abs=1e-9)
+
+
+def vggt_style_errors(pred_w2c, gt_w2c):
+    """VGGT's evaluation written out pair by pair in numpy (evaluation/test_co3d.py): pairs
+    i < j, relative pose E_i inv(E_j), rotation angle from the quaternion dot product,
+    translation angle of |cos| (the 180-degree fold), 90 degrees for a zero translation."""
+    pred, gt = pred_w2c.numpy(), gt_w2c.numpy()
+    rot, trans, old_trans = [], [], []
+    for i in range(len(pred)):
+        for j in range(i + 1, len(pred)):
+            a, b = pred[i] @ np.linalg.inv(pred[j]), gt[i] @ np.linalg.inv(gt[j])
+            qa, qb = matrix_to_quaternion(a[:3, :3]), matrix_to_quaternion(b[:3, :3])
+            rot.append(math.degrees(math.acos(min(1.0, max(-1.0, 2 * float(qa @ qb) ** 2 - 1)))))
+            trans.append(folded_angle(a[:3, 3], b[:3, 3]))
+            old_a, old_b = pred[j] @ np.linalg.inv(pred[i]), gt[j] @ np.linalg.inv(gt[i])
+            old_trans.append(folded_angle(old_a[:3, 3], old_b[:3, 3]))
+    return np.array(rot), np.array(trans), np.array(old_trans)
+
+
+def matrix_to_quaternion(R):
+    """Unit quaternion (w, x, y, z) of a rotation matrix, from the largest diagonal pivot."""
+    m = [R[0, 0] + R[1, 1] + R[2, 2], R[0, 0], R[1, 1], R[2, 2]]
+    k = int(np.argmax(m))
+    if k == 0:
+        w = math.sqrt(1 + m[0]) / 2
+        q = [w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)]
+    else:
+        i, j, l = k - 1, k % 3, (k + 1) % 3
+        x = math.sqrt(1 + 2 * R[i, i] - m[0]) / 2
+        q = [0.0] * 4
+        q[0], q[1 + i], q[1 + j], q[1 + l] = (R[l, j] - R[j, l]) / (4 * x), x, (R[j, i] + R[i, j]) / (4 * x), (R[l, i] + R[i, l]) / (4 * x)
+    return np.array(q)
+
+
+def folded_angle(a, b):
+    norms = np.linalg.norm(a) * np.linalg.norm(b)
+    if norms < 1e-12:
+        return 90.0
+    return math.degrees(math.acos(min(1.0, abs(float(a @ b)) / norms)))
+
+
+def test_relative_errors_follow_vggts_pair_convention():
+    """Non-trivial rotations and translations, where E_i E_j^-1 and its inverse disagree."""
+    gen = torch.Generator().manual_seed(7)
+    gt = torch.linalg.inv(trajectory(6, seed=3))
+    noise = quaternion_to_matrix(torch.cat([0.15 * torch.randn(6, 3, generator=gen, dtype=torch.float64),
+                                            torch.ones(6, 1, dtype=torch.float64)], -1))
+    pred = gt.clone()
+    pred[:, :3, :3] = noise @ gt[:, :3, :3]
+    pred[:, :3, 3] = gt[:, :3, 3] + 0.3 * torch.randn(6, 3, generator=gen, dtype=torch.float64)
+    pred[2, :3, 3] = pred[4, :3, 3] = 0  # E_2 E_4^-1 translates by zero
+    want_rot, want_trans, old_trans = vggt_style_errors(pred, gt)
+    rot, trans = metrics.relative_pose_errors(pred, gt)
+    np.testing.assert_allclose(rot.numpy(), want_rot, atol=1e-6)
+    np.testing.assert_allclose(trans.numpy(), want_trans, atol=1e-6)
+    assert trans[10].item() == pytest.approx(90.0) and want_trans[10] == 90.0  # pair (2, 4): no direction
+    assert np.abs(old_trans - want_trans).max() > 1.0  # the inverse convention would fail this test
+
+    worst = np.maximum(want_rot, want_trans)
+    for limit in (5, 30):
+        histogram, _ = np.histogram(worst, bins=np.arange(limit + 1))
+        want_auc = 100 * np.mean(np.cumsum(histogram / len(worst)))
+        assert metrics.pose_auc(rot, trans, limit) == pytest.approx(want_auc, abs=1e-9)
+
+
+def test_auc_bins_as_vggts_histogram():
+    """Integer-degree bins [k, k+1), the last one closed: an error of exactly 30 counts at 30."""
+    rot = torch.tensor([1.0, 29.0, 30.0, 31.0])
+    trans = torch.zeros(4)
+    histogram, _ = np.histogram(rot.numpy(), bins=np.arange(31))
+    assert metrics.pose_auc(rot, trans, 30) == pytest.approx(100 * np.mean(np.cumsum(histogram / 4)))
+    assert metrics.pose_auc(rot, trans, 30) == pytest.approx(100 * (29 + 1 + 1) / (4 * 30))
 
 
 def test_accuracies_and_auc_hand_computed():

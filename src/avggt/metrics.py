@@ -3,10 +3,14 @@
 Conventions: ``w2c`` are world-to-camera and ``c2w`` camera-to-world matrices, ``[N, 4, 4]``
 (``[N, 3, 4]`` is accepted); angles are in degrees.
 
-- Relative errors are over all frame pairs ``i < j``: the relative pose ``P_j P_i^-1``;
-  rotation error is the angle of ``R_rel_pred^T R_rel_gt``, translation error the angle
-  between the relative translation directions, folded as ``min(e, 180 - e)`` as VGGT's
-  evaluation does. Both are invariant to the global frame and scale.
+- Relative errors follow VGGT's evaluation (``evaluation/test_co3d.py`` of
+  facebookresearch/vggt, ``se3_to_relative_pose_error``, which the pi3 and AVGGT papers
+  use): over all frame pairs ``i < j`` of world-to-camera extrinsics ``E``, the relative
+  pose ``E_i E_j^-1``; rotation error is the angle of ``R_rel_pred^T R_rel_gt``, translation
+  error the angle between the relative translations folded as ``min(e, 180 - e)`` (a zero
+  translation has no direction and scores 90 degrees). Both are invariant to the global
+  frame and scale. ``pose_auc`` is that file's ``calculate_auc_np``. Rotation angles use
+  ``atan2``, so identical rotations give 0 where VGGT's quaternion formula floors at ~4e-6.
 - ``ate`` follows evo's APE (translation part) after a Sim(3) Umeyama alignment of the
   predicted camera positions to the ground truth (``evo_ape --align --correct_scale``).
 - ``rpe`` follows evo's RPE with ``delta = 1`` frame after the same alignment.
@@ -40,19 +44,29 @@ def rotation_angle(rotation: torch.Tensor) -> torch.Tensor:
     return torch.rad2deg(torch.atan2(sin, cos))
 
 
+def _rigid_inverse(pose: torch.Tensor) -> torch.Tensor:
+    """``[R | t]^-1 = [R^T | -R^T t]`` in closed form, exact where a general inverse is not."""
+    out = pose.clone()
+    out[..., :3, :3] = pose[..., :3, :3].transpose(-1, -2)
+    out[..., :3, 3:] = -out[..., :3, :3] @ pose[..., :3, 3:]
+    return out
+
+
 def _direction_angle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     cos = (a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1)).clamp_min(_EPS)
     return torch.rad2deg(torch.arccos(cos.clamp(-1, 1)))
 
 
 def relative_pose_errors(pred_w2c: torch.Tensor, gt_w2c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rotation and translation-direction errors (degrees) of every frame pair ``i < j``."""
+    """Rotation and translation-direction errors (degrees) of every frame pair ``i < j``
+    (in the order ``(0, 1), (0, 2), ..., (1, 2), ...``), from the relative poses
+    ``E_i E_j^-1`` of world-to-camera extrinsics, as VGGT's ``se3_to_relative_pose_error``."""
     pred, gt = _as_4x4(pred_w2c), _as_4x4(gt_w2c)
     if pred.shape != gt.shape or pred.shape[0] < 2:
         raise ValueError(f"need two pose sets of one shape [N>=2, 4, 4]; got {tuple(pred.shape)} and {tuple(gt.shape)}")
     i, j = torch.triu_indices(len(pred), len(pred), offset=1)
-    rel_pred = pred[j] @ torch.linalg.inv(pred[i])
-    rel_gt = gt[j] @ torch.linalg.inv(gt[i])
+    rel_pred = pred[i] @ _rigid_inverse(pred[j])
+    rel_gt = gt[i] @ _rigid_inverse(gt[j])
     rot_err = rotation_angle(rel_pred[:, :3, :3].transpose(-1, -2) @ rel_gt[:, :3, :3])
     trans_err = _direction_angle(rel_pred[:, :3, 3], rel_gt[:, :3, 3])
     return rot_err, torch.minimum(trans_err, 180 - trans_err)
@@ -69,11 +83,15 @@ def rta(trans_err: torch.Tensor, threshold: float) -> float:
 
 
 def pose_auc(rot_err: torch.Tensor, trans_err: torch.Tensor, max_threshold: int) -> float:
-    """Percent: the share of pairs with ``max(rot, trans)`` under each integer threshold
-    1..``max_threshold``, averaged (the area under the accuracy curve)."""
-    worst = torch.maximum(torch.as_tensor(rot_err), torch.as_tensor(trans_err)).double()
-    thresholds = torch.arange(1, int(max_threshold) + 1, dtype=torch.float64)
-    return 100.0 * (worst[None, :] < thresholds[:, None]).double().mean().item()
+    """Percent: the area under the accuracy curve of ``max(rot, trans)`` as VGGT computes it,
+    a histogram with bins ``[0, 1), [1, 2), ..., [max - 1, max]`` (the last one closed),
+    cumulated and averaged over the ``max_threshold`` bins; every pair counts in the
+    denominator, so a pair above the threshold counts as a miss."""
+    worst = torch.maximum(torch.as_tensor(rot_err), torch.as_tensor(trans_err)).double().reshape(-1)
+    edges = torch.arange(1, int(max_threshold) + 1, dtype=torch.float64)
+    under = worst[None, :] < edges[:, None]
+    under[-1] |= worst == edges[-1]
+    return 100.0 * under.double().mean().item()
 
 
 def umeyama(source: torch.Tensor, target: torch.Tensor, with_scale: bool = True) -> tuple[float, torch.Tensor, torch.Tensor]:
