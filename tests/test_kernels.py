@@ -7,6 +7,7 @@ import torch
 
 from avggt import BackendUnavailable, select_tokens, sigma_to_strides, subsampled_attention
 from avggt.kernels.reference import reference_attention
+from avggt.kernels.terms import local_keys
 from avggt.selection import Layout
 from oracle import dense_sga, kept_mask_loop
 
@@ -63,7 +64,8 @@ def test_vggt_resolution_grid():
 @pytest.mark.parametrize("max_logits", [1, 37, 1000])
 def test_reference_chunking_covers_every_query(max_logits):
     q, k, v, sel, keep = make_case(batch=2, frames=3, grid=(5, 7), sigma=4)
-    out = reference_attention(q, k, v, sel.kept, sel.dropped, diagonal=True, mean=True, count=True, scale=8**-0.5, max_logits=max_logits)
+    keys = local_keys(k, v, sel.kept, sel.dropped, sums=True)
+    out = reference_attention(q, k, v, sel.dropped, keys, diagonal=True, mean=True, count=True, scale=8**-0.5, max_logits=max_logits)
     torch.testing.assert_close(out, dense_sga(q, k, v, keep, count=True), atol=1e-12, rtol=1e-10)
 
 

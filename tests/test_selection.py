@@ -35,8 +35,8 @@ def test_frame_offset_numbers_frames_in_the_whole_sequence():
 
 def test_selection_is_cached_per_layout():
     layout = Layout(batch=2, frames=3, grid=(5, 7), specials=5)
-    assert select_tokens(layout, (2, 2), (0,)) is select_tokens(layout, (2, 2), (0,))
-    assert select_tokens(layout, (2, 2), ()) is not select_tokens(layout, (2, 2), (0,))
+    assert select_tokens(layout, (2, 2), (0,)).kept is select_tokens(layout, (2, 2), (0,)).kept
+    assert select_tokens(layout, (2, 2), ()).kept is not select_tokens(layout, (2, 2), (0,)).kept
 
 
 def test_unknown_rule_is_named():

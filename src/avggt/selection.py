@@ -1,7 +1,7 @@
 """Token layout of one call and the choice of kept keys for subsampled global attention.
 
 The kept set depends only on the layout (frames, patch grid, special tokens), the strides
-and which frames stay whole, so it is built once, vectorised on the device, and cached.
+and which frames stay whole, so it is built once, vectorised, and cached per device.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import torch
+from torch._subclasses.fake_tensor import unset_fake_temporarily
 
 
 @dataclass(frozen=True)
@@ -120,7 +121,6 @@ def random_keep_mask(
     return _with_specials(patch_keep.to(device), layout, whole_frames)
 
 
-@functools.lru_cache(maxsize=64)
 def select_tokens(
     layout: Layout,
     strides: tuple[int, int],
@@ -130,12 +130,44 @@ def select_tokens(
     seed: int = 0,
 ) -> Selection:
     """The kept/dropped split of ``layout`` under ``rule``; cached, so callers must not modify it.
-    Data-dependent rules (:func:`prepare_tokens`) start from the grid split."""
+    Data-dependent rules (:func:`prepare_tokens`) start from the grid split.
+
+    The split depends only on Python values, so it is built on the CPU with real tensors
+    and moved to ``device``: it works on ``meta`` and under ``FakeTensorMode``, and
+    ``torch.compile`` takes it as a constant of the graph instead of tracing (and breaking
+    on) its ``nonzero``.
+    """
     if rule not in selection_rules():
         raise ValueError(f"selection must be one of {', '.join(map(repr, selection_rules()))}; got {rule!r}")
+    kept, dropped = _constant_split(
+        layout.batch, layout.frames, layout.grid, layout.specials, layout.frame_offset,
+        tuple(strides), tuple(whole_frames), rule, torch.device(device), seed,
+    )
+    return Selection(kept=kept, dropped=dropped)
+
+
+@torch.compiler.assume_constant_result
+def _constant_split(batch, frames, grid, specials, frame_offset, strides, whole_frames, rule, device, seed):
+    # Primitive arguments: dynamo calls this at trace time and cannot rebuild a Layout for it.
+    fake_mode = torch._guards.detect_fake_mode()
+    with unset_fake_temporarily():
+        kept, dropped = _split_on(Layout(batch, frames, grid, specials, frame_offset), strides, whole_frames, rule, device, seed)
+    if fake_mode is not None and not torch.compiler.is_compiling():
+        return fake_mode.from_tensor(kept), fake_mode.from_tensor(dropped)
+    return kept, dropped
+
+
+@functools.lru_cache(maxsize=64)
+def _split_on(layout, strides, whole_frames, rule, device, seed) -> tuple[torch.Tensor, torch.Tensor]:
+    kept, dropped = _split(layout, strides, whole_frames, rule, seed)
+    return kept.to(device), dropped.to(device)
+
+
+@functools.lru_cache(maxsize=64)
+def _split(layout, strides, whole_frames, rule, seed) -> tuple[torch.Tensor, torch.Tensor]:
     make = _RULES.get(rule, grid_keep_mask)
-    keep = make(layout, strides, whole_frames, torch.device(device), seed=seed).reshape(-1)
-    return Selection(kept=keep.nonzero().squeeze(1), dropped=~keep)
+    keep = make(layout, strides, whole_frames, torch.device("cpu"), seed=seed).reshape(-1)
+    return keep.nonzero().squeeze(1), ~keep
 
 
 def _windows(layout: Layout, strides: tuple[int, int], whole_frames: tuple[int, ...], device: torch.device):

@@ -13,11 +13,14 @@ import torch
 import torch.nn.functional as F
 
 from ..config import BACKENDS, MEAN_WEIGHTS
+from typing import Callable
+
 from .lse import BackendUnavailable, flash_attn_support, flash_attn_with_lse, sdpa_support, sdpa_with_lse
 from .merged import merged_attention
 from .reference import reference_attention
+from .terms import KeySet, local_keys
 
-__all__ = ["BackendUnavailable", "available_backends", "resolve_backend", "subsampled_attention"]
+__all__ = ["BackendUnavailable", "KeySet", "available_backends", "resolve_backend", "subsampled_attention"]
 
 _SUPPORT = {"sdpa": sdpa_support, "flash_attn": flash_attn_support}
 _ATTEND = {"sdpa": sdpa_with_lse, "flash_attn": flash_attn_with_lse}
@@ -84,6 +87,7 @@ def subsampled_attention(
     mean_weight: str = "single",
     scale: float | None = None,
     backend: str = "auto",
+    combine: Callable[[KeySet], KeySet] | None = None,
 ) -> torch.Tensor:
     """Every query attends, under one softmax, to the kept keys, to its own key if it is
     dropped (``diagonal``), and to the mean key/value of the dropped tokens (``mean``).
@@ -93,8 +97,10 @@ def subsampled_attention(
     (batch element) and head; ``mean_weight="count"`` adds ``log|D|`` to its logit.
     With nothing dropped this is exactly ``F.scaled_dot_product_attention``. Under
     ``torch.autocast`` the inputs are cast to the autocast dtype, as SDPA's are.
+    ``combine`` turns the :class:`KeySet` of these tokens into the one the queries attend
+    to (the frame-parallel mode joins those of all processes there).
     """
-    if torch.is_autocast_enabled(q.device.type):
+    if torch.amp.is_autocast_available(q.device.type) and torch.is_autocast_enabled(q.device.type):
         dtype = torch.get_autocast_dtype(q.device.type)
         q, k, v = q.to(dtype), k.to(dtype), v.to(dtype)
     _check_inputs(q, k, v, kept, dropped)
@@ -102,9 +108,12 @@ def subsampled_attention(
         raise ValueError(f"mean_weight must be one of {', '.join(map(repr, MEAN_WEIGHTS))}; got {mean_weight!r}")
     name = resolve_backend(backend, q.device, q.dtype)
     scale = q.shape[-1] ** -0.5 if scale is None else scale
-    if kept.numel() == q.shape[-2] and name != "reference":
-        return F.scaled_dot_product_attention(q, k, v, scale=scale)
+    keys = local_keys(k, v, kept, dropped, sums=mean)
+    if combine is not None:
+        keys = combine(keys)
+    if keys.num_dropped == 0 and name != "reference":
+        return F.scaled_dot_product_attention(q, keys.keys, keys.values, scale=scale)
     options = dict(diagonal=diagonal, mean=mean, count=mean_weight == "count", scale=scale)
     if name == "reference":
-        return reference_attention(q, k, v, kept, dropped, **options)
-    return merged_attention(q, k, v, kept, dropped, attend=_ATTEND[name], **options)
+        return reference_attention(q, k, v, dropped, keys, **options)
+    return merged_attention(q, k, v, dropped, keys, attend=_ATTEND[name], **options)

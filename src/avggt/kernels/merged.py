@@ -7,7 +7,7 @@ from typing import Callable
 
 import torch
 
-from .terms import accumulation_dtype, diagonal_logits, dropped_means, mean_logits
+from .terms import KeySet, accumulation_dtype, diagonal_logits, mean_logits
 
 AttentionWithLSE = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, float], tuple[torch.Tensor, torch.Tensor]]
 
@@ -16,8 +16,8 @@ def merged_attention(
     q: torch.Tensor,
     k: torch.Tensor,
     v: torch.Tensor,
-    kept: torch.Tensor,
     dropped: torch.Tensor,
+    keys: KeySet,
     *,
     diagonal: bool,
     mean: bool,
@@ -25,22 +25,21 @@ def merged_attention(
     scale: float,
     attend: AttentionWithLSE,
 ) -> torch.Tensor:
-    num_dropped = q.shape[-2] - kept.numel()
-    diagonal = diagonal and num_dropped > 0
-    mean = mean and num_dropped > 0
-    keys, values = k.index_select(2, kept), v.index_select(2, kept)
+    diagonal = diagonal and keys.num_dropped > 0
+    mean = mean and keys.num_dropped > 0
+    k_kept, v_kept = keys.keys, keys.values
     if mean:
-        k_mean, v_mean = dropped_means(k, v, dropped, num_dropped)
+        k_mean, v_mean = keys.means()
     if mean and not count:
         # An unweighted mean column is just one more key of the fused call.
-        keys = torch.cat([keys, k_mean.to(k.dtype).unsqueeze(2)], dim=2)
-        values = torch.cat([values, v_mean.to(v.dtype).unsqueeze(2)], dim=2)
-    out_kept, lse = attend(q, keys, values, scale)
+        k_kept = torch.cat([k_kept, k_mean.to(k.dtype).unsqueeze(2)], dim=2)
+        v_kept = torch.cat([v_kept, v_mean.to(v.dtype).unsqueeze(2)], dim=2)
+    out_kept, lse = attend(q, k_kept, v_kept, scale)
     extra: list[tuple[torch.Tensor, torch.Tensor]] = []  # (logit [B,H,T], value [B,H,T|1,D])
     if diagonal:
         extra.append((diagonal_logits(q, k, dropped, scale), v))
     if mean and count:
-        extra.append((mean_logits(q, k_mean, scale, num_dropped, count), v_mean.unsqueeze(-2)))
+        extra.append((mean_logits(q, k_mean, scale, keys.num_dropped, count), v_mean.unsqueeze(-2)))
     if not extra:
         return out_kept
     lse = lse.to(accumulation_dtype(q.dtype))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from .terms import accumulation_dtype, diagonal_logits, dropped_means, mean_logits
+from .terms import KeySet, accumulation_dtype, diagonal_logits, mean_logits
 
 DEFAULT_MAX_LOGITS = 1 << 24
 
@@ -13,8 +13,8 @@ def reference_attention(
     q: torch.Tensor,
     k: torch.Tensor,
     v: torch.Tensor,
-    kept: torch.Tensor,
     dropped: torch.Tensor,
+    keys: KeySet,
     *,
     diagonal: bool,
     mean: bool,
@@ -25,15 +25,14 @@ def reference_attention(
     """Subsampled attention with the logits of at most ``max_logits`` entries alive at once."""
     B, H, T, _ = q.shape
     acc = accumulation_dtype(q.dtype)
-    num_dropped = T - kept.numel()
-    diagonal = diagonal and num_dropped > 0
-    mean = mean and num_dropped > 0
-    k_kept = k.index_select(2, kept).to(acc)
-    v_kept = v.index_select(2, kept).to(acc)
+    diagonal = diagonal and keys.num_dropped > 0
+    mean = mean and keys.num_dropped > 0
+    k_kept, v_kept = keys.keys.to(acc), keys.values.to(acc)
+    num_kept = k_kept.shape[-2]
     if mean:
-        k_mean, v_mean = dropped_means(k, v, dropped, num_dropped)
+        k_mean, v_mean = keys.means()
     out = torch.full_like(q, float("nan"))  # an element the loop misses stays NaN
-    chunk = max(1, max_logits // max(1, B * H * (kept.numel() + 2)))
+    chunk = max(1, max_logits // max(1, B * H * (num_kept + 2)))
     for start in range(0, T, chunk):
         rows = slice(start, min(T, start + chunk))
         q_c = q[:, :, rows].to(acc)
@@ -41,11 +40,11 @@ def reference_attention(
         if diagonal:
             columns.append(diagonal_logits(q_c, k[:, :, rows].to(acc), dropped[rows], scale).unsqueeze(-1))
         if mean:
-            columns.append(mean_logits(q_c, k_mean, scale, num_dropped, count).unsqueeze(-1))
+            columns.append(mean_logits(q_c, k_mean, scale, keys.num_dropped, count).unsqueeze(-1))
         probs = torch.softmax(torch.cat(columns, dim=-1), dim=-1)
-        o = torch.matmul(probs[..., : kept.numel()], v_kept)
+        o = torch.matmul(probs[..., :num_kept], v_kept)
         if diagonal:
-            o = o + probs[..., kept.numel(), None] * v[:, :, rows].to(acc)
+            o = o + probs[..., num_kept, None] * v[:, :, rows].to(acc)
         if mean:
             o = o + probs[..., -1:] * v_mean.unsqueeze(-2)
         out[:, :, rows] = o.to(q.dtype)

@@ -1,8 +1,10 @@
-"""The two extra softmax columns of subsampled attention, shared by every backend."""
+"""What the queries of subsampled attention attend to, and its two extra softmax columns;
+shared by every backend."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
@@ -10,6 +12,36 @@ import torch
 def accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
     """float64 stays float64; everything narrower is merged in float32."""
     return torch.promote_types(dtype, torch.float32)
+
+
+@dataclass
+class KeySet:
+    """Everything a query attends to besides its own key: the kept keys and values
+    ``[B, H, K, D]``, and the sums ``[B, H, D]`` (in :func:`accumulation_dtype`) and number
+    of the dropped ones. One process builds it from its tokens (:func:`local_keys`); the
+    frame-parallel mode combines the key sets of all processes into one."""
+
+    keys: torch.Tensor
+    values: torch.Tensor
+    num_dropped: int
+    k_sum: torch.Tensor | None = None
+    v_sum: torch.Tensor | None = None
+
+    def means(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.k_sum / self.num_dropped, self.v_sum / self.num_dropped
+
+
+def local_keys(k: torch.Tensor, v: torch.Tensor, kept: torch.Tensor, dropped: torch.Tensor, sums: bool) -> KeySet:
+    """The key set of one process's tokens; ``sums`` only when the mean column is used."""
+    num_dropped = k.shape[-2] - kept.numel()
+    if num_dropped == 0:
+        return KeySet(k, v, 0)
+    keys = KeySet(k.index_select(2, kept), v.index_select(2, kept), num_dropped)
+    if sums:
+        weights = dropped.to(k.dtype)
+        acc = accumulation_dtype(k.dtype)
+        keys.k_sum, keys.v_sum = torch.matmul(weights, k).to(acc), torch.matmul(weights, v).to(acc)
+    return keys
 
 
 def rowwise_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -27,17 +59,6 @@ def diagonal_logits(q: torch.Tensor, k: torch.Tensor, dropped: torch.Tensor, sca
     (its own key is then already among the kept keys)."""
     logits = rowwise_dot(q, k) * scale
     return logits.masked_fill(~dropped, float("-inf"))
-
-
-def dropped_means(
-    k: torch.Tensor, v: torch.Tensor, dropped: torch.Tensor, num_dropped: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per scene and head, the mean key and value of the dropped tokens, ``[B, H, D]`` each."""
-    weights = dropped.to(k.dtype)
-    acc = accumulation_dtype(k.dtype)
-    k_mean = torch.matmul(weights, k).to(acc) / num_dropped
-    v_mean = torch.matmul(weights, v).to(acc) / num_dropped
-    return k_mean, v_mean
 
 
 def mean_logits(q: torch.Tensor, k_mean: torch.Tensor, scale: float, num_dropped: int, count: bool) -> torch.Tensor:
