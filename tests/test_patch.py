@@ -287,14 +287,14 @@ def test_image_size_not_a_multiple_of_the_patch():
 def test_token_count_not_matching_the_layout():
     model = avggt.patch_model(make("vggt"), t_early=0)
     model.aggregator.global_blocks[3].register_forward_pre_hook(lambda m, args: (args[0][:, :-1],))
-    with pytest.raises(ValueError, match=r"global layer 3 received tokens of shape \(1, 119, 32\).*= 120 tokens per scene, so it expects \[1, 120, C\]"):
+    with pytest.raises(ValueError, match=r"global layer 3 \(aggregator.global_blocks.3.attn\) received tokens of shape \(1, 119, 32\).*= 120 tokens per scene, so it expects \[1, 120, C\]"):
         model(random_images(1, 3, *SIZE))
 
 
 def test_layer_called_outside_the_model_forward():
     model = avggt.patch_model(make("pi3"))
     block = model.decoder[1]
-    with pytest.raises(RuntimeError, match="global layer 0 was called outside a forward"):
+    with pytest.raises(RuntimeError, match=r"global layer 0 \(decoder.1\) was called outside a forward"):
         block(torch.zeros(1, 10, 32), xpos=torch.zeros(1, 10, 2, dtype=torch.long))
 
 

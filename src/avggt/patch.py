@@ -5,17 +5,20 @@ the parent), so parameters, buffers and ``state_dict`` keys never change and unp
 restores the original classes exactly. Three kinds of module are swapped:
 
 - the *entry* module (VGGT's aggregator, pi3's top module), whose trunk-running method
-  records the call's token layout in a context variable, so concurrent calls of one model
-  on different shapes (threads) never share layout state;
+  records the call's token layout in thread-local state, so concurrent calls of one model
+  on different shapes (threads) never share layout state, and ``torch.compile`` traces it;
 - global blocks with ``g < t_early`` or ``g > t_end`` (G2F): run per frame (or, with
   ``early="mean"``, their attention swapped for G2M's single mean key);
 - the attention of every other global block (SGA): the same q/k/v and projection, with the
   softmax of :func:`avggt.kernels.subsampled_attention`.
+
+Every patched forward takes exactly the arguments its family's adapter lists and refuses
+any other (a mask, a bias, a cache) by name, since it would otherwise ignore it.
 """
 
 from __future__ import annotations
 
-from contextvars import ContextVar
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,6 +32,7 @@ from .selection import Layout, Selection, prepare_tokens, select_tokens
 
 _STATE = "_avggt_state"
 _INDEX = "_avggt_global_index"
+_NAME = "_avggt_name"
 
 
 @dataclass
@@ -49,16 +53,34 @@ class _Call:
     state: PatchState
     layout: Layout
     selection: Selection
+    shard: Any = None
 
 
-_CALL: ContextVar[_Call | None] = ContextVar("avggt_call", default=None)
+# Thread-local rather than a ContextVar: dynamo traces a threading.local, not ContextVar.get.
+_CALLS = threading.local()
+
+
+def current_shard() -> Any:
+    """The frame-parallel shard the current thread runs (set by :mod:`avggt.distributed`)."""
+    return getattr(_CALLS, "shard", None)
+
+
+def set_shard(shard: Any) -> Any:
+    """Make ``shard`` this thread's frame-parallel shard; returns the previous one."""
+    previous = current_shard()
+    _CALLS.shard = shard
+    return previous
+
+
+def _where(module: nn.Module) -> str:
+    return f"global layer {getattr(module, _INDEX)} ({getattr(module, _NAME)})"
 
 
 def _current_call(module: nn.Module) -> _Call:
-    call = _CALL.get()
+    call = getattr(_CALLS, "call", None)
     if call is None or call.state is not getattr(module, _STATE):
         raise RuntimeError(
-            f"avggt: global layer {getattr(module, _INDEX)} was called outside a forward of the model it was "
+            f"avggt: {_where(module)} was called outside a forward of the model it was "
             f"patched in, so its token layout is unknown; call the model (or its "
             f"'{getattr(module, _STATE).adapter.entry_method}' method) instead"
         )
@@ -68,7 +90,7 @@ def _current_call(module: nn.Module) -> _Call:
 def _check_tokens(module: nn.Module, x: Any, layout: Layout) -> None:
     if x.ndim != 3 or x.shape[0] != layout.batch or x.shape[1] != layout.num_tokens:
         raise ValueError(
-            f"avggt: global layer {getattr(module, _INDEX)} received tokens of shape {tuple(x.shape)}, but this "
+            f"avggt: {_where(module)} received tokens of shape {tuple(x.shape)}, but this "
             f"call's layout is {layout.describe()}, so it expects [{layout.batch}, {layout.num_tokens}, C]"
         )
 
@@ -78,11 +100,11 @@ class _FrameBlock:
 
     def forward(self, x, *args, **kwargs):
         call = _current_call(self)
+        adapter = call.state.adapter
+        pos = adapter.bind(f"{_where(self)}, patched as frame attention (G2F),", "block", args, kwargs)
         layout = call.layout
         _check_tokens(self, x, layout)
         frames, per_frame = layout.batch * layout.frames, layout.tokens_per_frame
-        adapter = call.state.adapter
-        pos = adapter.block_pos(args, kwargs)
         frame_pos = None if pos is None else pos.reshape(frames, per_frame, pos.shape[-1])
         out = super().forward(x.reshape(frames, per_frame, x.shape[-1]), **{adapter.pos_name: frame_pos})
         return out.reshape(x.shape)
@@ -91,11 +113,17 @@ class _FrameBlock:
 class _PatchedAttention:
     """The attention's own q/k/v and output projection around a replaced softmax."""
 
+    _avggt_label = ""
+
     def forward(self, x, *args, **kwargs):
         call = _current_call(self)
-        _check_tokens(self, x, call.layout)
         adapter = call.state.adapter
-        q, k, v = adapter.attention_qkv(self, x, adapter.attention_pos(args, kwargs))
+        where = f"{_where(self)}, patched as {self._avggt_label},"
+        pos = adapter.bind(where, "attention", args, kwargs)
+        if self.training and getattr(getattr(self, "attn_drop", None), "p", 0.0) > 0:
+            raise ValueError(f"avggt: {where} runs in training mode with attention dropout, which it does not implement; call model.eval()")
+        _check_tokens(self, x, call.layout)
+        q, k, v = adapter.attention_qkv(self, x, pos)
         out = self._avggt_attend(call, q, k, v)
         return self.proj_drop(self.proj(out.transpose(1, 2).reshape(x.shape[0], x.shape[1], -1)))
 
@@ -103,33 +131,43 @@ class _PatchedAttention:
 class _SubsampledAttention(_PatchedAttention):
     """SGA: the subsampled softmax of :func:`avggt.kernels.subsampled_attention`."""
 
+    _avggt_label = "subsampled global attention (SGA)"
+
     def _avggt_attend(self, call: _Call, q, k, v):
         cfg = call.state.config
         q, k, v, restore = prepare_tokens(cfg.selection, q, k, v, call.layout, cfg.strides, call.state.whole_frames)
+        combine = None if call.shard is None else call.shard.combine_keys
         return restore(subsampled_attention(
-            q, k, v, call.selection.kept, call.selection.dropped,
-            diagonal=cfg.diagonal, mean=cfg.mean, mean_weight=cfg.mean_weight, scale=self.scale, backend=cfg.backend,
+            q, k, v, call.selection.kept, call.selection.dropped, diagonal=cfg.diagonal, mean=cfg.mean,
+            mean_weight=cfg.mean_weight, scale=self.scale, backend=cfg.backend, combine=combine,
         ))
 
 
 class _MeanAttention(_PatchedAttention):
     """G2M: every query attends to one key, the sequence's mean, so it receives the mean value."""
 
+    _avggt_label = "mean attention (G2M)"
+
     def _avggt_attend(self, call: _Call, q, k, v):
-        return v.mean(dim=2, keepdim=True).expand_as(v)
+        mean = v.mean(dim=2, keepdim=True) if call.shard is None else call.shard.sequence_mean(v)
+        return mean.expand_as(v)
 
 
 def _entry_mixin(method: str) -> type:
     def run(self, *args, **kwargs):
         state: PatchState = getattr(self, _STATE)
+        shard = current_shard()
         layout, device = state.adapter.call_layout(args, kwargs)
+        if shard is not None:
+            layout = shard.layout(layout)
         cfg = state.config
         selection = select_tokens(layout, cfg.strides, state.whole_frames, cfg.selection, device, cfg.selection_seed)
-        token = _CALL.set(_Call(state, layout, selection))
+        previous = getattr(_CALLS, "call", None)
+        _CALLS.call = _Call(state, layout, selection, shard)
         try:
             return state.adapter.run_entry(getattr(super(mixin, self), method), args, kwargs, cfg)
         finally:
-            _CALL.reset(token)
+            _CALLS.call = previous
 
     run.__name__ = method
     mixin = type(f"_Entry_{method}", (), {method: run})
@@ -140,7 +178,7 @@ _CLASSES: dict[tuple[type, type], type] = {}
 _ENTRY_MIXINS: dict[str, type] = {}
 
 
-def _swap(module: nn.Module, mixin: type, state: PatchState, index: int | None = None) -> None:
+def _swap(module: nn.Module, mixin: type, state: PatchState, index: int | None = None, name: str = "") -> None:
     parent = type(module)
     key = (parent, mixin)
     if key not in _CLASSES:
@@ -150,6 +188,7 @@ def _swap(module: nn.Module, mixin: type, state: PatchState, index: int | None =
     setattr(module, _STATE, state)
     if index is not None:
         setattr(module, _INDEX, index)
+        setattr(module, _NAME, name)
 
 
 def _base_config(config: AVGGTConfig | str | Path | None, family: str) -> AVGGTConfig:
@@ -197,6 +236,7 @@ def patch_model(
     cfg = cfg.resolve(family, len(blocks))
 
     unpatch_model(model)
+    names = {id(m): name for name, m in model.named_modules()}
     state = PatchState(cfg, adapter)
     entry = adapter.entry()
     method = adapter.entry_method
@@ -204,11 +244,11 @@ def patch_model(
     for g, block in enumerate(blocks):
         converted = g < cfg.t_early or (cfg.t_end is not None and g > cfg.t_end)
         if converted and cfg.early == "mean":
-            _swap(block.attn, _MeanAttention, state, g)
+            _swap(block.attn, _MeanAttention, state, g, names[id(block.attn)])
         elif converted:
-            _swap(block, _FrameBlock, state, g)
+            _swap(block, _FrameBlock, state, g, names[id(block)])
         else:
-            _swap(block.attn, _SubsampledAttention, state, g)
+            _swap(block.attn, _SubsampledAttention, state, g, names[id(block.attn)])
     return model
 
 
@@ -218,7 +258,7 @@ def unpatch_model(model: nn.Module) -> nn.Module:
     for state in states.values():
         for module, parent in reversed(state.swapped):
             module.__class__ = parent
-            for attr in (_STATE, _INDEX):
+            for attr in (_STATE, _INDEX, _NAME):
                 module.__dict__.pop(attr, None)
     return model
 

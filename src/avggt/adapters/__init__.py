@@ -19,7 +19,11 @@ def detect(model: nn.Module) -> FamilyAdapter:
         raise TypeError(f"model must be a torch.nn.Module (VGGT, its Aggregator, Pi3 or Pi3X); got {type(model).__name__}")
     for adapter in ADAPTERS:
         if adapter.matches(model):
-            return adapter(model)
+            found = adapter(model)
+            reason = found.refusal()
+            if reason is not None:
+                raise TypeError(f"{type(model).__name__} looks like a {found.family_of()} model but avggt refuses it: {reason}")
+            return found
     raise TypeError(
         f"model must be a VGGT model (or its Aggregator), a Pi3 or a Pi3X model; got {type(model).__name__}, "
         "which has neither 'aggregator.global_blocks' / 'global_blocks' nor a 'decoder' with 'decode'"

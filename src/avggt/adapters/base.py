@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from typing import Any, Callable
 
 import torch
@@ -12,16 +13,25 @@ from ..selection import Layout
 
 
 class FamilyAdapter:
-    """Where a family's global blocks are, how its layers read positions, how its attention
-    builds ``q, k, v``, and how a call's token layout follows from the entry method's inputs.
+    """Where a family's global blocks are, which arguments its layers take, how its
+    attention builds ``q, k, v``, and how a call's token layout follows from the entry
+    method's inputs.
 
     Subclasses set ``family`` (default preset name), ``entry_method`` (the method of the
-    entry module that runs the trunk) and ``pos_name`` (the keyword that carries positions).
+    entry module that runs the trunk), ``pos_name`` (the keyword that carries positions),
+    ``block_params`` / ``attention_params`` (the parameters after ``x`` of the global blocks'
+    and their attentions' forward, in order: the only ones a patched layer accepts),
+    ``none_params`` (accepted only as ``None``) and ``lookalikes`` (module-path fragments of
+    models built the same way that the patch must refuse, with the reason).
     """
 
     family: str
     entry_method: str
     pos_name: str
+    block_params: tuple[str, ...]
+    attention_params: tuple[str, ...]
+    none_params: tuple[str, ...] = ()
+    lookalikes: dict[str, str] = {}
 
     @classmethod
     def matches(cls, model: nn.Module) -> bool:
@@ -41,6 +51,51 @@ class FamilyAdapter:
         """The global-attention blocks in depth order (global index ``g``)."""
         raise NotImplementedError
 
+    def refusal(self) -> str | None:
+        """Why this model, which looks like the family, must not be patched; ``None`` if it may.
+
+        A lookalike's module path, or a global block or attention whose forward takes a
+        parameter the patched layers do not implement (a mask, a cache), is refused here,
+        before anything is patched, instead of being ignored at run time."""
+        for module in (self.model, self.entry()):
+            path = type(module).__module__.lower()
+            for fragment, reason in self.lookalikes.items():
+                if fragment in path:
+                    return f"{type(module).__name__} comes from {type(module).__module__}: {reason}"
+        for g, block in enumerate(self.global_blocks()):
+            for kind, module, params in (("block", block, self.block_params), ("attention", block.attn, self.attention_params)):
+                extra = [p for p in _named_parameters(type(module).forward) if p not in params]
+                if extra:
+                    return (
+                        f"the forward of its global {kind} {g} ({type(module).__name__}) takes {', '.join(extra)}, "
+                        f"which avggt's patched layers do not implement (they take x and {', '.join(params)}); "
+                        "a causal or streaming variant (such as StreamVGGT) needs its own adapter"
+                    )
+        return None
+
+    def bind(self, where: str, kind: str, args: tuple, kwargs: dict[str, Any]) -> torch.Tensor | None:
+        """The positions among the arguments a patched ``kind`` ("block" or "attention")
+        received after ``x``; any argument it does not implement is refused by name."""
+        params = self.block_params if kind == "block" else self.attention_params
+        if len(args) > len(params):
+            raise TypeError(f"avggt: {where} received {len(args)} positional arguments after x; it takes (x, {', '.join(params)})")
+        bound = dict(zip(params, args))
+        for name, value in kwargs.items():
+            if name not in params:
+                raise ValueError(
+                    f"avggt: {where} received the argument {name!r}, which it does not implement "
+                    f"(it takes x and {', '.join(params)}); refusing rather than ignoring it. "
+                    f"Run the unpatched model (avggt.unpatch_model) for calls that need {name!r}"
+                )
+            bound[name] = value
+        for name in self.none_params:
+            if bound.get(name) is not None:
+                raise ValueError(
+                    f"avggt: {where} received {name}={type(bound[name]).__name__}, which it does not implement "
+                    f"(only {name}=None); refusing rather than ignoring it"
+                )
+        return bound.get(self.pos_name)
+
     def call_layout(self, args: tuple, kwargs: dict[str, Any]) -> tuple[Layout, torch.device]:
         """The layout and device of one call of the entry method."""
         raise NotImplementedError
@@ -52,14 +107,6 @@ class FamilyAdapter:
     def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
         """``q, k, v`` as ``[B, heads, N, head_dim]``, exactly as the family's attention feeds its softmax."""
         raise NotImplementedError
-
-    def block_pos(self, args: tuple, kwargs: dict[str, Any]) -> torch.Tensor | None:
-        """Positions passed to a block's ``forward(x, <pos>)``."""
-        return kwargs[self.pos_name] if self.pos_name in kwargs else (args[0] if args else None)
-
-    def attention_pos(self, args: tuple, kwargs: dict[str, Any]) -> torch.Tensor | None:
-        """Positions passed to an attention's ``forward``; by default as for blocks."""
-        return self.block_pos(args, kwargs)
 
     def image_layout(self, images: torch.Tensor) -> Layout:
         """The layout of a call on ``images [B, S, 3, H, W]`` (or ``[S, 3, H, W]``)."""
@@ -76,3 +123,9 @@ class FamilyAdapter:
                 f"resize the images so both sides are multiples of {patch} (for example 518x392)"
             )
         return Layout(batch=batch, frames=frames, grid=(height // patch, width // patch), specials=specials)
+
+
+def _named_parameters(function: Callable[..., Any]) -> list[str]:
+    """Names of ``function``'s parameters after ``self`` and the tokens, ``*args`` / ``**kwargs`` left out."""
+    params = list(inspect.signature(function).parameters.values())[2:]
+    return [p.name for p in params if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]

@@ -15,6 +15,9 @@ class Pi3Adapter(FamilyAdapter):
     family = "pi3"
     entry_method = "decode"
     pos_name = "xpos"
+    block_params = ("xpos",)  # BlockRope.forward(x, xpos=None)
+    attention_params = ("attn_bias", "xpos")  # FlashAttentionRope.forward(x, attn_bias=None, xpos=None)
+    none_params = ("attn_bias",)
 
     @classmethod
     def matches(cls, model: nn.Module) -> bool:
@@ -38,12 +41,6 @@ class Pi3Adapter(FamilyAdapter):
         hidden, N, H, W = (values[n] for n in names)
         B = hidden.shape[0] if hidden.ndim == 4 else hidden.shape[0] // N
         return self.grid_layout(B, N, H, W, self.model.patch_start_idx, self.model.patch_size), hidden.device
-
-    def attention_pos(self, args: tuple, kwargs: dict[str, Any]) -> torch.Tensor | None:
-        # FlashAttentionRope.forward(x, attn_bias=None, xpos=None)
-        if kwargs.get("attn_bias", args[0] if args else None) is not None:
-            raise ValueError("avggt's subsampled attention does not support attn_bias")
-        return kwargs.get("xpos", args[1] if len(args) > 1 else None)
 
     def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
         B, N, C = x.shape

@@ -26,6 +26,12 @@ class VGGTAdapter(FamilyAdapter):
     family = "vggt"
     entry_method = "forward"
     pos_name = "pos"
+    block_params = ("pos",)  # Block.forward(x, pos=None)
+    attention_params = ("pos",)  # Attention.forward(x, pos=None)
+    lookalikes = {
+        "streamvggt": "StreamVGGT's global layers are causal (a block-causal attn_mask, or a key/value "
+        "cache when streaming), which avggt's subsampled attention does not implement",
+    }
 
     @classmethod
     def matches(cls, model: nn.Module) -> bool:

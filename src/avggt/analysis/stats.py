@@ -149,7 +149,8 @@ def capture(model: nn.Module, images: torch.Tensor, layers: Iterable[int] | None
 
     def hook_for(g: int):
         def hook(attn, args, kwargs, output):
-            q, k, _ = adapter.attention_qkv(attn, args[0], adapter.attention_pos(args[1:], kwargs))
+            pos = adapter.bind(f"global layer {g}, analysed,", "attention", args[1:], kwargs)
+            q, k, _ = adapter.attention_qkv(attn, args[0], pos)
             stats.append(attention_stats(_global_layout(q, layout), _global_layout(k, layout), layout, g, topk, attn.scale, full))
 
         return hook
