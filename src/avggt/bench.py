@@ -12,14 +12,6 @@ from typing import Any, Callable
 import torch
 from torch.utils import flop_counter
 
-_CPU_FLASH = getattr(torch.ops.aten, "_scaled_dot_product_flash_attention_for_cpu", None)
-if _CPU_FLASH is not None and _CPU_FLASH not in flop_counter.flop_registry:
-    # Older PyTorch counts no FLOPs for its CPU flash kernel; count it as the CUDA ones are.
-    @flop_counter.register_flop_formula(_CPU_FLASH)
-    def _cpu_flash_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
-        return flop_counter.sdpa_flop_count(query_shape, key_shape, value_shape)
-
-
 @dataclass
 class Measurement:
     """Median wall time over ``times``, FLOPs of one call and the output of the last call."""

@@ -56,13 +56,22 @@ class _Call:
     shard: Any = None
 
 
-# Thread-local rather than a ContextVar: dynamo traces a threading.local, not ContextVar.get.
-_CALLS = threading.local()
+class _ThreadState(threading.local):
+    """Per-thread state: the running call and the frame-parallel shard. Thread-local rather
+    than a ContextVar, which dynamo cannot trace; set in ``__init__`` (run once per thread),
+    so that a compiled graph's guards on them hold from the first call on."""
+
+    def __init__(self) -> None:
+        self.call: _Call | None = None
+        self.shard: Any = None
+
+
+_CALLS = _ThreadState()
 
 
 def current_shard() -> Any:
     """The frame-parallel shard the current thread runs (set by :mod:`avggt.distributed`)."""
-    return getattr(_CALLS, "shard", None)
+    return _CALLS.shard
 
 
 def set_shard(shard: Any) -> Any:
@@ -77,7 +86,7 @@ def _where(module: nn.Module) -> str:
 
 
 def _current_call(module: nn.Module) -> _Call:
-    call = getattr(_CALLS, "call", None)
+    call = _CALLS.call
     if call is None or call.state is not getattr(module, _STATE):
         raise RuntimeError(
             f"avggt: {_where(module)} was called outside a forward of the model it was "
@@ -162,7 +171,7 @@ def _entry_mixin(method: str) -> type:
             layout = shard.layout(layout)
         cfg = state.config
         selection = select_tokens(layout, cfg.strides, state.whole_frames, cfg.selection, device, cfg.selection_seed)
-        previous = getattr(_CALLS, "call", None)
+        previous = _CALLS.call
         _CALLS.call = _Call(state, layout, selection, shard)
         try:
             return state.adapter.run_entry(getattr(super(mixin, self), method), args, kwargs, cfg)
@@ -249,6 +258,8 @@ def patch_model(
             _swap(block, _FrameBlock, state, g, names[id(block)])
         else:
             _swap(block.attn, _SubsampledAttention, state, g, names[id(block.attn)])
+    for module, mixin in adapter.extra_swaps(cfg):
+        _swap(module, mixin, state)
     return model
 
 

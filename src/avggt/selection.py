@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import torch
 from torch._subclasses.fake_tensor import unset_fake_temporarily
@@ -121,6 +121,35 @@ def random_keep_mask(
     return _with_specials(patch_keep.to(device), layout, whole_frames)
 
 
+def layout_constant(build: Callable[..., tuple[torch.Tensor, ...]]) -> Callable[..., tuple[torch.Tensor, ...]]:
+    """Make ``build(layout, *rest) -> tensors`` (a pure function of Python values) cached,
+    built with real CPU tensors and moved to ``device``, so that it works on ``meta`` and
+    under ``FakeTensorMode``, and ``torch.compile`` takes its result as constants of the
+    graph instead of tracing (and breaking on) the ``nonzero`` and boolean indexing inside."""
+    on_cpu = functools.lru_cache(maxsize=64)(build)
+
+    @functools.lru_cache(maxsize=64)
+    def on_device(layout: Layout, rest: tuple, device: torch.device) -> tuple[torch.Tensor, ...]:
+        return tuple(t.to(device) for t in on_cpu(layout, *rest))
+
+    @torch.compiler.assume_constant_result
+    def constant(fields: tuple, rest: tuple, device: torch.device) -> tuple[torch.Tensor, ...]:
+        # Plain values only: dynamo runs this at trace time and cannot rebuild a Layout for it.
+        fake_mode = torch._guards.detect_fake_mode()
+        with unset_fake_temporarily():
+            out = on_device(Layout(*fields), rest, device)
+        if fake_mode is not None and not torch.compiler.is_compiling():
+            return tuple(fake_mode.from_tensor(t) for t in out)
+        return out
+
+    @functools.wraps(build)
+    def call(layout: Layout, *rest: Any, device: torch.device | str = "cpu") -> tuple[torch.Tensor, ...]:
+        fields = (layout.batch, layout.frames, layout.grid, layout.specials, layout.frame_offset)
+        return constant(fields, rest, torch.device(device))
+
+    return call
+
+
 def select_tokens(
     layout: Layout,
     strides: tuple[int, int],
@@ -129,72 +158,48 @@ def select_tokens(
     device: torch.device | str = "cpu",
     seed: int = 0,
 ) -> Selection:
-    """The kept/dropped split of ``layout`` under ``rule``; cached, so callers must not modify it.
-    Data-dependent rules (:func:`prepare_tokens`) start from the grid split.
-
-    The split depends only on Python values, so it is built on the CPU with real tensors
-    and moved to ``device``: it works on ``meta`` and under ``FakeTensorMode``, and
-    ``torch.compile`` takes it as a constant of the graph instead of tracing (and breaking
-    on) its ``nonzero``.
-    """
+    """The kept/dropped split of ``layout`` under ``rule``, built once per layout and device
+    (callers must not modify it). Data-dependent rules (:func:`prepare_tokens`) start from
+    the grid split."""
     if rule not in selection_rules():
         raise ValueError(f"selection must be one of {', '.join(map(repr, selection_rules()))}; got {rule!r}")
-    kept, dropped = _constant_split(
-        layout.batch, layout.frames, layout.grid, layout.specials, layout.frame_offset,
-        tuple(strides), tuple(whole_frames), rule, torch.device(device), seed,
-    )
+    kept, dropped = _split(layout, tuple(strides), tuple(whole_frames), rule, seed, device=device)
     return Selection(kept=kept, dropped=dropped)
 
 
-@torch.compiler.assume_constant_result
-def _constant_split(batch, frames, grid, specials, frame_offset, strides, whole_frames, rule, device, seed):
-    # Primitive arguments: dynamo calls this at trace time and cannot rebuild a Layout for it.
-    fake_mode = torch._guards.detect_fake_mode()
-    with unset_fake_temporarily():
-        kept, dropped = _split_on(Layout(batch, frames, grid, specials, frame_offset), strides, whole_frames, rule, device, seed)
-    if fake_mode is not None and not torch.compiler.is_compiling():
-        return fake_mode.from_tensor(kept), fake_mode.from_tensor(dropped)
-    return kept, dropped
-
-
-@functools.lru_cache(maxsize=64)
-def _split_on(layout, strides, whole_frames, rule, device, seed) -> tuple[torch.Tensor, torch.Tensor]:
-    kept, dropped = _split(layout, strides, whole_frames, rule, seed)
-    return kept.to(device), dropped.to(device)
-
-
-@functools.lru_cache(maxsize=64)
-def _split(layout, strides, whole_frames, rule, seed) -> tuple[torch.Tensor, torch.Tensor]:
+@layout_constant
+def _split(layout: Layout, strides, whole_frames, rule, seed) -> tuple[torch.Tensor, torch.Tensor]:
     make = _RULES.get(rule, grid_keep_mask)
     keep = make(layout, strides, whole_frames, torch.device("cpu"), seed=seed).reshape(-1)
     return keep.nonzero().squeeze(1), ~keep
 
 
-def _windows(layout: Layout, strides: tuple[int, int], whole_frames: tuple[int, ...], device: torch.device):
-    """For the patches of subsampled frames: token index ``[M]``, window id ``[M]`` and the
-    token index of each window's grid (first) patch ``[W]``."""
+@layout_constant
+def _windows(layout: Layout, strides: tuple[int, int], whole_frames: tuple[int, ...]):
+    """For the patches of subsampled frames: token index ``[M]``, window id ``[M]``, the
+    token index of each window's grid (first) patch ``[W]`` and its patch count ``[W]``."""
     n_h, n_w = layout.grid
     s_h, s_w = strides
     per_frame = layout.tokens_per_frame
     cols = -(-n_w // s_w)
     windows_per_frame = -(-n_h // s_h) * cols
     whole = set(_whole_frames(layout, whole_frames))
-    frames = torch.tensor([f for f in range(layout.frames) if f not in whole], dtype=torch.long, device=device)
-    cell = torch.arange(n_h * n_w, device=device)
+    frames = torch.tensor([f for f in range(layout.frames) if f not in whole], dtype=torch.long)
+    cell = torch.arange(n_h * n_w)
     r, c = cell // n_w, cell % n_w
     window_in_frame = (r // s_h) * cols + c // s_w
     token = (frames[:, None] * per_frame + layout.specials + cell).reshape(-1)
-    window = (torch.arange(len(frames), device=device)[:, None] * windows_per_frame + window_in_frame).reshape(-1)
+    window = (torch.arange(len(frames))[:, None] * windows_per_frame + window_in_frame).reshape(-1)
     first = ((r % s_h == 0) & (c % s_w == 0)).expand(len(frames), -1).reshape(-1)
-    grid_token = torch.empty(len(frames) * windows_per_frame, dtype=torch.long, device=device)
+    grid_token = torch.empty(len(frames) * windows_per_frame, dtype=torch.long)
     grid_token[window[first]] = token[first]
-    return token, window, grid_token
+    return token, window, grid_token, torch.bincount(window, minlength=len(grid_token))
 
 
 def _norm_permutation(k: torch.Tensor, layout, strides, whole_frames, highest: bool):
     """Per scene, the permutation of tokens that swaps each window's highest- (lowest-) norm
     key into the window's grid position."""
-    token, window, grid_token = _windows(layout, strides, whole_frames, k.device)
+    token, window, grid_token, _ = _windows(layout, tuple(strides), tuple(whole_frames), device=k.device)
     score = k[:, :, token].float().pow(2).sum(dim=(1, 3))  # [B, M]: squared key norm over heads
     score = score if highest else -score
     best = torch.full((k.shape[0], len(grid_token)), float("-inf"), device=k.device)
@@ -227,14 +232,12 @@ def _norm_rule(highest: bool):
 
 def _cell_mean(q, k, v, layout, strides, whole_frames):
     """Each window's grid position holds the mean key and value of the window."""
-    token, window, grid_token = _windows(layout, strides, whole_frames, k.device)
-
-    counts = torch.bincount(window, minlength=len(grid_token))[:, None]
+    token, window, grid_token, counts = _windows(layout, tuple(strides), tuple(whole_frames), device=k.device)
 
     def pooled(t):
         sums = torch.zeros(t.shape[0], t.shape[1], len(grid_token), t.shape[3], dtype=t.dtype, device=t.device)
         out = t.clone()
-        out[:, :, grid_token] = sums.index_add_(2, window, t[:, :, token]) / counts.to(t.dtype)
+        out[:, :, grid_token] = sums.index_add_(2, window, t[:, :, token]) / counts[:, None].to(t.dtype)
         return out
 
     return q, pooled(k), pooled(v), lambda out: out

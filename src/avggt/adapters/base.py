@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect
+import operator
 from typing import Any, Callable
 
 import torch
@@ -100,6 +101,10 @@ class FamilyAdapter:
         """The layout and device of one call of the entry method."""
         raise NotImplementedError
 
+    def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
+        """Further modules to class-swap (with these mixins) for ``config``, beyond the global layers."""
+        return []
+
     def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
         """Run the entry method; a family may run a leaner equivalent (see ``keep_intermediates``)."""
         return method(*args, **kwargs)
@@ -122,6 +127,9 @@ class FamilyAdapter:
                 f"image size {height}x{width} is not a multiple of the patch size {patch}; "
                 f"resize the images so both sides are multiples of {patch} (for example 518x392)"
             )
+        # operator.index specialises torch.compile's symbolic sizes: the layout is a constant
+        # of the graph, so with dynamic shapes too a new shape compiles once, without a break.
+        batch, frames, height, width = map(operator.index, (batch, frames, height, width))
         return Layout(batch=batch, frames=frames, grid=(height // patch, width // patch), specials=specials)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from typing import Any, Callable
 
 import torch
@@ -15,7 +16,28 @@ DPT_LAYERS = (4, 11, 17, 23)
 
 
 class _Embedded(Exception):
-    """Raised by a pre-hook on the first trunk block once upstream has built the tokens."""
+    """Raised by the first trunk block once upstream's forward has built the tokens."""
+
+
+class _TrunkInput(threading.local):
+    def __init__(self) -> None:  # per thread, so compiled guards on the attribute hold
+        self.wanted: dict[str, Any] | None = None
+
+
+_TRUNK_INPUT = _TrunkInput()
+
+
+class _TrunkStart:
+    """On the first trunk block: during a trimmed forward, take the tokens and positions
+    upstream built and stop its forward there (a class swap rather than a hook, since
+    ``torch.compile`` cannot trace registering a hook inside a forward)."""
+
+    def forward(self, x, *args, **kwargs):
+        wanted = _TRUNK_INPUT.wanted
+        if wanted is None:
+            return super().forward(x, *args, **kwargs)
+        wanted["tokens"], wanted["pos"] = x, kwargs.get("pos", args[0] if args else None)
+        raise _Embedded
 
 
 def _is_aggregator(module: nn.Module) -> bool:
@@ -66,6 +88,13 @@ class VGGTAdapter(FamilyAdapter):
         read = [set(m.intermediate_layer_idx) for m in self.model.modules() if id(m) not in trunk and hasattr(m, "intermediate_layer_idx")]
         return (set().union(*read) if read else set(DPT_LAYERS)) | {len(entry.global_blocks) - 1}
 
+    def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
+        if config.keep_intermediates != "heads":
+            return []
+        agg = self.entry()
+        first = {"frame": agg.frame_blocks[0], "global": agg.global_blocks[0]}[agg.aa_order[0]]
+        return [(first, _TrunkStart)]
+
     def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
         entry = self.entry()
         if config.keep_intermediates != "heads" or entry.training:
@@ -75,25 +104,18 @@ class VGGTAdapter(FamilyAdapter):
     def _trimmed_forward(self, method, args, kwargs, keep: set[int]) -> tuple[list[torch.Tensor | None], int]:
         """Upstream's aggregator, keeping only the outputs in ``keep`` (``None`` elsewhere).
 
-        Upstream's own forward builds the tokens and positions; a pre-hook on the first
-        block takes them and stops it there, and the block loop runs here.
+        Upstream's own forward builds the tokens and positions; the first block takes them
+        and stops it there (:class:`_TrunkStart`), and the block loop runs here.
         """
         agg = self.entry()
         captured: dict[str, Any] = {}
-
-        def grab(module, hook_args, hook_kwargs):
-            captured["tokens"] = hook_args[0]
-            captured["pos"] = hook_kwargs.get("pos", hook_args[1] if len(hook_args) > 1 else None)
-            raise _Embedded
-
-        first = {"frame": agg.frame_blocks[0], "global": agg.global_blocks[0]}[agg.aa_order[0]]
-        handle = first.register_forward_pre_hook(grab, with_kwargs=True)
+        _TRUNK_INPUT.wanted = captured
         try:
             method(*args, **kwargs)
         except _Embedded:
             pass
         finally:
-            handle.remove()
+            _TRUNK_INPUT.wanted = None
         tokens, pos = captured["tokens"], captured["pos"]
         images = args[0] if args else kwargs["images"]
         B, S = images.shape[:2]

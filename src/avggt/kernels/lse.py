@@ -11,8 +11,17 @@ from __future__ import annotations
 import importlib.util
 
 import torch
+from torch.utils import flop_counter
 
 _HALF = (torch.float16, torch.bfloat16)
+_HAS_FLASH_ATTN = importlib.util.find_spec("flash_attn") is not None  # once: dynamo cannot trace find_spec
+
+_CPU_FLASH = getattr(torch.ops.aten, "_scaled_dot_product_flash_attention_for_cpu", None)
+if _CPU_FLASH is not None and _CPU_FLASH not in flop_counter.flop_registry:
+    # Older PyTorch counts no FLOPs for its CPU flash kernel; count it as the CUDA ones are.
+    @flop_counter.register_flop_formula(_CPU_FLASH)
+    def _cpu_flash_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+        return flop_counter.sdpa_flop_count(query_shape, key_shape, value_shape)
 
 
 class BackendUnavailable(ValueError):
@@ -24,8 +33,9 @@ def _aten(name: str):
 
 
 def sdpa_support(device: torch.device, dtype: torch.dtype) -> str | None:
-    """``None`` if the ``sdpa`` backend can run, else the reason it cannot."""
-    if device.type == "cpu":
+    """``None`` if the ``sdpa`` backend can run, else the reason it cannot. On ``meta``
+    (planning a run without data) it runs the CPU op's meta kernel, which counts the same FLOPs."""
+    if device.type in ("cpu", "meta"):
         return None if _aten("_scaled_dot_product_flash_attention_for_cpu") else "this PyTorch has no CPU flash-attention op"
     if device.type == "cuda":
         if dtype == torch.float64:
@@ -37,7 +47,7 @@ def sdpa_support(device: torch.device, dtype: torch.dtype) -> str | None:
 
 
 def flash_attn_support(device: torch.device, dtype: torch.dtype) -> str | None:
-    if importlib.util.find_spec("flash_attn") is None:
+    if not _HAS_FLASH_ATTN:
         return "the flash_attn package is not installed"
     if device.type != "cuda" or dtype not in _HALF:
         return f"flash_attn needs CUDA tensors in float16 or bfloat16, got {device.type} {dtype}"
@@ -45,7 +55,7 @@ def flash_attn_support(device: torch.device, dtype: torch.dtype) -> str | None:
 
 
 def sdpa_with_lse(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
-    if q.device.type == "cpu":
+    if q.device.type in ("cpu", "meta"):
         return _aten("_scaled_dot_product_flash_attention_for_cpu")(q, k, v, 0.0, False, scale=scale)
     use_flash = q.dtype in _HALF and q.shape[-1] <= 256 and torch.backends.cuda.flash_sdp_enabled()
     if use_flash and _aten("_scaled_dot_product_flash_attention") is not None:
