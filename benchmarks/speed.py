@@ -9,13 +9,16 @@ FLOP-predicted speedup vs frames.
 
     python benchmarks/speed.py                                   # CPU defaults (width 256)
     python benchmarks/speed.py --full --frames 32 --methods original sigma4 sigma4-reference
+    python benchmarks/speed.py --compile --methods original sigma4      # eager and torch.compile'd, in turns
+
+"speedup" is over the original run the same way (eager or compiled); "vs eager original"
+is over the eager original.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 from pathlib import Path
@@ -26,7 +29,8 @@ from common import METHOD_HELP, Method, build_trunk, trunk_call  # noqa: E402
 
 from avggt.bench import format_table, write_rows  # noqa: E402
 
-COLUMNS = ["family", "frames", "method", "seconds", "GFLOPs", "speedup", "FLOP-predicted", "efficiency", "peak MB", "forward MB"]
+COLUMNS = ["family", "frames", "method", "seconds", "GFLOPs", "speedup", "FLOP-predicted", "efficiency", "vs eager original",
+           "peak MB", "forward MB"]
 
 
 def _setup(spec: dict):
@@ -38,12 +42,31 @@ def _setup(spec: dict):
 
 def timing_worker(spec: dict) -> dict:
     """Every method's FLOPs and median time, the methods timed in turns over ``repeats``
-    rounds (:func:`avggt.bench.measure_in_turns`) so a slow spell hits them alike."""
+    rounds (:func:`avggt.bench.measure_in_turns`) so a slow spell hits them alike. With
+    ``compile``, each method also runs ``torch.compile``d (``dynamic=False``), compiled once
+    before the rounds, as "<method>+compile"."""
+    import torch
+
     from avggt.bench import measure_in_turns
 
     model, call = _setup(spec)
     setups = {name: (lambda m=Method.parse(name): m.apply(model)) for name in spec["methods"]}
-    found = measure_in_turns(setups, call, spec["repeats"], spec["device"])
+    calls = {}
+    if spec.get("compile"):
+        compiled = torch.compile(call, backend=spec["compile_backend"], dynamic=False)
+        warm: set[str] = set()
+
+        def compiled_setup(name: str) -> None:
+            Method.parse(name).apply(model)
+            if name not in warm:
+                with torch.no_grad():
+                    compiled()  # compiles this method's graph outside the timed rounds
+                warm.add(name)
+
+        for name in spec["methods"]:
+            setups[f"{name}+compile"] = lambda n=name: compiled_setup(n)
+            calls[f"{name}+compile"] = compiled
+    found = measure_in_turns(setups, call, spec["repeats"], spec["device"], calls=calls)
     return {name: {"seconds": m.seconds, "flops": m.flops} for name, m in found.items()}
 
 
@@ -52,16 +75,18 @@ def memory_worker(spec: dict) -> dict:
     ``max_memory_allocated``, else the process's peak RSS and its growth during the forward."""
     import torch
 
+    from avggt.bench import peak_rss_bytes
+
     model, call = _setup(spec)
     Method.parse(spec["method"]).apply(model)
     cuda = torch.device(spec["device"]).type == "cuda"
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    before = peak_rss_bytes() / 2**20
     with torch.no_grad():
         call()
     if cuda:
         peak = torch.cuda.max_memory_allocated(spec["device"]) / 2**20
         return {"peak MB": peak, "forward MB": peak}
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak = peak_rss_bytes() / 2**20
     return {"peak MB": peak, "forward MB": peak - before}
 
 
@@ -115,6 +140,8 @@ def main(argv=None) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--repeats", type=int, default=3, help="timing rounds (each times every method once)")
     p.add_argument("--no-memory", action="store_true", help="skip the per-method peak-memory runs")
+    p.add_argument("--compile", action="store_true", help="also time each method torch.compile'd (dynamic=False), in the same turns")
+    p.add_argument("--compile-backend", default="inductor", help="torch.compile backend for --compile (default inductor)")
     p.add_argument("--out", default="benchmarks/results")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -134,14 +161,17 @@ def main(argv=None) -> None:
         for frames in args.frames:
             spec = dict(family=family, frames=frames, size=args.size, width=args.width, heads=args.heads,
                         dtype=args.dtype, device=args.device)
-            timing = run_worker("timing", {**spec, "methods": usable, "repeats": args.repeats})
-            base = timing["original"]
-            for method in usable:
-                memory = {} if args.no_memory else run_worker("memory", {**spec, "method": method})
+            timing = run_worker("timing", {**spec, "methods": usable, "repeats": args.repeats, "compile": args.compile,
+                                          "compile_backend": args.compile_backend})
+            for method in timing:
+                base = timing["original+compile" if method.endswith("+compile") else "original"]
+                eager = method.removesuffix("+compile")
+                memory = {} if args.no_memory or eager != method else run_worker("memory", {**spec, "method": method})
                 t = timing[method]
                 row = {"family": family, "frames": frames, "method": method, "seconds": t["seconds"],
                        "GFLOPs": t["flops"] / 1e9, "speedup": base["seconds"] / t["seconds"],
-                       "FLOP-predicted": base["flops"] / t["flops"], **memory}
+                       "FLOP-predicted": base["flops"] / t["flops"], "vs eager original": timing["original"]["seconds"] / t["seconds"],
+                       **memory}
                 row["efficiency"] = row["speedup"] / row["FLOP-predicted"]
                 rows.append(row)
                 print(format_table([row], COLUMNS).splitlines()[-1], flush=True)

@@ -29,6 +29,14 @@ def test_speed_benchmark(tmp_path):
     assert all(float(r["peak MB"]) > 0 for r in rows) and (tmp_path / "speed.png").stat().st_size > 1000
 
 
+def test_speed_benchmark_compiled_beside_eager(tmp_path):
+    run("speed.py", "--families", "pi3", "--frames", 2, "--size", 28, "--width", 32, "--heads", 2, "--repeats", 1,
+        "--methods", "original", "sigma4", "--compile", "--compile-backend", "eager", "--no-memory", "--out", tmp_path)
+    rows = list(csv.DictReader(open(tmp_path / "speed.csv")))
+    assert [r["method"] for r in rows] == ["original", "sigma4", "original+compile", "sigma4+compile"]
+    assert rows[2]["GFLOPs"] == rows[0]["GFLOPs"] and float(rows[2]["speedup"]) == 1 and float(rows[3]["vs eager original"]) > 0
+
+
 def test_gpu_check_smoke_on_cpu():
     out = run("gpu_check.py", "--smoke")
     final_table = out.split("kernel check PASS")[1]

@@ -5,12 +5,15 @@ from __future__ import annotations
 import csv
 import statistics
 import time
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import torch
 from torch.utils import flop_counter
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_leaves
 
 @dataclass
 class Measurement:
@@ -21,6 +24,58 @@ class Measurement:
     flops: int
     output: Any
     peak_bytes: int | None = None
+
+
+class PeakMemory(TorchDispatchMode):
+    """Bytes of the tensor storages created while active that are still alive (a weak
+    reference sees each one freed), and ``peak``, the most alive at once: the activation
+    memory of a forward, weights and inputs made before it left out. Runs on real, meta
+    and fake tensors alike, so a forward on fake tensors predicts a real one's memory.
+    Only op outputs are seen, not a kernel's internal workspace.
+
+    torch's ``MemTracker`` (``torch.distributed._tools``) rescans every live tensor at each
+    op, about 10 s for one forward of a full-size VGGT where this takes under 1 s, and
+    counts the output of CPU scaled-dot-product attention twice (a real run allocates it
+    once: measured with the peak RSS).
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.current = self.peak = 0
+        self._live: dict[int, int] = {}
+
+    def _free(self, key: int) -> None:
+        self.current -= self._live.pop(key)
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        # A view (of a weight, say) or an in-place result shares an input's storage: nothing new.
+        shared = {id(t.untyped_storage()) for t in tree_leaves((args, kwargs)) if isinstance(t, torch.Tensor)}
+        for t in tree_leaves(out):
+            if isinstance(t, torch.Tensor):
+                storage = t.untyped_storage()
+                if id(storage) not in self._live and id(storage) not in shared:
+                    self._live[id(storage)] = storage.nbytes()
+                    self.current += storage.nbytes()
+                    weakref.finalize(storage, self._free, id(storage))
+        self.peak = max(self.peak, self.current)
+        return out
+
+
+def peak_rss_bytes() -> int:
+    """This process's peak resident memory. Linux's ``VmHWM`` where it exists: unlike
+    ``getrusage``'s ``ru_maxrss``, which a process started by ``exec`` inherits from the
+    process that forked it, it counts only this process's own memory."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
 def synchronize(device: torch.device | str | None) -> None:
@@ -60,21 +115,24 @@ def measure_in_turns(
     repeats: int = 1,
     device: torch.device | str | None = None,
     on_step: Callable[[], Any] | None = None,
+    calls: dict[str, Callable[[], Any]] | None = None,
 ) -> dict[str, Measurement]:
     """Compare settings of one model fairly: each setup (run before each of its calls) once
     under the FLOP counter (untimed: the counter changes which kernels run), then ``repeats``
     timed rounds in which the setups take turns, so that a drift of a shared machine's speed
-    hits them alike. Median seconds per setup; ``on_step`` is called after every call."""
+    hits them alike. ``calls`` may give a setup its own callable in place of ``call`` (a
+    compiled model, say). Median seconds per setup; ``on_step`` is called after every call."""
     flops, outputs, times = {}, {}, {name: [] for name in setups}
     for round_ in range(1 + repeats):
         for name, setup in setups.items():
             setup()
+            run = (calls or {}).get(name, call)
             if round_ == 0:
-                flops[name], outputs[name] = count_flops(call)
+                flops[name], outputs[name] = count_flops(run)
             else:
                 synchronize(device)
                 start = time.perf_counter()
-                call()
+                run()
                 synchronize(device)
                 times[name].append(time.perf_counter() - start)
             if on_step is not None:

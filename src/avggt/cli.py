@@ -157,6 +157,22 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _plan(args: argparse.Namespace) -> int:
+    from .bench import write_rows
+    from .plan import plan
+
+    rows = plan(args.model, args.frames, args.size, args.sigmas, args.dtype, args.gpu, args.tflops, args.mem_gb, args.efficiency)
+    first = rows[0]
+    print(f"{args.model} at {args.size}, {args.dtype} (weights fp32, autocast), {first['gpu']}; model: {first['source']}")
+    print("TFLOPs as torch's FlopCounterMode counts them; TMACs: multiply-adds (fvcore-style, what papers quote), half of it")
+    print(format_table(rows, ["setting", "frames", "TFLOPs", "TMACs", "FLOP speedup", "memory GB", "seconds", "fits"]))
+    largest = {r["setting"]: r["max frames"] for r in rows}
+    print(format_table([{"setting": k, "largest frame count that fits": v} for k, v in largest.items()]))
+    if args.out:
+        print("wrote " + ", ".join(map(str, write_rows(rows, args.out))))
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     top = argparse.ArgumentParser(prog="avggt", description="AVGGT: faster VGGT / pi3 inference, patched in place.")
     sub = top.add_subparsers(dest="command", required=True)
@@ -191,6 +207,21 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", default="eval", help="writes OUT.csv, OUT.md and OUT.json (default eval)")
     _model_arguments(ev)
     ev.set_defaults(func=_eval)
+
+    from .plan import EFFICIENCY, GPUS
+
+    pl = sub.add_parser("plan", help="FLOPs, peak memory, time and the largest frame count that fits, before a run (no weights, no GPU)")
+    pl.add_argument("--model", default="vggt", choices=["vggt", "pi3", "pi3x"])
+    pl.add_argument("--frames", type=int, nargs="+", default=[300, 800, 2000], help="frame counts (default 300 800 2000)")
+    pl.add_argument("--size", default="518x392", help="image WIDTHxHEIGHT, multiples of 14 (default 518x392)")
+    pl.add_argument("--sigmas", type=int, nargs="+", default=[2, 4, 9], help="AVGGT sigmas to plan beside the original (default 2 4 9)")
+    pl.add_argument("--dtype", default="bf16", choices=["bf16", "fp16", "fp32"])
+    pl.add_argument("--gpu", default="h100", choices=sorted(GPUS), help="the card (default h100); --tflops / --mem-gb override it")
+    pl.add_argument("--tflops", type=float, default=None, help="the card's dense peak TFLOPs in --dtype")
+    pl.add_argument("--mem-gb", type=float, default=None, help="the card's memory in GB")
+    pl.add_argument("--efficiency", type=float, default=EFFICIENCY, help=f"share of the peak a forward reaches (default {EFFICIENCY})")
+    pl.add_argument("--out", default=None, help="also write OUT.csv and OUT.md")
+    pl.set_defaults(func=_plan)
 
     an = sub.add_parser("analyze", help="per-layer attention statistics, rotation test, suggested t_early, ablation sweeps")
     an.add_argument("--images", required=True, help="a folder of images or a glob pattern (a few frames)")

@@ -123,3 +123,38 @@ class RopeBlock(nn.Module):
     def _run(self, x: torch.Tensor, **attn_kwargs) -> torch.Tensor:
         x = x + self.ls1(self.attn(self.norm1(x), **attn_kwargs))
         return x + self.ls2(self.mlp(self.norm2(x)))
+
+
+class EncoderAttention(RopeAttention):
+    """Plain self-attention with q/k norm and no RoPE, as in the DINOv2 encoders."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, N, _ = x.shape
+        q, k, v = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        return self._attend(self.q_norm(q), self.k_norm(k), v, None)
+
+
+class EncoderBlock(RopeBlock):
+    def __init__(self, dim: int, num_heads: int, init_values: float = 1.0) -> None:
+        super().__init__(dim, num_heads, EncoderAttention(dim, num_heads, None), 4.0, init_values)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self._run(x)
+
+
+class PatchEncoder(nn.Module):
+    """Stands in for DINOv2: conv patches and ``depth`` plain blocks (24 at ViT-L's size for
+    planning); a dict when ``is_training``, as upstream's encoders return."""
+
+    def __init__(self, patch_size: int, embed_dim: int, num_heads: int, depth: int = 1) -> None:
+        super().__init__()
+        self.patch_embed = PatchEmbed(patch_size, embed_dim)
+        self.blocks = nn.ModuleList([EncoderBlock(embed_dim, num_heads) for _ in range(depth)])
+        self.norm = nn.LayerNorm(embed_dim)
+
+    def forward(self, x: torch.Tensor, is_training: bool = False):
+        tokens = self.patch_embed(x)
+        for blk in self.blocks:
+            tokens = blk(tokens)
+        tokens = self.norm(tokens)
+        return {"x_norm_patchtokens": tokens} if is_training else tokens

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import PatchEmbed, PositionGetter, RoPE2D, RopeAttention, RopeBlock, special_positions
+from .layers import PatchEncoder, PositionGetter, RoPE2D, RopeAttention, RopeBlock, special_positions
 
 
 class FlashAttentionRope(RopeAttention):
@@ -30,21 +30,20 @@ class BlockRope(RopeBlock):
         return self._run(x, xpos=xpos)
 
 
-class PatchEncoder(nn.Module):
-    """Stands in for DINOv2: conv patches, one plain block; a dict when ``is_training``."""
+class TransformerDecoder(nn.Module):
+    """A per-frame head decoder as pi3's: project, ``depth`` RoPE blocks, project out."""
 
-    def __init__(self, patch_size: int, embed_dim: int, num_heads: int) -> None:
+    def __init__(self, in_dim: int, dim: int, num_heads: int, depth: int, out_dim: int, rope: RoPE2D) -> None:
         super().__init__()
-        self.patch_embed = PatchEmbed(patch_size, embed_dim)
-        self.blocks = nn.ModuleList([BlockRope(embed_dim, num_heads, init_values=1.0)])
-        self.norm = nn.LayerNorm(embed_dim)
+        self.projects = nn.Linear(in_dim, dim)
+        self.blocks = nn.ModuleList([BlockRope(dim, num_heads, init_values=1.0, rope=rope) for _ in range(depth)])
+        self.linear_out = nn.Linear(dim, out_dim)
 
-    def forward(self, x: torch.Tensor, is_training: bool = False):
-        tokens = self.patch_embed(x)
+    def forward(self, hidden: torch.Tensor, xpos: torch.Tensor | None = None) -> torch.Tensor:
+        hidden = self.projects(hidden)
         for blk in self.blocks:
-            tokens = blk(tokens)
-        tokens = self.norm(tokens)
-        return {"x_norm_patchtokens": tokens} if is_training else tokens
+            hidden = blk(hidden, xpos=xpos)
+        return self.linear_out(hidden)
 
 
 def _pose_from_vector(vec: torch.Tensor) -> torch.Tensor:
@@ -59,11 +58,17 @@ def _pose_from_vector(vec: torch.Tensor) -> torch.Tensor:
 
 
 class Pi3(nn.Module):
-    """``forward(imgs [B, N, 3, H, W])`` -> points, local_points, conf, camera_poses."""
+    """``forward(imgs [B, N, 3, H, W])`` -> points, local_points, conf, camera_poses.
 
-    def __init__(self, embed_dim: int = 32, num_heads: int = 2, dec_depth: int = 36, init_values: float = 0.01) -> None:
+    ``enc_depth`` encoder blocks; ``head_depth > 0`` adds upstream's point / confidence /
+    camera decoders of that many blocks before the linear heads (5 in the released model)."""
+
+    def __init__(
+        self, embed_dim: int = 32, num_heads: int = 2, dec_depth: int = 36, init_values: float = 0.01,
+        enc_depth: int = 1, head_depth: int = 0,
+    ) -> None:
         super().__init__()
-        self.encoder = PatchEncoder(14, embed_dim, num_heads)
+        self.encoder = PatchEncoder(14, embed_dim, num_heads, enc_depth)
         self.patch_size = 14
         self.pos_type = "rope100"
         self.rope = RoPE2D(100.0)
@@ -74,10 +79,14 @@ class Pi3(nn.Module):
         self.dec_embed_dim = embed_dim
         self.patch_start_idx = 5
         self.register_token = nn.Parameter(torch.randn(1, 1, 5, embed_dim) * 1e-6)
-        area = self.patch_size**2
-        self.point_head = nn.Linear(2 * embed_dim, 3 * area)
-        self.conf_head = nn.Linear(2 * embed_dim, area)
-        self.camera_head = nn.Linear(2 * embed_dim, 9)
+        area, head_in = self.patch_size**2, 2 * embed_dim
+        if head_depth:
+            for name in ("point_decoder", "conf_decoder", "camera_decoder"):
+                setattr(self, name, TransformerDecoder(head_in, embed_dim, num_heads, head_depth, embed_dim, self.rope))
+            head_in = embed_dim
+        self.point_head = nn.Linear(head_in, 3 * area)
+        self.conf_head = nn.Linear(head_in, area)
+        self.camera_head = nn.Linear(head_in, 9)
         self.register_buffer("image_mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
         self.register_buffer("image_std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
 
@@ -97,18 +106,21 @@ class Pi3(nn.Module):
                 final.append(hidden.reshape(B * N, hw, -1))
         return torch.cat(final, dim=-1), pos.reshape(B * N, hw, -1)
 
-    def _heads(self, hidden: torch.Tensor, B: int, N: int, H: int, W: int) -> dict[str, torch.Tensor]:
-        patches = hidden[:, self.patch_start_idx :]
+    def _heads(self, hidden: torch.Tensor, pos: torch.Tensor, B: int, N: int, H: int, W: int) -> dict[str, torch.Tensor]:
         h, w, p = H // self.patch_size, W // self.patch_size, self.patch_size
+
+        def patches(name: str) -> torch.Tensor:
+            decoder = getattr(self, f"{name}_decoder", None)
+            return (hidden if decoder is None else decoder(hidden, xpos=pos))[:, self.patch_start_idx :]
 
         def unpatchify(x: torch.Tensor, c: int) -> torch.Tensor:
             return x.reshape(B, N, h, w, p, p, c).permute(0, 1, 2, 4, 3, 5, 6).reshape(B, N, H, W, c)
 
-        xy, z = unpatchify(self.point_head(patches), 3).split([2, 1], dim=-1)
+        xy, z = unpatchify(self.point_head(patches("point")), 3).split([2, 1], dim=-1)
         z = z.exp()
         local_points = torch.cat([xy * z, z], dim=-1)
-        conf = unpatchify(self.conf_head(patches), 1)
-        camera_poses = _pose_from_vector(self.camera_head(patches.mean(1))).reshape(B, N, 4, 4)
+        conf = unpatchify(self.conf_head(patches("conf")), 1)
+        camera_poses = _pose_from_vector(self.camera_head(patches("camera").mean(1))).reshape(B, N, 4, 4)
         homogeneous = torch.cat([local_points, torch.ones_like(z)], dim=-1)
         points = torch.einsum("bnij,bnhwj->bnhwi", camera_poses, homogeneous)[..., :3]
         return dict(points=points, local_points=local_points, conf=conf, camera_poses=camera_poses)
@@ -117,8 +129,8 @@ class Pi3(nn.Module):
         B, N, _, H, W = imgs.shape
         x = ((imgs.reshape(B * N, 3, H, W) - self.image_mean) / self.image_std).to(self.image_mean.dtype)
         hidden = self.encoder(x, is_training=True)["x_norm_patchtokens"]
-        hidden, _ = self.decode(hidden, N, H, W)
-        return self._heads(hidden, B, N, H, W)
+        hidden, pos = self.decode(hidden, N, H, W)
+        return self._heads(hidden, pos, B, N, H, W)
 
 
 class Pi3X(Pi3):

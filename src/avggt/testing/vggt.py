@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .layers import PatchEmbed, PositionGetter, RoPE2D, RopeAttention, RopeBlock, special_positions
+from .layers import PatchEmbed, PatchEncoder, PositionGetter, RoPE2D, RopeAttention, RopeBlock, special_positions
 
 _MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
@@ -52,9 +52,11 @@ class Aggregator(nn.Module):
         aa_block_size: int = 1,
         rope_freq: float = 100.0,
         init_values: float = 0.01,
+        encoder_depth: int = 0,
     ) -> None:
         super().__init__()
-        self.patch_embed = PatchEmbed(patch_size, embed_dim)
+        # Upstream embeds with DINOv2 ViT-L; a conv alone by default, ``encoder_depth`` blocks for planning.
+        self.patch_embed = PatchEncoder(patch_size, embed_dim, num_heads, encoder_depth) if encoder_depth else PatchEmbed(patch_size, embed_dim)
         self.rope = RoPE2D(rope_freq)
         self.position_getter = PositionGetter()
         make = lambda: Block(embed_dim, num_heads, mlp_ratio, init_values, rope=self.rope)  # noqa: E731
@@ -75,7 +77,9 @@ class Aggregator(nn.Module):
         """Returns one ``[B, S, P, 2C]`` tensor per frame/global pair and ``patch_start_idx``."""
         B, S, _, H, W = images.shape
         x = ((images - self._resnet_mean) / self._resnet_std).reshape(B * S, 3, H, W)
-        patches = self.patch_embed(x.to(self.patch_embed.proj.weight.dtype))
+        patches = self.patch_embed(x.to(self.camera_token.dtype))
+        if isinstance(patches, dict):
+            patches = patches["x_norm_patchtokens"]
         tokens = torch.cat([_per_frame(self.camera_token, B, S), _per_frame(self.register_token, B, S), patches], dim=1)
         grid = self.position_getter(B * S, H // self.patch_size, W // self.patch_size, images.device)
         pos = special_positions(grid, self.patch_start_idx)
