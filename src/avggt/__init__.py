@@ -9,6 +9,7 @@ from .config import AVGGTConfig, available_configs, get_preset, sigma_to_strides
 from .eval import compare
 from .kernels import BackendUnavailable, available_backends, subsampled_attention
 from .patch import is_patched, patch_config, patch_model, unpatch_model
+from .planning import plan
 from .selection import Layout, Selection, register_selection, select_tokens
 
 __version__ = "0.1.0"
@@ -25,6 +26,7 @@ __all__ = [
     "is_patched",
     "patch_config",
     "patch_model",
+    "plan",
     "register_selection",
     "select_tokens",
     "sigma_to_strides",

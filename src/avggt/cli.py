@@ -159,7 +159,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def _plan(args: argparse.Namespace) -> int:
     from .bench import write_rows
-    from .plan import plan
+    from .planning import plan
 
     rows = plan(args.model, args.frames, args.size, args.sigmas, args.dtype, args.gpu, args.tflops, args.mem_gb, args.efficiency)
     first = rows[0]
@@ -208,7 +208,7 @@ def parser() -> argparse.ArgumentParser:
     _model_arguments(ev)
     ev.set_defaults(func=_eval)
 
-    from .plan import EFFICIENCY, GPUS
+    from .planning import EFFICIENCY, GPUS
 
     pl = sub.add_parser("plan", help="FLOPs, peak memory, time and the largest frame count that fits, before a run (no weights, no GPU)")
     pl.add_argument("--model", default="vggt", choices=["vggt", "pi3", "pi3x"])

@@ -15,7 +15,7 @@ from torch._subclasses.fake_tensor import FakeTensorMode
 import avggt
 from avggt.bench import PeakMemory, count_flops
 from avggt.cli import main
-from avggt.plan import GPUS, forward_cost, plan
+from avggt.planning import GPUS, forward_cost, plan
 from avggt.testing import build, random_images
 
 SIZE = (70, 98)
@@ -117,18 +117,18 @@ def test_plan_rows_at_the_released_size():
     assert rows[0]["source"].startswith("avggt's stand-in pi3 at the released model's size")
     for r in rows:
         assert r["TMACs"] == pytest.approx(r["TFLOPs"] / 2)
-        assert r["seconds"] == pytest.approx(r["TFLOPs"] / (GPUS["a100"].tflops["bf16"] * avggt.plan.EFFICIENCY))
+        assert r["seconds"] == pytest.approx(r["TFLOPs"] / (GPUS["a100"].tflops["bf16"] * avggt.planning.EFFICIENCY))
         assert r["fits"] == (r["memory GB"] <= 8.0)
     original, patched = rows[1], rows[3]
     assert patched["FLOP speedup"] > 1 and original["FLOP speedup"] == 1
     assert rows[1]["memory GB"] > rows[0]["memory GB"]
     # the largest count that fits, checked against the planned memory of one frame more (+3%)
     fake = FakeTensorMode()
-    model, _ = avggt.plan.planned_model("pi3", fake)
+    model, _ = avggt.planning.planned_model("pi3", fake)
     weights = sum(p.numel() * p.element_size() for p in (*model.parameters(), *model.buffers())) / 1e9
     largest = original["max frames"]
     assert largest >= 6
-    need = lambda S: weights + avggt.plan.CUDA_OVERHEAD_GB + forward_cost(model, fake, S, 518, 392, "bf16")[1] / 1e9  # noqa: E731
+    need = lambda S: weights + avggt.planning.CUDA_OVERHEAD_GB + forward_cost(model, fake, S, 518, 392, "bf16")[1] / 1e9  # noqa: E731
     assert need(largest) <= 8.0 < need(int(largest * 1.03) + 1)
 
 
