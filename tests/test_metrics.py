@@ -1,7 +1,9 @@
 """Pose and point metrics: against evo, hand-computed cases, and invariances."""
 
 import math
+import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -154,3 +156,104 @@ def test_align_point_maps_undoes_a_similarity():
     R = random_rotations(1, gen)[0]
     pred = 0.5 * gt @ R.T + 3.0
     torch.testing.assert_close(metrics.align_point_maps(pred, gt), gt)
+
+
+def nearest_by_numpy(query, points):
+    """Oracle: every distance with numpy, summed x, y, z in order as a KD-tree does."""
+    q, p = query.numpy(), points.numpy()
+    diff = q[:, None, :] - p[None]
+    dist = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2 + diff[..., 2] ** 2)
+    return dist.min(1), dist.argmin(1)
+
+
+def noisy_clouds(n=3000, m=2000, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    points = torch.rand(m, 3, generator=gen, dtype=torch.float64)
+    query = torch.cat([points[: n // 2] + 0.01 * torch.randn(n // 2, 3, generator=gen, dtype=torch.float64),
+                       torch.rand(n - n // 2, 3, generator=gen, dtype=torch.float64) * 1.2 - 0.1])
+    return query, points
+
+
+def test_kdtree_equals_brute_force_exactly():
+    query, points = noisy_clouds()
+    want_dist, want_index = nearest_by_numpy(query, points)
+    dist, index = metrics.nearest_neighbours(query, points, backend="kdtree")
+    assert np.array_equal(dist.numpy(), want_dist) and np.array_equal(index.numpy(), want_index)
+    brute_dist, brute_index = metrics.nearest_neighbours(query, points, backend="brute")
+    assert torch.equal(brute_index, index)
+    # torch's vectorised sqrt may round the last bit differently from numpy's: one ulp at most.
+    assert (brute_dist - dist).abs().max().item() <= 2 * np.finfo(np.float64).eps * dist.max().item()
+    assert metrics.nearest_neighbours(query, points)[1].equal(index)  # auto is the KD-tree
+
+
+def test_identical_clouds_give_exactly_zero_with_either_backend():
+    query, _ = noisy_clouds(seed=1)
+    for backend in ("kdtree", "brute"):
+        found = metrics.point_cloud_metrics(query, query.clone(), backend=backend)
+        assert all(found[k] == 0.0 for k in ("acc_mean", "acc_median", "comp_mean", "comp_median")), backend
+
+
+def test_point_cloud_metrics_agree_across_backends():
+    query, points = noisy_clouds(seed=2)
+    normals_q = torch.nn.functional.normalize(torch.randn(len(query), 3, dtype=torch.float64), dim=-1)
+    normals_p = torch.nn.functional.normalize(torch.randn(len(points), 3, dtype=torch.float64), dim=-1)
+    a = metrics.point_cloud_metrics(query, points, normals_q, normals_p, backend="kdtree")
+    b = metrics.point_cloud_metrics(query, points, normals_q, normals_p, backend="brute")
+    assert a.keys() == b.keys() and all(a[k] == pytest.approx(b[k], rel=1e-14) for k in a)
+    assert a["acc_mean"] > 0.005 and a["comp_mean"] > 0.005
+
+
+def test_nearest_neighbours_errors_are_clear(monkeypatch):
+    query, points = noisy_clouds(10, 10)
+    with pytest.raises(ValueError, match="backend must be one of auto, kdtree, brute"):
+        metrics.nearest_neighbours(query, points, backend="faiss")
+    bad = points.clone()
+    bad[3, 1] = float("nan")
+    with pytest.raises(ValueError, match="gt_xyz has 1 points with non-finite"):
+        metrics.point_cloud_metrics(query, bad)
+    with pytest.raises(ValueError, match="pred_xyz is an empty point cloud"):
+        metrics.point_cloud_metrics(query[:0], points)
+    monkeypatch.setitem(sys.modules, "scipy.spatial", None)  # as if scipy were not installed
+    with pytest.raises(ImportError, match=r"avggt\[metrics\]"):
+        metrics.nearest_neighbours(query, points)
+    assert metrics.nearest_neighbours(query, points, backend="brute")[0].shape == (10,)
+
+
+def surface(n=40):
+    """A curved, asymmetric height field on [0, 1]^2 as a point map [n, n, 3]: it pins all six
+    rigid degrees of freedom, so ICP has one answer."""
+    v, u = torch.meshgrid(torch.linspace(0, 1, n, dtype=torch.float64), torch.linspace(0, 1, n, dtype=torch.float64), indexing="ij")
+    return torch.stack([u, v, 0.3 * torch.sin(3 * u) + 0.2 * torch.cos(2 * v) + 0.1 * u * v], -1)
+
+
+def test_icp_undoes_a_known_rigid_offset():
+    target = surface(60).reshape(-1, 3)  # grid step 0.017: the offset below moves points by less
+    axis = torch.nn.functional.normalize(torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64), dim=0)
+    angle = math.radians(2.0)
+    skew = torch.tensor([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]], dtype=torch.float64)
+    R = torch.linalg.matrix_exp(angle * skew)
+    t = torch.tensor([0.01, -0.005, 0.0075], dtype=torch.float64)
+    source = (target - t) @ R  # the target moved by the inverse of (R, t): ICP must find (R, t)
+    transform, fit = metrics.icp(source, target, max_distance=0.1)
+    torch.testing.assert_close(transform[:3, :3], R, atol=1e-9, rtol=0)
+    torch.testing.assert_close(transform[:3, 3], t, atol=1e-9, rtol=0)
+    assert fit["fitness"] == 1.0 and fit["inlier_rmse"] < 1e-9 and 1 < fit["iterations"] < 30
+    one_round, _ = metrics.icp(source, target, max_distance=0.1, iterations=1)
+    assert (one_round[:3, 3] - t).norm() > 1e-4  # a single round is not enough: the loop matters
+    with pytest.raises(ValueError, match="no source point within max_distance=0.001"):
+        metrics.icp(source + 1.0, target, max_distance=0.001)
+
+
+def test_point_metrics_icp_refines_an_alignment_pulled_by_outliers():
+    """Nine far-off pixels pull the least-squares Sim(3) off the surface; ICP (pi3's protocol)
+    pairs by distance, ignores them beyond its threshold and moves the rest back."""
+    from avggt.eval import point_metrics
+
+    gt = surface(48)[None]
+    pred = gt.clone()
+    pred[:, :3, :3, 2] += 2.0
+    valid = torch.ones(gt.shape[:-1], dtype=torch.bool)
+    plain = point_metrics(pred, gt, valid, stride=1)
+    refined = point_metrics(pred, gt, valid, stride=1, icp_threshold=0.1)
+    assert "ICP_fitness" not in plain and refined["ICP_fitness"] == pytest.approx(1 - 9 / 48**2)
+    assert plain["Acc_med"] > 0.01 and refined["Acc_med"] < 0.6 * plain["Acc_med"], (plain["Acc_med"], refined["Acc_med"])

@@ -120,17 +120,25 @@ def ground_truth_points(scene: Scene, width: int) -> tuple[torch.Tensor, torch.T
     return torch.stack(points), torch.stack(valid)
 
 
-def point_metrics(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, stride: int = 4) -> dict[str, float]:
+def point_metrics(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, stride: int = 4,
+                  icp_threshold: float | None = None) -> dict[str, float]:
     """Accuracy, completion and normal consistency of the predicted point maps after a Sim(3)
-    alignment to the ground truth, on every ``stride``-th pixel of each axis."""
+    alignment to the ground truth, on every ``stride``-th pixel of each axis. With
+    ``icp_threshold`` (the clouds' units, pi3: 0.1 m) the alignment is then refined by rigid
+    ICP on those pixels (:func:`avggt.metrics.icp`), as pi3's evaluation does."""
     pred = pred.double().cpu()
     aligned = metrics.align_point_maps(pred, gt, valid)
-    normals_pred, normals_gt = metrics.normals_from_point_map(aligned), metrics.normals_from_point_map(gt)
     keep = valid[:, ::stride, ::stride]
     pick = lambda x: x[:, ::stride, ::stride][keep]  # noqa: E731
+    out = {}
+    if icp_threshold is not None:
+        transform, fit = metrics.icp(pick(aligned), pick(gt), icp_threshold)
+        aligned = aligned @ transform[:3, :3].T + transform[:3, 3]
+        out["ICP_fitness"] = fit["fitness"]
+    normals_pred, normals_gt = metrics.normals_from_point_map(aligned), metrics.normals_from_point_map(gt)
     found = metrics.point_cloud_metrics(pick(aligned), pick(gt), pick(normals_pred), pick(normals_gt))
     return {"Acc": found["acc_mean"], "Comp": found["comp_mean"], "NC": found["nc_mean"],
-            "Acc_med": found["acc_median"], "Comp_med": found["comp_median"], "NC_med": found["nc_median"]}
+            "Acc_med": found["acc_median"], "Comp_med": found["comp_median"], "NC_med": found["nc_median"], **out}
 
 
 @torch.no_grad()
@@ -142,11 +150,16 @@ def evaluate(
     dtype: str = "fp32",
     device: str | torch.device = "cpu",
     repeats: int = 1,
+    point_stride: int = 4,
+    icp_threshold: float | None = None,
 ) -> list[dict[str, Any]]:
     """For each scene, the original model and each configuration: pose metrics against
-    the ground-truth poses, point-map metrics where depth is given, time and FLOPs."""
+    the ground-truth poses, point-map metrics where depth is given (:func:`point_metrics`
+    with ``point_stride`` and ``icp_threshold``), time and FLOPs."""
     family = detect(model).family_of()
     configs = list(configs)
+    if any(scene.depths for scene in scenes):
+        metrics.NeighbourIndex(torch.zeros(1, 3))  # a missing scipy fails here, before any model runs
     rows = []
     for scene in scenes:
         images = load_images(scene.images, width=width).to(device)
@@ -161,7 +174,7 @@ def evaluate(
             if scene.c2w is not None and len(scene) > 1:
                 row.update(pose_metrics(m.output["camera_to_world"], scene.c2w))
             if truth is not None:
-                row.update(point_metrics(m.output["points"], *truth))
+                row.update(point_metrics(m.output["points"], *truth, point_stride, icp_threshold))
             rows.append(row)
     unpatch_model(model)
     return rows

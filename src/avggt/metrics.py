@@ -11,14 +11,19 @@ Conventions: ``w2c`` are world-to-camera and ``c2w`` camera-to-world matrices, `
   predicted camera positions to the ground truth (``evo_ape --align --correct_scale``).
 - ``rpe`` follows evo's RPE with ``delta = 1`` frame after the same alignment.
 - Point maps are compared after a Sim(3) Umeyama alignment of the predicted points to the
-  ground-truth points at the same pixels (no ICP refinement).
+  ground-truth points at the same pixels, optionally refined by rigid point-to-point ICP
+  (:func:`icp`), as pi3's multi-view reconstruction evaluation does.
+- Nearest neighbours come from a KD-tree (``scipy.spatial.cKDTree``, the ``metrics``
+  extra); ``backend="brute"`` is the exact quadratic reference.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 _EPS = 1e-12
+NEIGHBOUR_BACKENDS = ("auto", "kdtree", "brute")
 
 
 def _as_4x4(pose: torch.Tensor) -> torch.Tensor:
@@ -129,19 +134,70 @@ def normals_from_point_map(points: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.normalize(torch.cross(du, dv, dim=-1), dim=-1)
 
 
-def nearest_neighbours(query: torch.Tensor, points: torch.Tensor, chunk: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
-    """Distance to, and index of, the nearest of ``points [M, 3]`` for each of ``query [N, 3]``.
+def _cloud(points: torch.Tensor, name: str) -> torch.Tensor:
+    points = torch.as_tensor(points, dtype=torch.float64).reshape(-1, 3)
+    if len(points) == 0:
+        raise ValueError(f"{name} is an empty point cloud")
+    if not torch.isfinite(points).all():
+        bad = int((~torch.isfinite(points)).any(-1).sum())
+        raise ValueError(f"{name} has {bad} points with non-finite coordinates; drop them first")
+    return points
 
-    Brute force in chunks of ``chunk`` queries with ``torch.cdist`` on the tensors' device:
-    no extra dependency, runs on the GPU next to the model, memory ``chunk x M``. For
-    millions of points on a CPU a KD-tree (``scipy.spatial.cKDTree``) would be faster.
+
+def _cKDTree():
+    try:
+        from scipy.spatial import cKDTree
+    except ImportError:
+        raise ImportError(
+            "nearest neighbours use scipy's KD-tree: pip install 'avggt[metrics]' "
+            "(backend='brute' needs nothing but is quadratic: minutes at 100k points a side)"
+        ) from None
+    return cKDTree
+
+
+class NeighbourIndex:
+    """Nearest-neighbour search in a fixed cloud ``points [M, 3]``: built once, queried
+    many times (ICP queries the same target every round).
+
+    ``backend``: ``"kdtree"`` (``scipy.spatial.cKDTree`` on the CPU, all cores),
+    ``"brute"`` (every distance, in chunks on the tensors' device: the exact reference,
+    quadratic) or ``"auto"`` (the KD-tree; no GPU timing has shown brute force faster).
     """
-    dists, index = [], []
-    for start in range(0, len(query), chunk):
-        d, i = torch.cdist(query[start : start + chunk], points).min(dim=1)
-        dists.append(d)
-        index.append(i)
-    return torch.cat(dists), torch.cat(index)
+
+    def __init__(self, points: torch.Tensor, backend: str = "auto"):
+        if backend not in NEIGHBOUR_BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(NEIGHBOUR_BACKENDS)}; got {backend!r}")
+        self.backend = "kdtree" if backend == "auto" else backend
+        self.points = _cloud(points, "points")
+        if self.backend == "kdtree":
+            self._tree = _cKDTree()(self.points.cpu().numpy())
+
+    def query(self, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Distance to, and index of, the nearest indexed point for each of ``query [N, 3]``
+        (float64 and int64, on the query's device)."""
+        device = torch.as_tensor(query).device
+        query = _cloud(query, "query")
+        if self.backend == "kdtree":
+            dist, index = self._tree.query(query.cpu().numpy(), workers=-1)
+            return torch.from_numpy(dist).to(device), torch.from_numpy(index.astype(np.int64)).to(device)
+        points = self.points.to(query.device)
+        rows = max(1, 2**22 // len(points))  # bounds the [rows, M] block of squared distances
+        dists, index = [], []
+        for start in range(0, len(query), rows):
+            q = query[start : start + rows]
+            squared = (q[:, None, 0] - points[None, :, 0]).square_()
+            squared += (q[:, None, 1] - points[None, :, 1]).square_()
+            squared += (q[:, None, 2] - points[None, :, 2]).square_()
+            d, i = squared.min(dim=1)
+            dists.append(d.sqrt_())
+            index.append(i)
+        return torch.cat(dists).to(device), torch.cat(index).to(device)
+
+
+def nearest_neighbours(query: torch.Tensor, points: torch.Tensor, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+    """Distance to, and index of, the nearest of ``points [M, 3]`` for each of ``query [N, 3]``
+    (see :class:`NeighbourIndex` for the backends)."""
+    return NeighbourIndex(points, backend).query(query)
 
 
 def point_cloud_metrics(
@@ -149,14 +205,16 @@ def point_cloud_metrics(
     gt_xyz: torch.Tensor,
     pred_normals: torch.Tensor | None = None,
     gt_normals: torch.Tensor | None = None,
+    backend: str = "auto",
 ) -> dict[str, float]:
     """Accuracy (pred -> gt nearest distance), completion (gt -> pred) and, given normals,
     normal consistency ``|n_pred . n_gt|`` of nearest pairs averaged over both directions;
-    means and medians. Clouds are ``[N, 3]`` and ``[M, 3]`` (already aligned)."""
-    pred = torch.as_tensor(pred_xyz, dtype=torch.float64).reshape(-1, 3)
-    gt = torch.as_tensor(gt_xyz, dtype=torch.float64).reshape(-1, 3).to(pred.device)
-    acc, to_gt = nearest_neighbours(pred, gt)
-    comp, to_pred = nearest_neighbours(gt, pred)
+    means and medians. Clouds are ``[N, 3]`` and ``[M, 3]`` (already aligned); nearest
+    neighbours from ``backend`` (:class:`NeighbourIndex`)."""
+    pred = _cloud(pred_xyz, "pred_xyz")
+    gt = _cloud(gt_xyz, "gt_xyz").to(pred.device)
+    acc, to_gt = nearest_neighbours(pred, gt, backend)
+    comp, to_pred = nearest_neighbours(gt, pred, backend)
     out = {"acc_mean": acc.mean().item(), "acc_median": acc.median().item(),
            "comp_mean": comp.mean().item(), "comp_median": comp.median().item()}
     if pred_normals is not None and gt_normals is not None:
@@ -177,8 +235,53 @@ def align_point_maps(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor |
     return s * pred64 @ R.T + t
 
 
+def icp(
+    source: torch.Tensor,
+    target: torch.Tensor,
+    max_distance: float,
+    iterations: int = 30,
+    tolerance: float = 1e-6,
+    backend: str = "auto",
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Rigid point-to-point ICP (Besl & McKay 1992) from the identity: the ``[4, 4]``
+    transform that moves ``source [N, 3]`` onto ``target [M, 3]``, and how well it fits.
+
+    Each round pairs every moved source point with its nearest target point, keeps the
+    pairs closer than ``max_distance`` (in the clouds' units: pi3 uses 0.1 m, 100 mm on
+    DTU) and composes the rotation and translation that best map them (:func:`umeyama`
+    without scale). It stops after ``iterations`` rounds, or when the inlier share
+    (``fitness``) and the inlier RMSE both change by less than ``tolerance``: the criteria
+    and defaults of Open3D's ``registration_icp``, which pi3's evaluation calls. Runs on the
+    CPU in float64, like the KD-tree.
+    """
+    if not max_distance > 0 or iterations < 1:
+        raise ValueError(f"max_distance and iterations must be positive; got {max_distance}, {iterations}")
+    source = _cloud(source, "source").cpu()
+    index = NeighbourIndex(target, backend)
+    target = index.points.cpu()
+    transform, previous = torch.eye(4, dtype=torch.float64), None
+    for round_ in range(iterations + 1):
+        moved = source @ transform[:3, :3].T + transform[:3, 3]
+        dist, nearest = index.query(moved)
+        inlier = dist < max_distance
+        if not inlier.any():
+            raise ValueError(f"ICP found no source point within max_distance={max_distance} of the target; "
+                             "are the clouds aligned and in the same units?")
+        fit = {"fitness": inlier.double().mean().item(), "inlier_rmse": dist[inlier].square().mean().sqrt().item(),
+               "iterations": round_}
+        converged = previous is not None and (abs(fit["fitness"] - previous["fitness"]) < tolerance
+                                              and abs(fit["inlier_rmse"] - previous["inlier_rmse"]) < tolerance)
+        if converged or round_ == iterations:
+            break
+        _, R, t = umeyama(moved[inlier], target[nearest[inlier]], with_scale=False)
+        step = torch.eye(4, dtype=torch.float64)
+        step[:3, :3], step[:3, 3] = R, t
+        transform, previous = step @ transform, fit
+    return transform, fit
+
+
 __all__ = [
-    "align_point_maps", "align_trajectory", "ate", "nearest_neighbours",
+    "NeighbourIndex", "align_point_maps", "align_trajectory", "ate", "icp", "nearest_neighbours",
     "normals_from_point_map", "point_cloud_metrics", "pose_auc", "relative_pose_errors", "rotation_angle",
     "rpe", "rra", "rta", "umeyama",
 ]
