@@ -1,6 +1,7 @@
 """Dataset readers on tiny folders written here, with known poses."""
 
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -104,3 +105,48 @@ def test_sample_frames_like_the_paper():
     assert sample_frames(10, max_frames=4) == [0, 1, 2, 3]
     with pytest.raises(ValueError, match="positive"):
         sample_frames(10, stride=0)
+
+
+def write_pycolmap_model(folder, text):
+    """A model written by pycolmap itself: two camera models, three posed images, two points."""
+    import pycolmap
+
+    model = pycolmap.Reconstruction()
+    model.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=64, height=48, params=[50, 51, 32, 24], camera_id=1))
+    model.add_camera_with_trivial_rig(pycolmap.Camera(model="SIMPLE_RADIAL", width=64, height=48, params=[40, 30, 20, 0.01], camera_id=2))
+    (folder / "images").mkdir(parents=True)
+    for i in range(3):
+        image = pycolmap.Image(name=f"img{i}.png", keypoints=np.array([[10.0, 20.0]]), camera_id=1 + i % 2, image_id=i + 1)
+        model.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.linalg.inv(c2w_for(i))[:3]))
+        write_image(folder / "images" / f"img{i}.png")
+    for i, xyz in enumerate(([0.5, 0.5, 2.0], [1.0, 1.0, 3.0])):
+        track = pycolmap.Track()
+        track.add_element(i + 1, 0)
+        model.add_point3D(np.array(xyz), track, np.array([255, 0, 0], np.uint8))
+    sparse = folder / "sparse" / "0"
+    sparse.mkdir(parents=True)
+    (model.write_text if text else model.write_binary)(str(sparse))
+    return sparse
+
+
+def test_colmap_binary_and_text_models_read_alike(tmp_path):
+    read = {}
+    for text in (False, True):
+        sparse = write_pycolmap_model(tmp_path / str(text), text)
+        assert (sparse / ("images.txt" if text else "images.bin")).exists()
+        (read[text],) = load_scenes(tmp_path / str(text), "colmap")
+    for scene in read.values():
+        torch.testing.assert_close(scene.c2w, torch.from_numpy(np.stack([c2w_for(i) for i in range(3)])), atol=1e-12, rtol=0)
+        assert scene.intrinsics[0].tolist() == [[50, 0, 32], [0, 51, 24], [0, 0, 1]] and scene.intrinsics[1, 0, 0] == 40
+        assert [p.name for p in scene.images] == ["img0.png", "img1.png", "img2.png"] and all(p.exists() for p in scene.images)
+    np.testing.assert_array_equal(read[False].points, read[True].points)
+    assert sorted(map(tuple, read[False].points)) == [(0.5, 0.5, 2.0), (1.0, 1.0, 3.0)]
+
+
+def test_binary_colmap_without_pycolmap_names_the_extra(tmp_path, monkeypatch):
+    write_pycolmap_model(tmp_path, text=False)
+    monkeypatch.setitem(sys.modules, "pycolmap", None)  # as if pycolmap were not installed
+    with pytest.raises(ImportError, match=r"binary COLMAP model .* needs pycolmap: pip install 'avggt\[colmap\]'"):
+        load_scenes(tmp_path, "colmap")
+    with pytest.raises(FileNotFoundError, match="no COLMAP model"):
+        load_scenes(tmp_path / "images", "colmap")

@@ -133,37 +133,67 @@ def _colmap_intrinsic(model: str, params: list[float]) -> torch.Tensor:
     raise ValueError(f"unsupported COLMAP camera model {model!r}")
 
 
-def read_colmap(folder: Path, stride: int = 1, max_frames: int | None = None) -> list[Scene]:
-    """A COLMAP text model (``cameras.txt``, ``images.txt``, ``points3D.txt``) in ``folder``,
-    ``folder/sparse`` or ``folder/sparse/0``; images in ``folder/images`` (or ``folder``).
-    COLMAP stores world-to-camera poses (qw qx qy qz tx ty tz); they are inverted here."""
-    model_dir = next((d for d in (folder, folder / "sparse", folder / "sparse" / "0") if (d / "images.txt").exists()), None)
-    if model_dir is None:
-        raise FileNotFoundError(f"no COLMAP text model (images.txt) in {folder}, {folder / 'sparse'} or {folder / 'sparse/0'}")
+def _colmap_model_dir(folder: Path) -> Path:
+    for d in (folder, folder / "sparse", folder / "sparse" / "0"):
+        if (d / "images.bin").exists() or (d / "images.txt").exists():
+            return d
+    raise FileNotFoundError(f"no COLMAP model (images.bin or images.txt) in {folder}, {folder / 'sparse'} or {folder / 'sparse/0'}")
+
+
+def _read_colmap_text(model_dir: Path) -> tuple[list[tuple[str, torch.Tensor, torch.Tensor]], np.ndarray | None]:
+    """(image name, world-to-camera, intrinsics) per image, and the points, from the text files."""
     cameras = {}
     for row in _read_timestamped(model_dir / "cameras.txt"):
         cameras[row[0]] = _colmap_intrinsic(row[1], [float(v) for v in row[4:]])
     lines = [line for line in (model_dir / "images.txt").read_text().splitlines() if not line.startswith("#")]
-    entries = []
+    images = []
     for header in lines[0::2]:  # each image is a pose line followed by a 2D-points line
         if header.strip():
-            entries.append(header.split())
-    entries.sort(key=lambda e: e[9])
-    entries = [entries[i] for i in sample_frames(len(entries), stride, max_frames)]
-    image_dir = folder / "images" if (folder / "images").is_dir() else folder
-    poses, intrinsics = [], []
-    for e in entries:
-        qw, qx, qy, qz, tx, ty, tz = (float(v) for v in e[1:8])
-        w2c = _pose(quaternion_to_matrix(torch.tensor([qx, qy, qz, qw], dtype=torch.float64)), torch.tensor([tx, ty, tz], dtype=torch.float64))
-        poses.append(torch.linalg.inv(w2c))
-        intrinsics.append(cameras[e[8]])
-    points_file = model_dir / "points3D.txt"
+            e = header.split()
+            qw, qx, qy, qz, tx, ty, tz = (float(v) for v in e[1:8])
+            rotation = quaternion_to_matrix(torch.tensor([qx, qy, qz, qw], dtype=torch.float64))
+            images.append((e[9], _pose(rotation, torch.tensor([tx, ty, tz], dtype=torch.float64)), cameras[e[8]]))
     points = None
-    if points_file.exists():
-        rows = _read_timestamped(points_file)
+    if (model_dir / "points3D.txt").exists():
+        rows = _read_timestamped(model_dir / "points3D.txt")
         points = np.array([[float(v) for v in r[1:4]] for r in rows], dtype=np.float64).reshape(-1, 3)
-    return [Scene(name=folder.name, images=[image_dir / e[9] for e in entries], c2w=torch.stack(poses),
-                  intrinsics=torch.stack(intrinsics), points=points)]
+    return images, points
+
+
+def _read_colmap_binary(model_dir: Path) -> tuple[list[tuple[str, torch.Tensor, torch.Tensor]], np.ndarray]:
+    """The same from ``cameras.bin``, ``images.bin``, ``points3D.bin`` through pycolmap
+    (registered images only: the others have no pose; points in id order, as text lists them)."""
+    try:
+        import pycolmap
+    except ImportError:
+        raise ImportError(f"reading the binary COLMAP model in {model_dir} needs pycolmap: pip install 'avggt[colmap]'") from None
+    model = pycolmap.Reconstruction()
+    model.read_binary(str(model_dir))
+    images = []
+    for image in model.images.values():
+        if image.has_pose:
+            w2c = torch.eye(4, dtype=torch.float64)
+            w2c[:3] = torch.from_numpy(image.cam_from_world().matrix())
+            camera = model.cameras[image.camera_id]
+            images.append((image.name, w2c, _colmap_intrinsic(camera.model.name, [float(v) for v in camera.params])))
+    points = np.array([p.xyz for _, p in sorted(model.points3D.items())], dtype=np.float64).reshape(-1, 3)
+    return images, points
+
+
+def read_colmap(folder: Path, stride: int = 1, max_frames: int | None = None) -> list[Scene]:
+    """A COLMAP model, binary (``cameras.bin``, ``images.bin``, ``points3D.bin``; needs the
+    ``colmap`` extra) or text (``.txt``), in ``folder``, ``folder/sparse`` or
+    ``folder/sparse/0``; images in ``folder/images`` (or ``folder``), taken in name order.
+    COLMAP stores world-to-camera poses; they are inverted here."""
+    model_dir = _colmap_model_dir(folder)
+    binary = (model_dir / "images.bin").exists()
+    images, points = (_read_colmap_binary if binary else _read_colmap_text)(model_dir)
+    images.sort(key=lambda e: e[0])
+    images = [images[i] for i in sample_frames(len(images), stride, max_frames)]
+    image_dir = folder / "images" if (folder / "images").is_dir() else folder
+    return [Scene(name=folder.name, images=[image_dir / name for name, _, _ in images],
+                  c2w=torch.stack([torch.linalg.inv(w2c) for _, w2c, _ in images]),
+                  intrinsics=torch.stack([K for _, _, K in images]), points=points)]
 
 
 def read_images(folder: Path, stride: int = 1, max_frames: int | None = None) -> list[Scene]:
