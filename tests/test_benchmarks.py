@@ -33,3 +33,11 @@ def test_gpu_check_smoke_on_cpu():
     out = run("gpu_check.py", "--smoke")
     final_table = out.split("kernel check PASS")[1]
     assert final_table.count("| pi3 |") == 6 and final_table.count("| vggt |") == 6  # 2 frame counts x 3 methods
+
+
+def test_pointcloud_benchmark(tmp_path):
+    out = run("pointcloud.py", "--sizes", 300, 600, "--brute-max", 300, "--out", tmp_path)
+    rows = list(csv.DictReader(open(tmp_path / "pointcloud.csv")))
+    assert [r["points a side"] for r in rows] == ["300", "600"]
+    assert float(rows[0]["max rel. diff"]) < 1e-9 and float(rows[0]["cdist s"]) > 0
+    assert rows[1]["brute s"] == "" and float(rows[1]["kdtree s"]) > 0 and "wrote" in out
