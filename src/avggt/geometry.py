@@ -37,3 +37,24 @@ def extrinsic_to_c2w(extrinsic: torch.Tensor) -> torch.Tensor:
     c2w[..., :3, 3:] = -rotation.transpose(-1, -2) @ translation
     c2w[..., 3, 3] = 1
     return c2w
+
+
+def intrinsics_from_local_points(local_points: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Pixel intrinsics ``[..., 3, 3]`` that best explain camera-frame points ``[..., H, W, 3]``
+    (pi3's ``local_points``, which come with no camera): the principal point at the image
+    centre, as VGGT assumes, and per frame the focal lengths that least-squares fit
+    ``u - cx = fx x / z`` and ``v - cy = fy y / z`` over the ``valid`` pixels in front of the
+    camera. Pixel ``(v, u)`` is at image coordinate ``(u, v)``, VGGT's convention."""
+    points = torch.as_tensor(local_points).double()
+    height, width = points.shape[-3:-1]
+    v, u = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64), indexing="ij")
+    x, y, z = points.unbind(-1)
+    use = (z > 0) & torch.isfinite(points).all(-1)
+    if valid is not None:
+        use &= torch.as_tensor(valid, dtype=torch.bool)
+    a, b = torch.where(use, x / z, 0), torch.where(use, y / z, 0)
+    fx = (a * (u - width / 2)).sum((-2, -1)) / (a * a).sum((-2, -1))
+    fy = (b * (v - height / 2)).sum((-2, -1)) / (b * b).sum((-2, -1))
+    K = torch.zeros(*points.shape[:-3], 3, 3, dtype=torch.float64)
+    K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2], K[..., 2, 2] = fx, fy, width / 2, height / 2, 1
+    return K

@@ -1,0 +1,91 @@
+"""A run as a COLMAP sparse model, the input of Gaussian-splatting and NeRF tools:
+``OUT/images/`` (the images the model saw) and ``OUT/sparse/0/`` (cameras, world-to-camera
+poses, confident coloured points), written with pycolmap (the ``colmap`` extra)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from . import results
+
+MAX_POINTS = 500_000
+
+
+def _pycolmap():
+    try:
+        import pycolmap
+    except ImportError:
+        raise ImportError("writing a COLMAP model needs pycolmap: pip install 'avggt[colmap]'") from None
+    return pycolmap
+
+
+def write_colmap(
+    result: results.Result,
+    folder: str | Path,
+    image_names: Sequence[str] | None = None,
+    conf_quantile: float = results.CONF_QUANTILE,
+    max_points: int = MAX_POINTS,
+    seed: int = 0,
+    text: bool = False,
+) -> dict[str, int]:
+    """Write ``result`` (the arrays of :func:`avggt.inference.predict` plus ``images``) as a
+    COLMAP model in ``folder``; returns the counts written.
+
+    - One PINHOLE camera per frame, at the model's input size: VGGT's intrinsics, or for pi3
+      those fitted to its camera-frame points (:func:`avggt.results.intrinsics`). COLMAP puts
+      the centre of pixel ``(0, 0)`` at ``(0.5, 0.5)``, the models at ``(0, 0)``: the
+      principal point is shifted by half a pixel on the way.
+    - Image poses are the predicted world-to-camera ``extrinsic`` (COLMAP's ``cam_from_world``).
+    - Points: the confident world points (:func:`avggt.results.confident`), at most
+      ``max_points`` (a seeded random subset), coloured by their pixel; each has a one-view
+      track, observed at the centre of the pixel it was predicted for.
+    - ``images/NAME`` holds the input images as the model saw them (resized and cropped), so
+      the cameras fit them; ``image_names`` default to ``frame_0000.png``, ...
+
+    Binary files by default, ``text=True`` for ``.txt``.
+    """
+    pycolmap = _pycolmap()
+    from PIL import Image
+
+    K = results.intrinsics(result)
+    results.check_cameras(K)
+    frames, height, width = np.asarray(result["conf"]).shape
+    names = list(image_names) if image_names is not None else [f"frame_{i:04d}.png" for i in range(frames)]
+    if len(names) != frames or len(set(names)) != frames:
+        raise ValueError(f"image_names must be {frames} distinct names; got {len(names)} ({len(set(names))} distinct)")
+    if max_points < 1:
+        raise ValueError(f"max_points must be positive; got {max_points}")
+    keep = results.confident(result, conf_quantile)
+    frame_of, row, col = np.nonzero(keep)
+    if len(frame_of) > max_points:
+        pick = np.sort(np.random.default_rng(seed).choice(len(frame_of), max_points, replace=False))
+        frame_of, row, col = frame_of[pick], row[pick], col[pick]
+    xyz = np.asarray(result["points"], dtype=np.float64)[frame_of, row, col]
+    rgb = (results.colors(result)[frame_of, row, col] * 255).round().astype(np.uint8)
+
+    folder = Path(folder)
+    sparse, image_dir = folder / "sparse" / "0", folder / "images"
+    sparse.mkdir(parents=True, exist_ok=True)
+    image_dir.mkdir(parents=True, exist_ok=True)
+    model = pycolmap.Reconstruction()
+    extrinsic = np.asarray(result["extrinsic"], dtype=np.float64)
+    first_index = np.searchsorted(frame_of, np.arange(frames))  # points are sorted by frame
+    for i in range(frames):
+        fx, fy, cx, cy = K[i, 0, 0], K[i, 1, 1], K[i, 0, 2] + 0.5, K[i, 1, 2] + 0.5
+        model.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=width, height=height,
+                                                          params=[fx, fy, cx, cy], camera_id=i + 1))
+        mine = frame_of == i
+        keypoints = np.stack([col[mine] + 0.5, row[mine] + 0.5], -1).astype(np.float64)
+        image = pycolmap.Image(name=names[i], keypoints=keypoints, camera_id=i + 1, image_id=i + 1)
+        model.add_image_with_trivial_frame(image, pycolmap.Rigid3d(extrinsic[i, :3, :4]))
+        pixels = (np.asarray(result["images"][i]).transpose(1, 2, 0).clip(0, 1) * 255).round().astype(np.uint8)
+        Image.fromarray(pixels).save(image_dir / names[i])
+    for p in range(len(xyz)):
+        track = pycolmap.Track()
+        track.add_element(int(frame_of[p]) + 1, int(p - first_index[frame_of[p]]))
+        model.add_point3D(xyz[p], track, rgb[p])
+    (model.write_text if text else model.write_binary)(str(sparse))
+    return {"cameras": frames, "images": frames, "points": len(xyz)}

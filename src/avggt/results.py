@@ -1,0 +1,71 @@
+"""What ``avggt run`` writes (one scene's outputs as numpy arrays) and the views of it that the
+PLY, COLMAP, preview and viewer outputs share: confident points, colours, cameras."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+import torch
+
+from .geometry import intrinsics_from_local_points
+
+CONF_QUANTILE = 0.5  # keep the points whose confidence is at least its median
+REQUIRED = ("points", "conf", "images", "extrinsic", "camera_to_world")
+
+Result = Mapping[str, np.ndarray]
+
+
+def load_result(path: str | Path) -> dict[str, np.ndarray]:
+    """The arrays of an ``avggt run`` output ``.npz``, checked for the keys the views need."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"result file {str(path)!r} does not exist")
+    try:
+        with np.load(path) as data:
+            result = {k: data[k] for k in data.files}
+    except Exception as err:  # noqa: BLE001 - numpy raises several kinds for a bad file
+        raise ValueError(f"{path} is not a readable .npz: {err}") from None
+    missing = [k for k in REQUIRED if k not in result]
+    if missing:
+        raise ValueError(f"{path} lacks {', '.join(missing)}: write it with 'avggt run'")
+    if "intrinsic" not in result and "local_points" not in result:
+        raise ValueError(f"{path} has neither 'intrinsic' (VGGT) nor 'local_points' (pi3) to place the cameras")
+    return result
+
+
+def confident(result: Result, quantile: float = CONF_QUANTILE) -> np.ndarray:
+    """Bool ``[S, H, W]``: finite points whose confidence is at least the ``quantile`` of all."""
+    if not 0 <= quantile <= 1:
+        raise ValueError(f"quantile must be in [0, 1]; got {quantile}")
+    conf = np.asarray(result["conf"])
+    finite = np.isfinite(result["points"]).all(-1) & np.isfinite(conf)
+    if not finite.any():
+        return finite
+    return finite & (conf >= np.quantile(conf[finite], quantile))
+
+
+def colors(result: Result) -> np.ndarray:
+    """``[S, H, W, 3]`` colours in [0, 1] of every point: its pixel in the input image."""
+    return np.clip(np.asarray(result["images"], dtype=np.float32).transpose(0, 2, 3, 1), 0, 1)
+
+
+def intrinsics(result: Result) -> np.ndarray:
+    """``[S, 3, 3]`` pixel intrinsics (VGGT's convention: pixel ``(v, u)`` at ``(u, v)``): the
+    model's own (VGGT), or fitted to the camera-frame points for pi3, which predicts none
+    (:func:`avggt.geometry.intrinsics_from_local_points` over the confident pixels)."""
+    if "intrinsic" in result:
+        return np.asarray(result["intrinsic"], dtype=np.float64)
+    fitted = intrinsics_from_local_points(torch.from_numpy(np.asarray(result["local_points"])), torch.from_numpy(confident(result)))
+    return fitted.numpy()
+
+
+def check_cameras(K: np.ndarray) -> None:
+    """Refuse cameras no viewer or COLMAP tool can use: non-finite or non-positive focal lengths."""
+    focal = np.stack([K[:, 0, 0], K[:, 1, 1]], -1)
+    bad = ~(np.isfinite(focal).all(-1) & (focal > 0).all(-1))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{int(bad.sum())} of {len(K)} frames have unusable focal lengths (frame {i}: fx={focal[i, 0]:.4g}, "
+                         f"fy={focal[i, 1]:.4g}); cameras need finite positive focals (random weights give such cameras)")
