@@ -1,0 +1,92 @@
+"""An interactive web viewer of a run: coloured points with a confidence slider and a frame
+range, and the camera frusta, served by viser (the ``view`` extra) to a browser."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import numpy as np
+
+from . import results
+
+MAX_POINTS = 300_000  # what a browser draws smoothly; a seeded random subset of the pixels
+
+
+def _viser():
+    try:
+        import viser
+        import viser.transforms
+    except ImportError:
+        raise ImportError("the viewer needs viser: pip install 'avggt[view]'") from None
+    return viser
+
+
+def serve(result: results.Result, host: str = "127.0.0.1", port: int = 8080, max_points: int = MAX_POINTS,
+          seed: int = 0, log=sys.stderr):
+    """Start a viser server showing ``result`` and return it (it serves from background
+    threads until ``.stop()``). It binds ``host`` only: the default, 127.0.0.1, admits this
+    machine alone; ``0.0.0.0`` shares the viewer with the network.
+
+    The panel has a confidence percentile slider (points under it are hidden; 50 shows what
+    the PLY and COLMAP outputs keep), a frame range, the point size and the cameras on or off.
+    Frames whose intrinsics are unusable (random weights give negative focals) get no frustum,
+    and the panel says so."""
+    viser = _viser()
+    frames, height, width = np.asarray(result["conf"]).shape
+    points = np.asarray(result["points"], dtype=np.float32).reshape(-1, 3)
+    conf = np.asarray(result["conf"], dtype=np.float64).reshape(-1)
+    rgb = (results.colors(result).reshape(-1, 3) * 255).round().astype(np.uint8)
+    frame_of = np.repeat(np.arange(frames), height * width)
+    finite = np.flatnonzero(np.isfinite(points).all(-1) & np.isfinite(conf))
+    if len(finite) > max_points:
+        finite = np.sort(np.random.default_rng(seed).choice(finite, max_points, replace=False))
+    points, conf, rgb, frame_of = points[finite], conf[finite], rgb[finite], frame_of[finite]
+    rank = np.empty(len(conf))
+    rank[np.argsort(conf, kind="stable")] = np.arange(len(conf)) / max(len(conf) - 1, 1) * 100  # percentile of each point
+    centre = np.median(points, 0) if len(points) else np.zeros(3)
+    radius = float(np.percentile(np.linalg.norm(points - centre, axis=-1), 90)) if len(points) else 1.0
+
+    server = viser.ViserServer(host=host, port=port, verbose=False)
+    server.scene.set_up_direction("-y")  # OpenCV axes: y points down
+    gui = server.gui
+    percentile = gui.add_slider("Confidence percentile", min=0, max=100, step=1, initial_value=50)
+    frame_range = gui.add_multi_slider("Frames", min=0, max=max(frames - 1, 1), step=1, initial_value=(0, max(frames - 1, 1)))
+    # About the size at which the points shown at first would tile a square as wide as the cloud.
+    initial_size = 2 * radius / math.sqrt(max(len(points) / 2, 1))
+    size = gui.add_slider("Point size", min=initial_size / 10, max=initial_size * 10, step=initial_size / 10, initial_value=initial_size)
+    show_cameras = gui.add_checkbox("Cameras", initial_value=True)
+    status = gui.add_markdown("")
+    cloud = server.scene.add_point_cloud("/points", points[:1], rgb[:1], point_size=size.value)
+
+    K = results.intrinsics(result)
+    c2w = np.asarray(result["camera_to_world"], dtype=np.float64)
+    usable = np.isfinite(K[:, [0, 1], [0, 1]]).all(-1) & (K[:, [0, 1], [0, 1]] > 0).all(-1)
+    thumbnails = (results.colors(result)[:, :: max(height // 64, 1), :: max(width // 64, 1)] * 255).astype(np.uint8)
+    frusta = {}
+    for i in np.flatnonzero(usable):
+        frusta[i] = server.scene.add_camera_frustum(
+            f"/cameras/{i}", fov=2 * math.atan(height / (2 * K[i, 1, 1])), aspect=width / height, scale=0.1 * radius,
+            image=thumbnails[i], wxyz=viser.transforms.SO3.from_matrix(c2w[i, :3, :3]).wxyz, position=c2w[i, :3, 3],
+            color=(0, 160, 0))
+    note = "" if usable.all() else f" {int((~usable).sum())} of {frames} frames have unusable intrinsics: no frustum."
+
+    def update(_=None) -> None:
+        first, last = frame_range.value
+        keep = (rank >= percentile.value) & (frame_of >= first) & (frame_of <= last)
+        cloud.points, cloud.colors, cloud.point_size = points[keep], rgb[keep], size.value
+        for i, frustum in frusta.items():
+            frustum.visible = show_cameras.value and first <= i <= last
+        status.content = f"{int(keep.sum())} of {len(points)} points shown.{note}"
+
+    for handle in (percentile, frame_range, size, show_cameras):
+        handle.on_update(update)
+    update()
+    # Start behind the first camera, looking at the middle of the points from far enough to see them all.
+    server.initial_camera.look_at = tuple(centre)
+    server.initial_camera.position = tuple(centre - 2.5 * radius * c2w[0, :3, 2] - 0.5 * radius * c2w[0, :3, 1])
+    server.initial_camera.up = tuple(-c2w[0, :3, 1])
+    reach = "this machine only" if host in ("127.0.0.1", "localhost", "::1") else "other machines too"
+    print(f"avggt view: http://{host}:{server.get_port()} (bound to {host}: {reach}; --host changes it); Ctrl-C stops",
+          file=log, flush=True)
+    return server
