@@ -143,3 +143,69 @@ def test_hub_id_downloads_safetensors_else_pt(scene, monkeypatch):
     state = load_state_dict("someone/Pi3")
     assert asked == [("someone/Pi3", "model.safetensors"), ("someone/Pi3", "model.pt")]
     assert set(state) == set(build("pi3").state_dict())
+
+
+def vggt_with_field_of_view(path, fov):
+    """The VGGT stand-in (seed 0) with its camera head set to predict ``fov`` radians in both
+    directions: random weights give negative focals, which no COLMAP camera can hold; a fov of
+    0 gives an infinite focal length."""
+    torch.manual_seed(0)
+    model = build("vggt")
+    with torch.no_grad():
+        model.camera_head.fc.weight[7:9] = 0
+        model.camera_head.fc.bias[7:9] = fov
+    save_file(model.state_dict(), path)
+    return path
+
+
+def test_run_colmap_and_preview_of_a_stand_in_run(scene, capsys):
+    import pycolmap
+
+    weights = vggt_with_field_of_view(scene / "vggt_fov.safetensors", 1.0)
+    out, colmap, preview = scene / "r.npz", scene / "colmap", scene / "preview.png"
+    rc = run_cli("run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", weights, "--images", scene / "images",
+                 "--width", 70, "--out", out, "--colmap", colmap, "--preview", preview)
+    assert rc == 0
+    saved = dict(np.load(out))
+    model = pycolmap.Reconstruction()
+    model.read(str(colmap / "sparse" / "0"))
+    assert sorted(i.name for i in model.images.values()) == ["frame_0.png", "frame_1.png", "frame_2.png"]
+    for i in range(3):
+        image = model.find_image_with_name(f"frame_{i}.png")
+        np.testing.assert_allclose(image.cam_from_world().matrix(), saved["extrinsic"][i], atol=1e-6)
+        K = saved["intrinsic"][i]
+        np.testing.assert_allclose(model.cameras[image.camera_id].params, [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5], rtol=1e-6)
+        assert (colmap / "images" / f"frame_{i}.png").exists()
+    keep = saved["conf"] >= np.median(saved["conf"])
+    written = np.array(sorted(map(tuple, (p.xyz for p in model.points3D.values()))))
+    np.testing.assert_allclose(written, np.array(sorted(map(tuple, saved["points"][keep].astype(np.float64)))), rtol=1e-6)
+    assert Image.open(preview).size == (1200, 600)
+    printed = capsys.readouterr().out
+    assert f"{int(keep.sum())} points" in printed and str(preview) in printed
+
+
+def test_run_colmap_refuses_unusable_cameras_after_saving_the_npz(scene, capsys):
+    rc = run_cli("run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", scene / "vggt.safetensors",
+                 "--images", scene / "images", "--width", 70, "--out", scene / "r.npz", "--colmap", scene / "colmap")
+    assert rc == 2 and (scene / "r.npz").exists()
+    assert "have unusable focal lengths" in capsys.readouterr().err
+
+
+def test_run_checks_colmap_and_preview_needs_before_the_model(scene, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pycolmap", None)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    for flag, extra in (("--colmap", "colmap"), ("--preview", "plot")):
+        rc = run_cli("run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", scene / "nothing.pt",
+                     "--images", scene / "images", "--width", 70, flag, scene / "x")
+        assert rc == 2 and f"avggt[{extra}]" in capsys.readouterr().err  # before the missing weights are noticed
+
+
+def test_compare_reports_infinities_instead_of_nan(scene, capsys):
+    weights = vggt_with_field_of_view(scene / "vggt_inf.safetensors", 0.0)
+    rc = run_cli("run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", weights, "--images", scene / "images",
+                 "--width", 70, "--out", scene / "r.npz", "--compare", "--sigma", 2)
+    assert rc == 0
+    table = capsys.readouterr().out
+    row = next(line for line in table.splitlines() if line.startswith("| intrinsic |"))
+    assert "both +inf at the same 6 places" in row and "over the 21 finite in both" in row
+    assert "nan" not in table

@@ -96,6 +96,38 @@ def max_deviation(output: torch.Tensor, reference: torch.Tensor) -> float:
     return ((output.double() - reference).abs().max() / reference.abs().max()).item()
 
 
+def _kinds(values: torch.Tensor) -> str:
+    kinds = [name for name, hit in (("+inf", values == float("inf")), ("-inf", values == float("-inf")), ("nan", values.isnan()))
+             if hit.any()]
+    return "/".join(kinds)
+
+
+def describe_deviation(output: torch.Tensor, reference: torch.Tensor) -> float | str:
+    """:func:`max_deviation` where every value is finite; otherwise a sentence that says
+    where the non-finite values are (never a bare ``nan``): "both +inf at the same 6 places",
+    or how many each side has, and the deviation over the values finite in both."""
+    out, ref = output.detach().double().cpu(), reference.detach().double().cpu()
+    bad_out, bad_ref = ~torch.isfinite(out), ~torch.isfinite(ref)
+    both = ~bad_out & ~bad_ref
+    if both.any():
+        scale = ref[both].abs().max()
+        worst = (out[both] - ref[both]).abs().max()
+        finite = (worst / scale).item() if scale > 0 else None
+    if not (bad_out.any() or bad_ref.any()):
+        return finite if finite is not None else f"reference all zero; max |difference| {worst.item():.4g}"
+    same = torch.equal(bad_out, bad_ref) and torch.equal(out[bad_out].nan_to_num(0.5), ref[bad_ref].nan_to_num(0.5))
+    if same:
+        text = f"both {_kinds(out[bad_out])} at the same {int(bad_out.sum())} places"
+    else:
+        text = (f"{int(bad_out.sum())} non-finite in output ({_kinds(out[bad_out]) or 'none'}), "
+                f"{int(bad_ref.sum())} in reference ({_kinds(ref[bad_ref]) or 'none'})")
+    if not both.any():
+        return text + "; no value finite in both"
+    if finite is None:
+        return text + f"; reference zero where both are finite, max |difference| {worst.item():.4g}"
+    return text + f"; {finite:.4g} over the {int(both.sum())} finite in both"
+
+
 def format_table(rows: list[dict[str, Any]], columns: list[str] | None = None) -> str:
     """A Markdown table of ``rows`` (dicts), floats in 4 significant digits."""
     columns = columns or list(rows[0])

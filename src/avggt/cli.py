@@ -1,5 +1,6 @@
 """The ``avggt`` command line: ``demo`` (no downloads), ``run`` (a user's model on images),
-``eval`` (metrics on a dataset folder) and ``analyze`` (per-layer attention analysis)."""
+``eval`` (metrics on a dataset folder), ``analyze`` (per-layer attention analysis) and
+``view`` (a run's result in the browser)."""
 
 from __future__ import annotations
 
@@ -12,10 +13,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .bench import format_table, max_deviation
+from .bench import describe_deviation, format_table
+from . import results
 from .config import AVGGTConfig, available_configs
+from .viewer import MAX_POINTS as VIEW_MAX_POINTS
 
-PLY_CONF_QUANTILE = 0.5
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -63,7 +65,8 @@ def _eval(args: argparse.Namespace) -> int:
             images = load_images(scene.images, width=args.width).to(args.device)
             rows += [{"scene": scene.name, **r} for r in compare(model, images, configs, dtype=args.dtype, repeats=args.repeats)]
     else:
-        rows = evaluate(model, scenes, configs, width=args.width, dtype=args.dtype, device=args.device, repeats=args.repeats)
+        rows = evaluate(model, scenes, configs, width=args.width, dtype=args.dtype, device=args.device, repeats=args.repeats,
+                        point_stride=args.point_stride, icp_threshold=args.icp)
     print(report(rows))
     written = write_rows(rows, args.out)
     written.append(Path(args.out).with_suffix(".json"))
@@ -125,6 +128,7 @@ def _run(args: argparse.Namespace) -> int:
     files = find_images(args.images)
     images = load_images(files, width=args.width)
     config = AVGGTConfig.from_file(args.config) if args.config else None
+    _check_outputs(args, files)
     state = load_state_dict(args.weights)
     print(f"{len(files)} images -> {tuple(images.shape[-2:])} pixels", file=sys.stderr)
 
@@ -145,15 +149,52 @@ def _run(args: argparse.Namespace) -> int:
     np.savez_compressed(args.out, **arrays)
     print(f"wrote {args.out} ({', '.join(sorted(arrays))}); AVGGT forward {seconds:.2f} s")
     if args.ply:
-        conf = arrays["conf"].reshape(-1)
-        keep = conf >= np.quantile(conf, PLY_CONF_QUANTILE)
-        colors = arrays["images"].transpose(0, 2, 3, 1).reshape(-1, 3)
-        write_ply(args.ply, arrays["points"].reshape(-1, 3)[keep], colors[keep])
+        keep = results.confident(arrays)
+        write_ply(args.ply, arrays["points"][keep], results.colors(arrays)[keep])
         print(f"wrote {args.ply} ({int(keep.sum())} points, confidence above its median)")
+    if args.colmap:
+        from .colmap import write_colmap
+
+        counts = write_colmap(arrays, args.colmap, image_names=[f.name for f in files])
+        print(f"wrote a COLMAP model to {args.colmap}: sparse/0 ({counts['cameras']} cameras, {counts['points']} points) "
+              f"and images/ (the images as the model saw them)")
+    if args.preview:
+        from .preview import save_preview
+
+        print(f"wrote {save_preview(arrays, args.preview)}")
     if reference is not None:
-        rows = [{"output": k, "max deviation": max_deviation(result[k], reference[k])} for k in sorted(result)]
+        rows = [{"output": k, "max deviation": describe_deviation(result[k], reference[k])} for k in sorted(result)]
         print(format_table(rows))
         print(f"original {ref_seconds:.2f} s, AVGGT {seconds:.2f} s, speedup {ref_seconds / seconds:.2f}x")
+    return 0
+
+
+def _check_outputs(args: argparse.Namespace, files: list[Path]) -> None:
+    """What ``--colmap`` and ``--preview`` need, checked before the model runs."""
+    if args.colmap:
+        from .colmap import require_pycolmap
+
+        require_pycolmap()
+        names = [f.name for f in files]
+        if len(set(names)) != len(names):
+            raise ValueError("--colmap names images by file name, and some of these images share one")
+    if args.preview:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise ImportError("--preview needs matplotlib: pip install 'avggt[plot]'") from None
+
+
+def _view(args: argparse.Namespace) -> int:
+    from .results import load_result
+    from .viewer import serve
+
+    server = serve(load_result(args.result), host=args.host, port=args.port, max_points=args.max_points)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        server.stop()
     return 0
 
 
@@ -178,6 +219,9 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--ply", default=None, help="also write a coloured point cloud here")
     run.add_argument("--compare", action="store_true", help="also run the unpatched model; print agreement and speedup")
     run.add_argument("--keep-all", action="store_true", help="keep all 24 VGGT aggregator outputs (more memory)")
+    run.add_argument("--colmap", default=None, metavar="OUT_DIR",
+                     help="also write a COLMAP model: OUT_DIR/sparse/0 and OUT_DIR/images (needs avggt[colmap])")
+    run.add_argument("--preview", default=None, metavar="PNG", help="also draw the points and camera path (needs avggt[plot])")
     run.set_defaults(func=_run)
 
     ev = sub.add_parser("eval", help="paper-style metrics of the original model and AVGGT configs on a dataset folder")
@@ -189,6 +233,9 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--max-frames", type=int, default=None, help="at most this many frames per scene")
     ev.add_argument("--repeats", type=int, default=1, help="timed runs per setting after the FLOP-counting one")
     ev.add_argument("--out", default="eval", help="writes OUT.csv, OUT.md and OUT.json (default eval)")
+    ev.add_argument("--point-stride", type=int, default=4, help="point metrics on every N-th pixel of each axis (default 4)")
+    ev.add_argument("--icp", type=float, default=None, metavar="DISTANCE",
+                    help="refine the point-map alignment by ICP with this pairing distance (pi3: 0.1 m)")
     _model_arguments(ev)
     ev.set_defaults(func=_eval)
 
@@ -203,6 +250,13 @@ def parser() -> argparse.ArgumentParser:
     an.add_argument("--out", default="analysis.json")
     _model_arguments(an)
     an.set_defaults(func=_analyze)
+
+    view = sub.add_parser("view", help="an interactive web viewer of a 'run' result (needs avggt[view])")
+    view.add_argument("result", help="the .npz that 'avggt run' wrote")
+    view.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    view.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    view.add_argument("--max-points", type=int, default=VIEW_MAX_POINTS, help=f"draw at most this many points (default {VIEW_MAX_POINTS})")
+    view.set_defaults(func=_view)
     return top
 
 

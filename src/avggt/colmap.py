@@ -14,7 +14,7 @@ from . import results
 MAX_POINTS = 500_000
 
 
-def _pycolmap():
+def require_pycolmap():
     try:
         import pycolmap
     except ImportError:
@@ -47,7 +47,7 @@ def write_colmap(
 
     Binary files by default, ``text=True`` for ``.txt``.
     """
-    pycolmap = _pycolmap()
+    pycolmap = require_pycolmap()
     from PIL import Image
 
     K = results.intrinsics(result)
