@@ -13,6 +13,7 @@ plus Gaussian noise of ``--noise``, float64.
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 import torch
@@ -44,6 +45,7 @@ def main(argv=None) -> None:
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     p.add_argument("--brute-max", type=int, default=100_000, help="largest size a side for brute / cdist (default 100k)")
     p.add_argument("--noise", type=float, default=1e-3)
+    p.add_argument("--repeats", type=int, default=1, help="timed runs per method and size; the median is shown (default 1)")
     p.add_argument("--out", default="benchmarks/results", help="folder for pointcloud.csv / pointcloud.md")
     args = p.parse_args(argv)
 
@@ -59,9 +61,12 @@ def main(argv=None) -> None:
         for method in args.methods:
             if method != "kdtree" and n > args.brute_max:
                 continue
-            start = time.perf_counter()
-            answers[method] = METHODS[method](pred, gt)
-            row[f"{method} s"] = time.perf_counter() - start
+            times = []
+            for _ in range(args.repeats):
+                start = time.perf_counter()
+                answers[method] = METHODS[method](pred, gt)
+                times.append(time.perf_counter() - start)
+            row[f"{method} s"] = statistics.median(times)
         first = next(iter(answers.values()))
         row["acc_mean"] = first["acc_mean"]
         # Every method must give the same answer, or its time means nothing.

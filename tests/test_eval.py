@@ -65,3 +65,24 @@ def test_eval_cli_rejects_an_unknown_config(tmp_path, capsys):
     rc = main(["eval", "--dataset", str(tmp_path / "c"), "--format", "7scenes", "--model", "vggt", "--model-class",
                "avggt.testing:VGGT", "--weights", str(tmp_path / "none.safetensors"), "--configs", "vggt_sigma5"])
     assert rc == 2 and "neither a file nor one of" in capsys.readouterr().err
+
+
+def test_eval_cli_with_icp_reports_its_fitness(tmp_path):
+    write_7scenes(tmp_path / "chess", frames=3)
+    save_file(build("vggt").state_dict(), tmp_path / "w.safetensors")
+    out = tmp_path / "eval"
+    rc = main(["eval", "--dataset", str(tmp_path / "chess"), "--format", "7scenes", "--model", "vggt",
+               "--model-class", "avggt.testing:VGGT", "--weights", str(tmp_path / "w.safetensors"), "--configs", "vggt_sigma4",
+               "--width", "70", "--point-stride", "2", "--icp", "0.1", "--out", str(out)])
+    assert rc == 0
+    rows = json.loads(out.with_suffix(".json").read_text())
+    assert all(0 <= r["ICP_fitness"] <= 1 and r["Acc"] >= 0 for r in rows)
+    # An ICP threshold nothing falls within: fitness 0, the Sim(3) alignment's metrics unchanged.
+    from avggt.eval import point_metrics
+    from test_metrics import surface
+
+    gt = surface(20)[None]
+    valid = torch.ones(gt.shape[:-1], dtype=torch.bool)
+    pred = gt * 2 + 0.3 * torch.rand(gt.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    plain, none_close = point_metrics(pred, gt, valid, 1), point_metrics(pred, gt, valid, 1, icp_threshold=1e-9)
+    assert none_close.pop("ICP_fitness") == 0.0 and none_close == plain

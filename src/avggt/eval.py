@@ -125,16 +125,20 @@ def point_metrics(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, str
     """Accuracy, completion and normal consistency of the predicted point maps after a Sim(3)
     alignment to the ground truth, on every ``stride``-th pixel of each axis. With
     ``icp_threshold`` (the clouds' units, pi3: 0.1 m) the alignment is then refined by rigid
-    ICP on those pixels (:func:`avggt.metrics.icp`), as pi3's evaluation does."""
+    ICP on those pixels (:func:`avggt.metrics.icp`), as pi3's evaluation does; ``ICP_fitness``
+    is the share of pixels it paired (0: none was close enough, the Sim(3) alignment stands)."""
     pred = pred.double().cpu()
     aligned = metrics.align_point_maps(pred, gt, valid)
     keep = valid[:, ::stride, ::stride]
     pick = lambda x: x[:, ::stride, ::stride][keep]  # noqa: E731
     out = {}
     if icp_threshold is not None:
-        transform, fit = metrics.icp(pick(aligned), pick(gt), icp_threshold)
-        aligned = aligned @ transform[:3, :3].T + transform[:3, 3]
-        out["ICP_fitness"] = fit["fitness"]
+        try:
+            transform, fit = metrics.icp(pick(aligned), pick(gt), icp_threshold)
+            aligned = aligned @ transform[:3, :3].T + transform[:3, 3]
+            out["ICP_fitness"] = fit["fitness"]
+        except metrics.ICPNoPairs:
+            out["ICP_fitness"] = 0.0  # nothing close enough to refine on: the Sim(3) alignment stands
     normals_pred, normals_gt = metrics.normals_from_point_map(aligned), metrics.normals_from_point_map(gt)
     found = metrics.point_cloud_metrics(pick(aligned), pick(gt), pick(normals_pred), pick(normals_gt))
     return {"Acc": found["acc_mean"], "Comp": found["comp_mean"], "NC": found["nc_mean"],

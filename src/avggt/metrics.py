@@ -235,6 +235,10 @@ def align_point_maps(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor |
     return s * pred64 @ R.T + t
 
 
+class ICPNoPairs(ValueError):
+    """ICP found no source point within ``max_distance`` of the target."""
+
+
 def icp(
     source: torch.Tensor,
     target: torch.Tensor,
@@ -252,7 +256,7 @@ def icp(
     without scale). It stops after ``iterations`` rounds, or when the inlier share
     (``fitness``) and the inlier RMSE both change by less than ``tolerance``: the criteria
     and defaults of Open3D's ``registration_icp``, which pi3's evaluation calls. Runs on the
-    CPU in float64, like the KD-tree.
+    CPU in float64, like the KD-tree. Raises :class:`ICPNoPairs` when no pair is close enough.
     """
     if not max_distance > 0 or iterations < 1:
         raise ValueError(f"max_distance and iterations must be positive; got {max_distance}, {iterations}")
@@ -265,7 +269,7 @@ def icp(
         dist, nearest = index.query(moved)
         inlier = dist < max_distance
         if not inlier.any():
-            raise ValueError(f"ICP found no source point within max_distance={max_distance} of the target; "
+            raise ICPNoPairs(f"ICP found no source point within max_distance={max_distance} of the target; "
                              "are the clouds aligned and in the same units?")
         fit = {"fitness": inlier.double().mean().item(), "inlier_rmse": dist[inlier].square().mean().sqrt().item(),
                "iterations": round_}
@@ -281,7 +285,7 @@ def icp(
 
 
 __all__ = [
-    "NeighbourIndex", "align_point_maps", "align_trajectory", "ate", "icp", "nearest_neighbours",
+    "ICPNoPairs", "NeighbourIndex", "align_point_maps", "align_trajectory", "ate", "icp", "nearest_neighbours",
     "normals_from_point_map", "point_cloud_metrics", "pose_auc", "relative_pose_errors", "rotation_angle",
     "rpe", "rra", "rta", "umeyama",
 ]
