@@ -4,7 +4,7 @@
 >>> avggt.patch_model(model, sigma=4)   # doctest: +SKIP
 """
 
-from . import analysis, datasets, metrics
+from . import analysis, datasets, distributed, metrics
 from .config import AVGGTConfig, available_configs, get_preset, sigma_to_strides
 from .eval import compare
 from .kernels import BackendUnavailable, available_backends, subsampled_attention
@@ -34,5 +34,6 @@ __all__ = [
     "unpatch_model",
     "analysis",
     "datasets",
+    "distributed",
     "metrics",
 ]

@@ -117,32 +117,68 @@ def _analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def _frame_parallel(args: argparse.Namespace) -> bool:
+    """Under torchrun (``WORLD_SIZE`` > 1): join its process group (NCCL on CUDA, gloo on CPU)
+    with a timeout, so that a process that fails cannot leave the others waiting forever, and
+    give each process its own GPU."""
+    import os
+
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return False
+    import datetime
+
+    import torch.distributed as dist
+
+    cuda = args.device.startswith("cuda")
+    if cuda:
+        args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+        torch.cuda.set_device(args.device)
+    dist.init_process_group("nccl" if cuda else "gloo", timeout=datetime.timedelta(seconds=args.timeout))
+    return True
+
+
 def _run(args: argparse.Namespace) -> int:
     """Every check that can fail (device, model class, images, config, weights) runs before the model is built."""
+    _check_device(args.device)
+    parallel = _frame_parallel(args)
+    try:
+        return _run_model(args, parallel)
+    finally:
+        if parallel:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def _run_model(args: argparse.Namespace, parallel: bool) -> int:
     from .inference import predict
     from .io import find_images, load_images, load_state_dict, model_class, to_numpy, write_ply
     from .patch import patch_model
 
-    _check_device(args.device)
+    lead = not parallel or torch.distributed.get_rank() == 0
     cls = model_class(args.model, args.model_class)
     files = find_images(args.images)
     images = load_images(files, width=args.width)
     config = AVGGTConfig.from_file(args.config) if args.config else None
     _check_outputs(args, files)
     state = load_state_dict(args.weights)
-    print(f"{len(files)} images -> {tuple(images.shape[-2:])} pixels", file=sys.stderr)
+    if lead:
+        processes = f", frames split over {torch.distributed.get_world_size()} processes" if parallel else ""
+        print(f"{len(files)} images -> {tuple(images.shape[-2:])} pixels{processes}", file=sys.stderr)
 
     model = _instantiate(cls, state, args)
     images = images.to(args.device)
     reference = None
     if args.compare:
         start = time.perf_counter()
-        reference = predict(model, args.model, images, args.dtype)
+        reference = predict(model, args.model, images, args.dtype, parallel)
         ref_seconds = time.perf_counter() - start
     patch_model(model, sigma=args.sigma, config=config, keep_intermediates="all" if args.keep_all else "heads")
     start = time.perf_counter()
-    result = predict(model, args.model, images, args.dtype)
+    result = predict(model, args.model, images, args.dtype, parallel)
     seconds = time.perf_counter() - start
+    if not lead:
+        return 0
 
     arrays = to_numpy(result)
     arrays["images"] = images.float().cpu().numpy()
@@ -235,6 +271,8 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--ply", default=None, help="also write a coloured point cloud here")
     run.add_argument("--compare", action="store_true", help="also run the unpatched model; print agreement and speedup")
     run.add_argument("--keep-all", action="store_true", help="keep all 24 VGGT aggregator outputs (more memory)")
+    run.add_argument("--timeout", type=float, default=600.0,
+                     help="under torchrun: seconds a process waits for the others before failing (default 600)")
     run.add_argument("--colmap", default=None, metavar="OUT_DIR",
                      help="also write a COLMAP model: OUT_DIR/sparse/0 and OUT_DIR/images (needs avggt[colmap])")
     run.add_argument("--preview", default=None, metavar="PNG", help="also draw the points and camera path (needs avggt[plot])")

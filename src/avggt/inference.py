@@ -14,18 +14,27 @@ DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 @torch.no_grad()
-def predict(model: nn.Module, family: str, images: torch.Tensor, dtype: str = "fp32") -> dict[str, torch.Tensor]:
+def predict(
+    model: nn.Module, family: str, images: torch.Tensor, dtype: str = "fp32", frame_parallel: bool = False
+) -> dict[str, torch.Tensor] | None:
     """Run ``model`` on ``images [S, 3, H, W]`` (one scene) under autocast for bf16 / fp16 and
     return one scene's outputs: ``extrinsic [S,3,4]`` (world-to-camera), ``camera_to_world
     [S,4,4]``, ``intrinsic [S,3,3]`` (VGGT only), ``depth [S,H,W]`` (VGGT only), ``points
-    [S,H,W,3]`` (world), ``conf [S,H,W]`` and, for pi3, ``local_points``."""
+    [S,H,W,3]`` (world), ``conf [S,H,W]`` and, for pi3, ``local_points``. With
+    ``frame_parallel`` the frames are split over the ``torch.distributed`` processes
+    (:func:`avggt.distributed.run`) and the outputs come back on rank 0, ``None`` elsewhere."""
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {sorted(DTYPES)}; got {dtype!r}")
     device_type = images.device.type
     amp = torch.autocast(device_type, dtype=DTYPES[dtype]) if dtype != "fp32" else contextlib.nullcontext()
     with amp:
-        raw = model(images[None])
-    return standardize(family, raw, images.shape[-2], images.shape[-1])
+        if frame_parallel:
+            from .distributed import run
+
+            raw = run(model, images[None])
+        else:
+            raw = model(images[None])
+    return None if raw is None else standardize(family, raw, images.shape[-2], images.shape[-1])
 
 
 def standardize(family: str, raw: dict[str, Any], height: int, width: int) -> dict[str, torch.Tensor]:

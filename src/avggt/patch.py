@@ -5,8 +5,9 @@ the parent), so parameters, buffers and ``state_dict`` keys never change and unp
 restores the original classes exactly. Three kinds of module are swapped:
 
 - the *entry* module (VGGT's aggregator, pi3's top module), whose trunk-running method
-  records the call's token layout in thread-local state, so concurrent calls of one model
-  on different shapes (threads) never share layout state, and ``torch.compile`` traces it;
+  records the call's token layout in thread-local state (:mod:`avggt.context`), so
+  concurrent calls of one model on different shapes (threads) never share layout state,
+  and ``torch.compile`` traces it;
 - global blocks with ``g < t_early`` or ``g > t_end`` (G2F): run per frame (or, with
   ``early="mean"``, their attention swapped for G2M's single mean key);
 - the attention of every other global block (SGA): the same q/k/v and projection, with the
@@ -18,7 +19,6 @@ any other (a mask, a bias, a cache) by name, since it would otherwise ignore it.
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +27,7 @@ from torch import nn
 
 from .adapters import FamilyAdapter, detect
 from .config import AVGGTConfig, Sigma, get_preset
+from .context import STATE
 from .kernels import subsampled_attention
 from .selection import Layout, Selection, prepare_tokens, select_tokens
 
@@ -56,37 +57,12 @@ class _Call:
     shard: Any = None
 
 
-class _ThreadState(threading.local):
-    """Per-thread state: the running call and the frame-parallel shard. Thread-local rather
-    than a ContextVar, which dynamo cannot trace; set in ``__init__`` (run once per thread),
-    so that a compiled graph's guards on them hold from the first call on."""
-
-    def __init__(self) -> None:
-        self.call: _Call | None = None
-        self.shard: Any = None
-
-
-_CALLS = _ThreadState()
-
-
-def current_shard() -> Any:
-    """The frame-parallel shard the current thread runs (set by :mod:`avggt.distributed`)."""
-    return _CALLS.shard
-
-
-def set_shard(shard: Any) -> Any:
-    """Make ``shard`` this thread's frame-parallel shard; returns the previous one."""
-    previous = current_shard()
-    _CALLS.shard = shard
-    return previous
-
-
 def _where(module: nn.Module) -> str:
     return f"global layer {getattr(module, _INDEX)} ({getattr(module, _NAME)})"
 
 
 def _current_call(module: nn.Module) -> _Call:
-    call = _CALLS.call
+    call = STATE.call
     if call is None or call.state is not getattr(module, _STATE):
         raise RuntimeError(
             f"avggt: {_where(module)} was called outside a forward of the model it was "
@@ -165,18 +141,18 @@ class _MeanAttention(_PatchedAttention):
 def _entry_mixin(method: str) -> type:
     def run(self, *args, **kwargs):
         state: PatchState = getattr(self, _STATE)
-        shard = current_shard()
         layout, device = state.adapter.call_layout(args, kwargs)
-        if shard is not None:
-            layout = shard.layout(layout)
         cfg = state.config
+        shard = None if STATE.shard is None else STATE.shard.begin(layout)
+        if shard is not None:
+            layout = shard.layout
         selection = select_tokens(layout, cfg.strides, state.whole_frames, cfg.selection, device, cfg.selection_seed)
-        previous = _CALLS.call
-        _CALLS.call = _Call(state, layout, selection, shard)
+        previous = STATE.call
+        STATE.call = _Call(state, layout, selection, shard)
         try:
             return state.adapter.run_entry(getattr(super(mixin, self), method), args, kwargs, cfg)
         finally:
-            _CALLS.call = previous
+            STATE.call = previous
 
     run.__name__ = method
     mixin = type(f"_Entry_{method}", (), {method: run})

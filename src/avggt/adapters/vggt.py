@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import threading
 from typing import Any, Callable
 
 import torch
 from torch import nn
 
 from ..config import AVGGTConfig
+from ..context import STATE
 from ..selection import Layout
 from .base import FamilyAdapter
 
@@ -19,25 +19,48 @@ class _Embedded(Exception):
     """Raised by the first trunk block once upstream's forward has built the tokens."""
 
 
-class _TrunkInput(threading.local):
-    def __init__(self) -> None:  # per thread, so compiled guards on the attribute hold
-        self.wanted: dict[str, Any] | None = None
-
-
-_TRUNK_INPUT = _TrunkInput()
-
-
 class _TrunkStart:
-    """On the first trunk block: during a trimmed forward, take the tokens and positions
-    upstream built and stop its forward there (a class swap rather than a hook, since
-    ``torch.compile`` cannot trace registering a hook inside a forward)."""
+    """The first trunk block. In a trimmed forward it takes the tokens and positions
+    upstream built and stops upstream's forward there (a class swap rather than a hook,
+    since ``torch.compile`` cannot trace registering a hook inside a forward). On a shard
+    that does not hold the sequence's first frame it gives the shard's first frame the
+    special tokens of the later frames, as upstream gives them to every frame but frame 0."""
 
     def forward(self, x, *args, **kwargs):
-        wanted = _TRUNK_INPUT.wanted
+        call = STATE.call
+        if call is not None and call.layout.frame_offset > 0:
+            x = _later_frame_specials(self._avggt_state.adapter.entry(), x, call.layout)
+        wanted = STATE.trunk_input
         if wanted is None:
             return super().forward(x, *args, **kwargs)
         wanted["tokens"], wanted["pos"] = x, kwargs.get("pos", args[0] if args else None)
         raise _Embedded
+
+
+def _later_frame_specials(agg: nn.Module, x: torch.Tensor, layout) -> torch.Tensor:
+    """``x`` (any layout of ``B x S x P`` tokens) with frame 0's camera and register tokens
+    replaced by those upstream gives every later frame (index 1 of ``camera_token`` and
+    ``register_token``)."""
+    B, S, P = layout.batch, layout.frames, layout.tokens_per_frame
+    frames = x.reshape(B, S, P, x.shape[-1])
+    later = torch.cat([agg.camera_token[:, 1:], agg.register_token[:, 1:]], dim=2).to(x.dtype)
+    first = torch.cat([later.expand(B, 1, -1, -1), frames[:, :1, layout.specials :]], dim=2)
+    return torch.cat([first, frames[:, 1:]], dim=1).reshape(x.shape)
+
+
+class _GatheredCameraHead:
+    """VGGT's camera head attends across frames: in the frame-parallel mode it runs on the
+    camera and register tokens of the whole sequence, gathered from every process (a few
+    tokens a frame), and returns this process's frames."""
+
+    def forward(self, aggregated_tokens_list, *args, **kwargs):
+        shard = STATE.shard
+        if shard is None:
+            return super().forward(aggregated_tokens_list, *args, **kwargs)
+        specials = self._avggt_state.adapter.entry().patch_start_idx
+        last = shard.gather_frames(aggregated_tokens_list[-1][:, :, :specials].contiguous())
+        out = super().forward([None] * (len(aggregated_tokens_list) - 1) + [last], *args, **kwargs)
+        return shard.local_frames(out)
 
 
 def _is_aggregator(module: nn.Module) -> bool:
@@ -89,11 +112,12 @@ class VGGTAdapter(FamilyAdapter):
         return (set().union(*read) if read else set(DPT_LAYERS)) | {len(entry.global_blocks) - 1}
 
     def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
-        if config.keep_intermediates != "heads":
-            return []
         agg = self.entry()
         first = {"frame": agg.frame_blocks[0], "global": agg.global_blocks[0]}[agg.aa_order[0]]
-        return [(first, _TrunkStart)]
+        swaps = [(first, _TrunkStart)]
+        if isinstance(getattr(self.model, "camera_head", None), nn.Module):
+            swaps.append((self.model.camera_head, _GatheredCameraHead))
+        return swaps
 
     def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
         entry = self.entry()
@@ -109,13 +133,13 @@ class VGGTAdapter(FamilyAdapter):
         """
         agg = self.entry()
         captured: dict[str, Any] = {}
-        _TRUNK_INPUT.wanted = captured
+        STATE.trunk_input = captured
         try:
             method(*args, **kwargs)
         except _Embedded:
             pass
         finally:
-            _TRUNK_INPUT.wanted = None
+            STATE.trunk_input = None
         tokens, pos = captured["tokens"], captured["pos"]
         images = args[0] if args else kwargs["images"]
         B, S = images.shape[:2]

@@ -32,15 +32,17 @@ class KeySet:
 
 
 def local_keys(k: torch.Tensor, v: torch.Tensor, kept: torch.Tensor, dropped: torch.Tensor, sums: bool) -> KeySet:
-    """The key set of one process's tokens; ``sums`` only when the mean column is used."""
+    """The key set of one process's tokens; the dropped sums only when the mean column is
+    used (``sums``), then zero where nothing is dropped here (other shards may drop some)."""
     num_dropped = k.shape[-2] - kept.numel()
-    if num_dropped == 0:
-        return KeySet(k, v, 0)
-    keys = KeySet(k.index_select(2, kept), v.index_select(2, kept), num_dropped)
+    keys = KeySet(k, v, 0) if num_dropped == 0 else KeySet(k.index_select(2, kept), v.index_select(2, kept), num_dropped)
     if sums:
-        weights = dropped.to(k.dtype)
         acc = accumulation_dtype(k.dtype)
-        keys.k_sum, keys.v_sum = torch.matmul(weights, k).to(acc), torch.matmul(weights, v).to(acc)
+        if num_dropped == 0:
+            keys.k_sum = keys.v_sum = k.new_zeros((*k.shape[:2], k.shape[-1]), dtype=acc)
+        else:
+            weights = dropped.to(k.dtype)
+            keys.k_sum, keys.v_sum = torch.matmul(weights, k).to(acc), torch.matmul(weights, v).to(acc)
     return keys
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .layers import PatchEmbed, PatchEncoder, PositionGetter, RoPE2D, RopeAttention, RopeBlock, special_positions
+from .layers import EncoderBlock, PatchEmbed, PatchEncoder, PositionGetter, RoPE2D, RopeAttention, RopeBlock, special_positions
 
 _MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
@@ -103,15 +103,17 @@ class Aggregator(nn.Module):
 
 
 class CameraHead(nn.Module):
-    """Pose encoding (9 numbers a frame) from the camera token of the last layer."""
+    """Pose encoding (9 numbers a frame) from the camera tokens of the last layer, which
+    attend to each other across frames first, as in upstream's camera head trunk."""
 
-    def __init__(self, dim_in: int) -> None:
+    def __init__(self, dim_in: int, num_heads: int = 2) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(dim_in)
+        self.trunk = EncoderBlock(dim_in, num_heads)
         self.fc = nn.Linear(dim_in, 9)
 
     def forward(self, tokens_list: list[torch.Tensor]) -> list[torch.Tensor]:
-        return [self.fc(self.norm(tokens_list[-1][:, :, 0]))]
+        return [self.fc(self.trunk(self.norm(tokens_list[-1][:, :, 0])))]
 
 
 class DenseHead(nn.Module):

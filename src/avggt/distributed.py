@@ -1,0 +1,247 @@
+"""Frame-parallel inference: one scene split across the processes of a ``torch.distributed``
+group (NCCL on CUDA, gloo on CPU), giving the outputs of one process.
+
+Each process runs its contiguous shard of the frames. Frame attention, G2F layers, MLPs
+and per-frame heads need nothing from the others. A subsampled (SGA) layer needs only the
+kept keys / values of the other shards and the sums and counts of their dropped ones: each
+process gathers those, joins them into one :class:`~avggt.kernels.KeySet` and runs the
+ordinary kernel on its own queries. A dense global layer (``sigma=1``, which is how an
+unpatched model runs here) gathers all keys and values, so even the original model runs
+exactly. Every process makes the same collectives in the same order.
+
+    torch.distributed.init_process_group()            # torchrun's environment
+    avggt.patch_model(model, sigma=4)
+    out = avggt.distributed.run(model, images)         # the whole sequence on every process
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.distributed as dist
+
+from .context import STATE
+from .kernels import KeySet
+from .patch import is_patched, patch_model, unpatch_model
+from .selection import Layout
+
+GATHER = ("rank0", "all")
+
+
+def shard_sizes(frames: int, world: int) -> list[int]:
+    """Contiguous shard sizes of ``frames`` over ``world`` processes, the remainder to the lowest ranks."""
+    return [frames // world + (r < frames % world) for r in range(world)]
+
+
+def join_keys(parts: list[KeySet]) -> KeySet:
+    """The key set of a whole sequence from those of its shards, in frame order: kept keys
+    and values side by side, dropped sums and counts added. With the dropped sums of no
+    shard given (no mean column), none is."""
+    sums = [p for p in parts if p.k_sum is not None]
+    return KeySet(
+        torch.cat([p.keys for p in parts], dim=2),
+        torch.cat([p.values for p in parts], dim=2),
+        sum(p.num_dropped for p in parts),
+        sum(p.k_sum for p in sums) if sums else None,
+        sum(p.v_sum for p in sums) if sums else None,
+    )
+
+
+@dataclass
+class CommStats:
+    """What one process received, counted at each collective: ``(what, bytes)`` in order."""
+
+    received: list[tuple[str, int]] = field(default_factory=list)
+
+    def total(self, what: str | None = None) -> int:
+        return sum(n for w, n in self.received if what is None or w == what)
+
+
+class Shard:
+    """This process's contiguous frames of a sequence split over ``group``."""
+
+    def __init__(self, group: Any, sizes: list[int], stats: CommStats | None = None) -> None:
+        self.group = group
+        self.sizes = sizes
+        self.rank = dist.get_rank(group)
+        self.world = len(sizes)
+        self.offset = sum(sizes[: self.rank])
+        self.frames = sizes[self.rank]
+        self.stats = stats if stats is not None else CommStats()
+
+    def begin(self, layout: Layout) -> ShardCall:
+        """The shard's part of one call of a patched model's entry method."""
+        if layout.frames != self.frames:
+            raise ValueError(
+                f"avggt.distributed: rank {self.rank} runs {self.frames} frames of the sequence but the model "
+                f"was called on {layout.frames}; call the model through avggt.distributed.run"
+            )
+        return ShardCall(self, dataclasses.replace(layout, frame_offset=self.offset))
+
+    def all_gather(self, t: torch.Tensor, lengths: list[int], dim: int, what: str) -> list[torch.Tensor]:
+        """Every process's ``t``, whose size along ``dim`` is ``lengths[rank]``: padded to the
+        longest (gloo and NCCL gather equal sizes), gathered, trimmed."""
+        longest = max(lengths)
+        pad = list(t.shape)
+        pad[dim] = longest - t.shape[dim]
+        padded = torch.cat([t, t.new_zeros(pad)], dim=dim).contiguous() if pad[dim] else t.contiguous()
+        out = [torch.empty_like(padded) for _ in range(self.world)]
+        dist.all_gather(out, padded, group=self.group)
+        self.stats.received.append((what, padded.numel() * padded.element_size() * (self.world - 1)))
+        return [o.narrow(dim, 0, n) for o, n in zip(out, lengths)]
+
+    def gather_frames(self, t: torch.Tensor, dim: int = 1) -> torch.Tensor:
+        """``t`` of every shard, joined along the frame axis ``dim``, on every process."""
+        return torch.cat(self.all_gather(t, self.sizes, dim, "frames"), dim=dim)
+
+    def local_frames(self, outputs: Any, dim: int = 1) -> Any:
+        """This shard's frames of ``outputs`` (tensors of the whole sequence, in any nesting)."""
+        return _map_frames(outputs, self.sizes, dim, lambda t: t.narrow(dim, self.offset, self.frames))
+
+    def gather_outputs(self, outputs: Any, to: str = "rank0", dim: int = 1) -> Any:
+        """Every tensor of ``outputs`` (dicts, lists, tuples of per-shard tensors whose axis
+        ``dim`` holds this shard's frames) joined over all shards: on rank 0 only (``None``
+        elsewhere) or, with ``to="all"``, on every process."""
+        if to not in GATHER:
+            raise ValueError(f"gather must be one of {', '.join(map(repr, GATHER))}; got {to!r}")
+        joined = _map_frames(outputs, [self.frames], dim, self._gather_to(to, dim))
+        return joined if to == "all" or self.rank == 0 else None
+
+    def _gather_to(self, to: str, dim: int):
+        def gather(t: torch.Tensor) -> torch.Tensor | None:
+            if to == "all":
+                return self.gather_frames(t, dim)
+            longest = max(self.sizes)
+            pad = list(t.shape)
+            pad[dim] = longest - t.shape[dim]
+            padded = torch.cat([t, t.new_zeros(pad)], dim=dim).contiguous() if pad[dim] else t.contiguous()
+            out = [torch.empty_like(padded) for _ in range(self.world)] if self.rank == 0 else None
+            dist.gather(padded, out, dst=dist.get_global_rank(self.group, 0) if self.group else 0, group=self.group)
+            if self.rank != 0:
+                return None
+            self.stats.received.append(("outputs", padded.numel() * padded.element_size() * (self.world - 1)))
+            return torch.cat([o.narrow(dim, 0, n) for o, n in zip(out, self.sizes)], dim=dim)
+
+        return gather
+
+
+@dataclass
+class ShardCall:
+    """One call of a patched model's entry method on a shard: its layout (numbered in the
+    whole sequence, ``frame_offset``) and the collectives its global layers make."""
+
+    shard: Shard
+    layout: Layout
+
+    def combine_keys(self, keys: KeySet) -> KeySet:
+        """The key set of the whole sequence, from this shard's: every shard's kept keys and
+        values (after q/k norm and RoPE) and its dropped sums and count, gathered."""
+        shard = self.shard
+        B, H, K, D = keys.keys.shape
+        zero = keys.keys.new_zeros((), dtype=torch.float64)
+        meta = torch.cat([
+            torch.tensor([K, keys.num_dropped], dtype=torch.float64, device=keys.keys.device),
+            (zero if keys.k_sum is None else keys.k_sum.double()).expand(B, H, D).reshape(-1),
+            (zero if keys.v_sum is None else keys.v_sum.double()).expand(B, H, D).reshape(-1),
+        ])
+        metas = shard.all_gather(meta, [meta.numel()] * shard.world, 0, "dropped sums and counts")
+        lengths = [int(m[0]) for m in metas]
+        kv = shard.all_gather(torch.stack([keys.keys, keys.values]), lengths, 3, "kept keys and values")
+        acc = torch.float32 if keys.keys.dtype != torch.float64 else torch.float64
+        parts = []
+        for m, pair in zip(metas, kv):
+            k_sum, v_sum = (s.reshape(B, H, D).to(acc) for s in m[2:].split(B * H * D))
+            parts.append(KeySet(pair[0], pair[1], int(m[1]), *((k_sum, v_sum) if keys.k_sum is not None else ())))
+        return join_keys(parts)
+
+    def sequence_mean(self, v: torch.Tensor) -> torch.Tensor:
+        """The mean of ``v [B, H, N, D]`` over the tokens of the whole sequence (G2M)."""
+        total = v.sum(dim=2, keepdim=True, dtype=torch.float64)
+        dist.all_reduce(total, group=self.shard.group)
+        self.shard.stats.received.append(("sequence sums", total.numel() * total.element_size()))
+        return (total / (sum(self.shard.sizes) * self.layout.tokens_per_frame)).to(v.dtype)
+
+
+def _map_frames(outputs: Any, sizes: list[int], dim: int, fn) -> Any:
+    """``fn`` applied to every tensor of ``outputs``; each must have one of ``sizes`` frames on ``dim``."""
+    if isinstance(outputs, dict):
+        return type(outputs)((k, _map_frames(v, sizes, dim, fn)) for k, v in outputs.items())
+    if isinstance(outputs, (list, tuple)):
+        return type(outputs)(_map_frames(v, sizes, dim, fn) for v in outputs)
+    if torch.is_tensor(outputs):
+        if outputs.ndim <= dim or outputs.shape[dim] not in (sum(sizes), *sizes):
+            raise ValueError(f"avggt.distributed: an output of shape {tuple(outputs.shape)} has no frame axis {dim}; cannot join it")
+        return fn(outputs)
+    return outputs
+
+
+def run(
+    model: torch.nn.Module,
+    images: torch.Tensor,
+    *,
+    group: Any = None,
+    sharded: bool = False,
+    gather: str = "rank0",
+    stats: CommStats | None = None,
+) -> Any:
+    """``model(images)`` with the frames split over the processes of ``group`` (the default
+    group if ``None``); the outputs of one process, joined along the frame axis, on rank 0
+    (``None`` on the others) or on every process with ``gather="all"``.
+
+    ``images``: ``[S, 3, H, W]`` or ``[B, S, 3, H, W]``, the whole sequence on every process
+    (each runs its contiguous shard, the remainder of ``S / world`` to the lowest ranks), or
+    with ``sharded=True`` this process's own shard (any sizes, in rank order). An unpatched
+    model runs as the original (every global layer dense); a patched one as patched. With
+    one process this is ``model(images)``. ``stats`` receives the bytes of each collective.
+    """
+    if not (dist.is_available() and dist.is_initialized()):
+        raise RuntimeError("avggt.distributed.run needs torch.distributed.init_process_group() first (torchrun sets its environment)")
+    if gather not in GATHER:
+        raise ValueError(f"gather must be one of {', '.join(map(repr, GATHER))}; got {gather!r}")
+    if images.ndim == 4:
+        images = images.unsqueeze(0)
+    if images.ndim != 5:
+        raise ValueError(f"images must be [S, 3, H, W] or [B, S, 3, H, W]; got shape {tuple(images.shape)}")
+    world, rank = dist.get_world_size(group), dist.get_rank(group)
+    if world == 1:
+        return model(images)
+    sizes = _agree_on_sizes(images, group, world, rank, sharded)
+    local = images if sharded else images[:, sum(sizes[:rank]) : sum(sizes[: rank + 1])]
+    shard = Shard(group, sizes, stats)
+    patched = is_patched(model)
+    if not patched:
+        patch_model(model, sigma=1, t_early=0)
+    previous, STATE.shard = STATE.shard, shard
+    try:
+        outputs = model(local)
+        return shard.gather_outputs(outputs, gather)
+    except Exception as err:
+        raise RuntimeError(f"avggt.distributed: rank {rank} of {world} failed: {type(err).__name__}: {err}") from err
+    finally:
+        STATE.shard = previous
+        if not patched:
+            unpatch_model(model)
+
+
+def _agree_on_sizes(images: torch.Tensor, group: Any, world: int, rank: int, sharded: bool) -> list[int]:
+    """Every process's shard size, after checking, on every process alike (so all raise the
+    same error before any work), that the scenes agree and no shard is empty."""
+    B, S, C, H, W = images.shape
+    mine = torch.tensor([B, S, C, H, W], dtype=torch.int64, device=images.device)
+    shapes = [torch.empty_like(mine) for _ in range(world)]
+    dist.all_gather(shapes, mine, group=group)
+    shapes = [tuple(s.tolist()) for s in shapes]
+    others = {(b, c, h, w) for b, _, c, h, w in shapes}
+    if len(others) > 1 or (not sharded and len({s[1] for s in shapes}) > 1):
+        listing = ", ".join(f"rank {r}: {list(s)}" for r, s in enumerate(shapes))
+        raise ValueError(f"avggt.distributed: the processes were given different scenes ({listing}); "
+                         "give every process the same images, or with sharded=True its own frames of one scene")
+    sizes = [s[1] for s in shapes] if sharded else shard_sizes(S, world)
+    if min(sizes) < 1:
+        total = sum(sizes)
+        raise ValueError(f"avggt.distributed: {world} processes but {total} frames: every process needs at least one "
+                         f"frame (shards {sizes}); run with at most {total} processes")
+    return sizes

@@ -1,0 +1,245 @@
+"""Frame-parallel inference: the decomposition of one SGA layer into shards (in one
+process), real gloo process groups of 2 and 3 on the stand-ins, the CLI under torchrun,
+and a failing rank."""
+
+import datetime
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+import avggt
+from avggt import select_tokens, sigma_to_strides, subsampled_attention
+from avggt.distributed import join_keys, shard_sizes
+from avggt.kernels.terms import local_keys
+from avggt.selection import Layout
+from avggt.testing import build, make_sensitive, random_images
+
+ROOT = Path(__file__).resolve().parents[1]
+DEADLINE = 240  # seconds for one multi-process test, start-up included
+TOL = 1e-5  # float32 against one process: the terms it must not lose move the tokens by >= 1e-3
+
+
+def test_shard_sizes_give_the_remainder_to_the_lowest_ranks():
+    assert shard_sizes(5, 2) == [3, 2] and shard_sizes(7, 3) == [3, 2, 2] and shard_sizes(2, 3) == [1, 1, 0]
+
+
+@pytest.mark.parametrize("backend", ["reference", "sdpa"])
+@pytest.mark.parametrize("sigma", [2, 4, 9])
+@pytest.mark.parametrize("sizes,whole", [([3, 2], (0,)), ([1, 1, 3], (0,)), ([2, 1, 2], ()), ([1, 4], ())])
+def test_one_layer_decomposes_into_shards(backend, sigma, sizes, whole):
+    """Each shard's queries against the joined key set of all shards (kept keys side by
+    side, dropped sums and counts added: what the collectives do) give the unsharded layer."""
+    grid, specials, frames = (5, 7), 5, sum(sizes)
+    strides = sigma_to_strides(sigma)
+    full = Layout(batch=2, frames=frames, grid=grid, specials=specials)
+    gen = torch.Generator().manual_seed(sigma)
+    q, k, v = (torch.randn(2, 2, full.num_tokens, 8, generator=gen, dtype=torch.float64) for _ in range(3))
+    P = full.tokens_per_frame
+    for flags in (dict(mean_weight="count"), dict(mean_weight="single"), dict(diagonal=False), dict(mean=False)):
+        whole_sel = select_tokens(full, strides, whole)
+        want = subsampled_attention(q, k, v, whole_sel.kept, whole_sel.dropped, backend=backend, **flags)
+        shards, offset = [], 0
+        for n in sizes:
+            layout = Layout(batch=2, frames=n, grid=grid, specials=specials, frame_offset=offset)
+            rows = slice(offset * P, (offset + n) * P)
+            shards.append((select_tokens(layout, strides, whole), q[:, :, rows], k[:, :, rows], v[:, :, rows]))
+            offset += n
+        joined = join_keys([local_keys(k_, v_, s.kept, s.dropped, sums=flags.get("mean", True)) for s, _, k_, v_ in shards])
+        got = torch.cat([
+            subsampled_attention(q_, k_, v_, s.kept, s.dropped, backend=backend, combine=lambda _: joined, **flags)
+            for s, q_, k_, v_ in shards
+        ], dim=2)
+        torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-10)
+
+
+# ---- real process groups ------------------------------------------------------------------
+
+FAMILIES = ["vggt", "pi3", "pi3x"]
+SETTINGS = [None, dict(sigma=4, mean_weight="count"), dict(sigma=9, flip_first=True, early="mean", t_early=3)]
+FRAMES, SIZE = 5, (70, 98)
+
+
+def model_for(family, settings):
+    torch.manual_seed(0)
+    model = make_sensitive(build(family)).requires_grad_(False)
+    if settings is not None:
+        settings = dict(settings)
+        if settings.pop("flip_first", False):
+            settings["keep_first_frame"] = family != "vggt"
+        avggt.patch_model(model, keep_intermediates="heads" if family == "vggt" else "all", **settings)
+    return model
+
+
+def flat(outputs):
+    """The output tensors of a model, by name (VGGT's pose_enc_list flattened)."""
+    found = {}
+    for key, value in outputs.items():
+        for i, t in enumerate(value if isinstance(value, list) else [value]):
+            found[f"{key}.{i}"] = t.detach().double()
+    return found
+
+
+def worker(rank, world, init, out_dir, shard_plan):
+    """One process: every family and setting on the same 5 frames; rank 0 saves what it got."""
+    torch.distributed.init_process_group("gloo", init_method=init, rank=rank, world_size=world,
+                                         timeout=datetime.timedelta(seconds=60))
+    try:
+        images = random_images(1, FRAMES, *SIZE)
+        results = {}
+        for family in FAMILIES:
+            for i, settings in enumerate(SETTINGS):
+                model = model_for(family, settings)
+                stats = avggt.distributed.CommStats()
+                with torch.no_grad():
+                    out = avggt.distributed.run(model, images, stats=stats)
+                if rank == 0:
+                    results[family, i] = (flat(out), stats.received)
+                else:
+                    assert out is None
+                assert avggt.is_patched(model) == (settings is not None)
+        if shard_plan is not None:  # each rank passes only its own frames, in rank order
+            start = sum(shard_plan[:rank])
+            with torch.no_grad():
+                out = avggt.distributed.run(model_for("vggt", SETTINGS[1]), images[:, start:start + shard_plan[rank]],
+                                            sharded=True, gather="all")
+            results["sharded", rank] = flat(out)
+        try:
+            avggt.distributed.run(model_for("pi3", SETTINGS[1]), images[:, : world - 1])
+        except ValueError as err:
+            results["too few frames"] = str(err)
+        if rank == 0 or shard_plan is not None:
+            torch.save(results, Path(out_dir) / f"rank{rank}.pt")
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def spawn(world, tmp_path, shard_plan=None):
+    context = mp.start_processes(worker, args=(world, f"file://{tmp_path}/init", str(tmp_path), shard_plan),
+                                 nprocs=world, join=False, start_method="spawn")
+    deadline = time.monotonic() + DEADLINE
+    while not context.join(timeout=5):  # raises with the child's traceback if one fails
+        if time.monotonic() > deadline:
+            for p in context.processes:
+                p.kill()
+            pytest.fail(f"{world} processes did not finish within {DEADLINE} s")
+    return {p.stem: torch.load(p, weights_only=False) for p in tmp_path.glob("rank*.pt")}
+
+
+def one_process():
+    images = random_images(1, FRAMES, *SIZE)
+    with torch.no_grad():
+        return {(f, i): flat(model_for(f, s)(images)) for f in FAMILIES for i, s in enumerate(SETTINGS)}
+
+
+def assert_same(got, want, what):
+    assert got.keys() == want.keys(), what
+    for name in want:
+        err = ((got[name] - want[name]).norm() / want[name].norm()).item()
+        assert err < TOL, (what, name, err)
+
+
+@pytest.fixture(scope="module")
+def single():
+    return one_process()
+
+
+def test_the_tolerance_catches_a_shard_that_forgets_a_term(single):
+    """Settings 1 without the mean column, or with the first-frame rule flipped, move some
+    output by far more than TOL: a shard that lost either could not pass the tests below."""
+    images = random_images(1, FRAMES, *SIZE)
+    for family in FAMILIES:
+        for change in (dict(mean=False), dict(keep_first_frame=family != "vggt")):
+            with torch.no_grad():
+                wrong = flat(model_for(family, {**SETTINGS[1], **change})(images))
+            worst = max(((wrong[n] - w).norm() / w.norm()).item() for n, w in single[family, 1].items())
+            assert worst > 100 * TOL, (family, change, worst)
+
+
+def test_two_processes_equal_one(tmp_path, single):
+    saved = spawn(2, tmp_path)["rank0"]
+    for key, want in single.items():
+        got, received = saved[key]
+        assert_same(got, want, (key, "2 ranks, shards [3, 2]"))
+        assert received, key
+    assert "2 processes but 1 frames" in saved["too few frames"]
+    # an SGA layer gathers the kept keys only: far fewer bytes than a dense layer's
+    dense = sum(n for w, n in saved["vggt", 0][1] if w == "kept keys and values")
+    sparse = sum(n for w, n in saved["vggt", 1][1] if w == "kept keys and values")
+    assert 0 < sparse < dense / 2
+
+
+def test_three_processes_and_uneven_own_shards_equal_one(tmp_path, single):
+    saved = spawn(3, tmp_path, shard_plan=[1, 1, 3])
+    for key, want in single.items():
+        assert_same(saved["rank0"][key][0], want, (key, "3 ranks, shards [2, 2, 1]"))
+    for rank in range(3):
+        assert_same(saved[f"rank{rank}"]["sharded", rank], single["vggt", 1], ("own shards [1, 1, 3]", rank))
+    assert "3 processes but 2 frames" in saved["rank0"]["too few frames"]
+
+
+FAILING = textwrap.dedent("""
+    import datetime, sys, torch, avggt
+    from avggt.testing import build, random_images
+    rank, init = int(sys.argv[1]), sys.argv[2]
+    torch.distributed.init_process_group("gloo", init_method=init, rank=rank, world_size=2,
+                                         timeout=datetime.timedelta(seconds=20))
+    model = avggt.patch_model(build("pi3"))
+    if rank == 1:
+        def fail(module, args):
+            raise FloatingPointError("a broken layer on this process")
+        model.decoder[7].register_forward_pre_hook(fail)
+    avggt.distributed.run(model, random_images(1, 4, 70, 98))
+""")
+
+
+def test_a_failing_rank_makes_every_process_fail_in_time(tmp_path):
+    init = f"file://{tmp_path}/init"
+    start = time.monotonic()
+    procs = [subprocess.Popen([sys.executable, "-c", FAILING, str(r), init], stderr=subprocess.PIPE, text=True) for r in range(2)]
+    errors = []
+    for p in procs:
+        try:
+            errors.append(p.communicate(timeout=DEADLINE)[1])
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                q.kill()
+            pytest.fail("a process still waited for a failed one after the deadline")
+    assert all(p.returncode != 0 for p in procs)
+    assert "rank 1 of 2 failed: FloatingPointError: a broken layer on this process" in errors[1]
+    assert "rank 0 of 2 failed" in errors[0]
+    assert time.monotonic() - start < DEADLINE
+
+
+def test_cli_under_torchrun_writes_what_one_process_writes(tmp_path):
+    from PIL import Image
+    from safetensors.torch import save_file
+
+    rng = np.random.default_rng(0)
+    (tmp_path / "images").mkdir()
+    for i in range(5):
+        Image.fromarray((rng.random((100, 150, 3)) * 255).astype("uint8")).save(tmp_path / "images" / f"f{i}.png")
+    torch.manual_seed(0)
+    save_file(make_sensitive(build("vggt")).state_dict(), tmp_path / "vggt.safetensors")
+    common = ["-m", "avggt", "run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights",
+              str(tmp_path / "vggt.safetensors"), "--images", str(tmp_path / "images"), "--width", "70",
+              "--device", "cpu", "--dtype", "fp32", "--compare", "--timeout", "60"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    one = subprocess.run([sys.executable, *common, "--out", str(tmp_path / "one.npz")],
+                         capture_output=True, text=True, timeout=DEADLINE, env=env)
+    assert one.returncode == 0, one.stderr
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                          *common, "--out", str(tmp_path / "two.npz")], capture_output=True, text=True, timeout=DEADLINE, env=env)
+    assert two.returncode == 0, two.stderr
+    assert "frames split over 2 processes" in two.stderr and two.stdout.count("wrote") == 1
+    a, b = np.load(tmp_path / "one.npz"), np.load(tmp_path / "two.npz")
+    assert sorted(a) == sorted(b)
+    for name in a:
+        np.testing.assert_allclose(b[name], a[name], rtol=1e-4, atol=1e-5, err_msg=name)
