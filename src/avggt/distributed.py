@@ -82,16 +82,26 @@ class Shard:
         return ShardCall(self, dataclasses.replace(layout, frame_offset=self.offset))
 
     def all_gather(self, t: torch.Tensor, lengths: list[int], dim: int, what: str) -> list[torch.Tensor]:
-        """Every process's ``t``, whose size along ``dim`` is ``lengths[rank]``: padded to the
-        longest (gloo and NCCL gather equal sizes), gathered, trimmed."""
-        longest = max(lengths)
-        pad = list(t.shape)
-        pad[dim] = longest - t.shape[dim]
-        padded = torch.cat([t, t.new_zeros(pad)], dim=dim).contiguous() if pad[dim] else t.contiguous()
-        out = [torch.empty_like(padded) for _ in range(self.world)]
-        dist.all_gather(out, padded, group=self.group)
-        self.stats.received.append((what, padded.numel() * padded.element_size() * (self.world - 1)))
-        return [o.narrow(dim, 0, n) for o, n in zip(out, lengths)]
+        """Every process's ``t``, whose size along ``dim`` is ``lengths[rank]``: one
+        ``all_gather`` where the sizes agree, else one ``broadcast`` from each process (gloo
+        and NCCL gather only equal sizes, and padding to the longest would send more)."""
+        t = t.contiguous()
+        if len(set(lengths)) == 1:
+            out = [torch.empty_like(t) for _ in range(self.world)]
+            dist.all_gather(out, t, group=self.group)
+        else:
+            out = []
+            for r, n in enumerate(lengths):
+                shape = list(t.shape)
+                shape[dim] = n
+                buf = t if r == self.rank else t.new_empty(shape)
+                dist.broadcast(buf, src=self._global(r), group=self.group)
+                out.append(buf)
+        self.stats.received.append((what, sum(o.numel() for r, o in enumerate(out) if r != self.rank) * t.element_size()))
+        return out
+
+    def _global(self, rank: int) -> int:
+        return rank if self.group is None else dist.get_global_rank(self.group, rank)
 
     def gather_frames(self, t: torch.Tensor, dim: int = 1) -> torch.Tensor:
         """``t`` of every shard, joined along the frame axis ``dim``, on every process."""
@@ -119,7 +129,7 @@ class Shard:
             pad[dim] = longest - t.shape[dim]
             padded = torch.cat([t, t.new_zeros(pad)], dim=dim).contiguous() if pad[dim] else t.contiguous()
             out = [torch.empty_like(padded) for _ in range(self.world)] if self.rank == 0 else None
-            dist.gather(padded, out, dst=dist.get_global_rank(self.group, 0) if self.group else 0, group=self.group)
+            dist.gather(padded, out, dst=self._global(0), group=self.group)
             if self.rank != 0:
                 return None
             self.stats.received.append(("outputs", padded.numel() * padded.element_size() * (self.world - 1)))
