@@ -5,7 +5,8 @@
    per forward, the bytes each rank received at each SGA layer (counted at the
    collectives) beside the bytes the layer needs (the kept keys and values of the other
    ranks, plus the small dropped-sum exchange), and each process's peak activation memory
-   (tracked storage bytes, ``avggt.bench.PeakMemory``) and peak RSS growth.
+   (tracked storage bytes, ``avggt.bench.PeakMemory``) and peak RSS. Every run, the single
+   process too, is a fresh process.
 2. Modelled: per-rank time and memory of VGGT-1B and pi3 at 518 x 392 for several frame
    counts and GPU counts, from the planned FLOPs and memory (``avggt.plan``'s fake-tensor
    forward) and the collective sizes: compute FLOPs / ranks at a share of the card's peak,
@@ -37,7 +38,7 @@ from avggt.testing import build, random_images
 INTERCONNECT_GBPS = {"nvlink": 450.0, "pcie": 50.0}  # per GPU and direction: H100 NVLink 4, PCIe 5 x16 in practice
 LATENCY_S = 30e-6  # per collective
 MEASURE_COLUMNS = ["family", "ranks", "rank", "frames", "seconds", "speedup", "SGA layer MB received", "needed MB",
-                   "received / needed", "peak activations MB", "activations vs 1 process", "peak RSS growth MB"]
+                   "received / needed", "peak activations MB", "activations vs 1 process", "peak RSS MB"]
 MODEL_COLUMNS = ["family", "setting", "frames", "GPUs", "compute s", "comm s", "total s", "speedup", "memory GB / GPU", "fits"]
 
 
@@ -48,23 +49,22 @@ def _model(spec: dict) -> torch.nn.Module:
 
 
 def _forward(spec: dict, run) -> dict:
-    """Warm up, then time ``repeats`` forwards; peak activations and RSS growth of one."""
+    """Warm up, then time ``repeats`` forwards; the peak activations of one, the process's peak RSS."""
     images = random_images(1, spec["frames"], spec["size"], spec["size"])
     with torch.no_grad():
         run(images)
-        before = peak_rss_bytes()
         with PeakMemory() as memory:
             run(images)
-        grown = peak_rss_bytes() - before
         times = []
         for _ in range(spec["repeats"]):
             start = time.perf_counter()
             run(images)
             times.append(time.perf_counter() - start)
-    return {"seconds": statistics.median(times), "peak activations MB": memory.peak / 1e6, "peak RSS growth MB": grown / 1e6}
+    return {"seconds": statistics.median(times), "peak activations MB": memory.peak / 1e6, "peak RSS MB": peak_rss_bytes() / 1e6}
 
 
 def measure_worker(rank: int, spec: dict, out: str) -> None:
+    """One process of a group of ``spec["ranks"]`` (one process alone: the ordinary path)."""
     torch.set_num_threads(spec["threads"])
     torch.distributed.init_process_group("gloo", init_method=spec["init"], rank=rank, world_size=spec["ranks"],
                                          timeout=datetime.timedelta(seconds=600))
@@ -75,8 +75,9 @@ def measure_worker(rank: int, spec: dict, out: str) -> None:
         runs = 2 + spec["repeats"]
         layers = [n for w, n in stats.received if w == "kept keys and values"]
         meta = [n for w, n in stats.received if w == "dropped sums and counts"]
-        per_layer = (sum(layers) + sum(meta)) / runs / max(1, len(layers) // runs)
-        found.update(rank=rank, received=per_layer, needed=_needed_bytes(model, spec, rank))
+        if layers:
+            per_layer = (sum(layers) + sum(meta)) / runs / (len(layers) // runs)
+            found.update(received=per_layer, needed=_needed_bytes(model, spec, rank))
         Path(out, f"rank{rank}.json").write_text(json.dumps(found))
     finally:
         torch.distributed.destroy_process_group()
@@ -96,29 +97,31 @@ def _needed_bytes(model, spec: dict, rank: int) -> float:
     return kept * 2 * spec["width"] * 4 + (spec["ranks"] - 1) * (2 + 2 * spec["width"]) * 8
 
 
+def _spawn(spec: dict, out: Path) -> list[dict]:
+    out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob("*"):
+        old.unlink()
+    spec = {**spec, "init": f"file://{out.resolve()}/init"}
+    mp.start_processes(measure_worker, args=(spec, str(out)), nprocs=spec["ranks"], start_method="spawn")
+    return [json.loads((out / f"rank{rank}.json").read_text()) for rank in range(spec["ranks"])]
+
+
 def measure(args) -> list[dict]:
     rows = []
     for family in args.families:
         spec = dict(family=family, frames=args.frames, size=args.size, width=args.width, heads=args.heads,
                     sigma=args.sigma, repeats=args.repeats)
-        torch.set_num_threads(args.threads * args.ranks)
-        single = _forward(spec, _model(spec))
-        rows.append({"family": family, "ranks": 1, "rank": 0, "frames": args.frames, **single, "speedup": 1.0,
-                     "activations vs 1 process": 1.0})
-        out = Path(args.out) / f"scaling-{family}"
-        out.mkdir(parents=True, exist_ok=True)
-        for old in out.glob("*"):
-            old.unlink()
-        spec.update(ranks=args.ranks, threads=args.threads, init=f"file://{out.resolve()}/init")
-        mp.start_processes(measure_worker, args=(spec, str(out)), nprocs=args.ranks, start_method="spawn")
-        for rank in range(args.ranks):
-            found = json.loads((out / f"rank{rank}.json").read_text())
+        (single,) = _spawn({**spec, "ranks": 1, "threads": args.threads * args.ranks}, Path(args.out) / f"scaling-{family}-1")
+        found = _spawn({**spec, "ranks": args.ranks, "threads": args.threads}, Path(args.out) / f"scaling-{family}-{args.ranks}")
+        rows.append({"family": family, "ranks": 1, "rank": 0, "frames": args.frames, "speedup": 1.0,
+                     "activations vs 1 process": 1.0, **{k: single[k] for k in ("seconds", "peak activations MB", "peak RSS MB")}})
+        for rank, f in enumerate(found):
             rows.append({
-                "family": family, "ranks": args.ranks, "rank": rank, "frames": args.frames, "seconds": found["seconds"],
-                "speedup": single["seconds"] / found["seconds"], "SGA layer MB received": found["received"] / 1e6,
-                "needed MB": found["needed"] / 1e6, "received / needed": found["received"] / found["needed"],
-                "peak activations MB": found["peak activations MB"], "peak RSS growth MB": found["peak RSS growth MB"],
-                "activations vs 1 process": found["peak activations MB"] / single["peak activations MB"],
+                "family": family, "ranks": args.ranks, "rank": rank, "frames": args.frames, "seconds": f["seconds"],
+                "speedup": single["seconds"] / f["seconds"], "SGA layer MB received": f["received"] / 1e6,
+                "needed MB": f["needed"] / 1e6, "received / needed": f["received"] / f["needed"],
+                "peak activations MB": f["peak activations MB"], "peak RSS MB": f["peak RSS MB"],
+                "activations vs 1 process": f["peak activations MB"] / single["peak activations MB"],
             })
     return rows
 
@@ -187,6 +190,7 @@ def plot(rows: list[dict], path: Path) -> bool:
                        marker="x", color="red", zorder=3)
         ax.set(title=f"{family} {setting}", xlabel="GPUs", ylabel="seconds per forward (x: does not fit)", xscale="log", yscale="log")
         ax.set_xticks(sorted({r["GPUs"] for r in rows}), labels=[str(g) for g in sorted({r["GPUs"] for r in rows})])
+        ax.minorticks_off()
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

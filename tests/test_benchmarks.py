@@ -37,6 +37,17 @@ def test_speed_benchmark_compiled_beside_eager(tmp_path):
     assert rows[2]["GFLOPs"] == rows[0]["GFLOPs"] and float(rows[2]["speedup"]) == 1 and float(rows[3]["vs eager original"]) > 0
 
 
+def test_scaling_benchmark(tmp_path):
+    run("scaling.py", "--families", "pi3", "--frames", 3, "--size", 28, "--width", 32, "--heads", 2, "--repeats", 1,
+        "--model-frames", 2, "--gpus", 1, 2, "--out", tmp_path)
+    measured = list(csv.DictReader(open(tmp_path / "scaling_measured.csv")))
+    assert [(r["ranks"], r["rank"]) for r in measured] == [("1", "0"), ("2", "0"), ("2", "1")]
+    assert all(float(r["received / needed"]) == 1 for r in measured[1:])
+    modelled = list(csv.DictReader(open(tmp_path / "scaling_model.csv")))
+    assert [(r["family"], r["GPUs"]) for r in modelled] == [("vggt", "1"), ("vggt", "2")] * 2 + [("pi3", "1"), ("pi3", "2")] * 2
+    assert (tmp_path / "scaling_model.png").stat().st_size > 1000
+
+
 def test_gpu_check_smoke_on_cpu():
     out = run("gpu_check.py", "--smoke")
     final_table = out.split("kernel check PASS")[1]
