@@ -6,6 +6,7 @@ and which frames stay whole, so it is built once, vectorised, and cached per dev
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -16,7 +17,9 @@ from torch._subclasses.fake_tensor import unset_fake_temporarily
 
 @dataclass(frozen=True)
 class Layout:
-    """Tokens of one call: ``batch`` scenes, each ``frames`` rows of ``specials + n_h * n_w`` tokens.
+    """Tokens of one call: ``batch`` scenes, each ``frames`` rows of ``specials + n_h * n_w``
+    tokens (the specials first, or after the patches with ``specials_last``), then ``extra``
+    tokens of the whole scene that only global layers see (MapAnything's scale token).
 
     ``frame_offset`` is the index of the first frame when the call holds a contiguous shard
     of a longer sequence, so rules about particular frames (the first frame kept whole) hold
@@ -28,21 +31,35 @@ class Layout:
     grid: tuple[int, int]
     specials: int
     frame_offset: int = 0
+    specials_last: bool = False
+    extra: int = 0
 
     @property
     def tokens_per_frame(self) -> int:
         return self.specials + self.grid[0] * self.grid[1]
 
     @property
+    def patch_start(self) -> int:
+        """Index of a frame's first patch token within the frame."""
+        return 0 if self.specials_last else self.specials
+
+    @property
     def num_tokens(self) -> int:
-        """Tokens per scene in a global layer (``S * P``)."""
-        return self.frames * self.tokens_per_frame
+        """Tokens per scene in a global layer (``S * P`` and the extra tokens)."""
+        return self.frames * self.tokens_per_frame + self.extra
+
+    def is_patch(self, token: torch.Tensor) -> torch.Tensor:
+        """Which of the token indices (into one scene's global layout) are patch tokens."""
+        in_frame = token % self.tokens_per_frame - self.patch_start
+        return (token < self.frames * self.tokens_per_frame) & (in_frame >= 0) & (in_frame < self.grid[0] * self.grid[1])
 
     def describe(self) -> str:
         n_h, n_w = self.grid
+        where = "after" if self.specials_last else "before"
+        extra = f" + {self.extra} scene token(s)" if self.extra else ""
         return (
-            f"{self.batch} scene(s) x {self.frames} frames x ({self.specials} special + "
-            f"{n_h}x{n_w} patch) = {self.num_tokens} tokens per scene"
+            f"{self.batch} scene(s) x {self.frames} frames x ({self.specials} special {where} {n_h}x{n_w} patch)"
+            f"{extra} = {self.num_tokens} tokens per scene"
         )
 
 
@@ -84,7 +101,7 @@ def _whole_frames(layout: Layout, whole_frames: tuple[int, ...]) -> list[int]:
 def _with_specials(patch_keep: torch.Tensor, layout: Layout, whole_frames: tuple[int, ...]) -> torch.Tensor:
     """``[S, n_h*n_w]`` patch keep-mask -> ``[S, P]`` with the specials and whole frames kept."""
     specials = torch.ones(layout.frames, layout.specials, dtype=torch.bool, device=patch_keep.device)
-    keep = torch.cat([specials, patch_keep], dim=1)
+    keep = torch.cat([patch_keep, specials] if layout.specials_last else [specials, patch_keep], dim=1)
     keep[_whole_frames(layout, whole_frames)] = True
     return keep
 
@@ -144,7 +161,7 @@ def layout_constant(build: Callable[..., tuple[torch.Tensor, ...]]) -> Callable[
 
     @functools.wraps(build)
     def call(layout: Layout, *rest: Any, device: torch.device | str = "cpu") -> tuple[torch.Tensor, ...]:
-        fields = (layout.batch, layout.frames, layout.grid, layout.specials, layout.frame_offset)
+        fields = tuple(getattr(layout, f.name) for f in dataclasses.fields(layout))
         return constant(fields, rest, torch.device(device))
 
     return call
@@ -171,6 +188,7 @@ def select_tokens(
 def _split(layout: Layout, strides, whole_frames, rule, seed) -> tuple[torch.Tensor, torch.Tensor]:
     make = _RULES.get(rule, grid_keep_mask)
     keep = make(layout, strides, whole_frames, torch.device("cpu"), seed=seed).reshape(-1)
+    keep = torch.cat([keep, torch.ones(layout.extra, dtype=torch.bool)])  # scene tokens: always kept
     return keep.nonzero().squeeze(1), ~keep
 
 
@@ -188,7 +206,7 @@ def _windows(layout: Layout, strides: tuple[int, int], whole_frames: tuple[int, 
     cell = torch.arange(n_h * n_w)
     r, c = cell // n_w, cell % n_w
     window_in_frame = (r // s_h) * cols + c // s_w
-    token = (frames[:, None] * per_frame + layout.specials + cell).reshape(-1)
+    token = (frames[:, None] * per_frame + layout.patch_start + cell).reshape(-1)
     window = (torch.arange(len(frames))[:, None] * windows_per_frame + window_in_frame).reshape(-1)
     first = ((r % s_h == 0) & (c % s_w == 0)).expand(len(frames), -1).reshape(-1)
     grid_token = torch.empty(len(frames) * windows_per_frame, dtype=torch.long)

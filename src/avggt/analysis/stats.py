@@ -3,6 +3,7 @@ softmax over patch tokens, captured through forward hooks without changing the o
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Iterable
 
@@ -75,9 +76,8 @@ def attention_stats(
     by chunk over queries: the ``T x T`` matrix is never held at once unless ``full``."""
     heads, T, dim = q.shape
     scale = dim**-0.5 if scale is None else scale
-    per_frame = layout.tokens_per_frame
     token = torch.arange(T, device=q.device)
-    patch_tokens = token[(token % per_frame) >= layout.specials]
+    patch_tokens = token[layout.is_patch(token)]
     n_patch = len(patch_tokens)
     if full and n_patch > MAX_FULL_TOKENS:
         raise ValueError(f"full=True keeps a {n_patch} x {n_patch} matrix; at most {MAX_FULL_TOKENS} patch tokens allowed")
@@ -128,10 +128,12 @@ def _layers(adapter: FamilyAdapter, layers: Iterable[int] | None) -> list[int]:
 
 
 def _global_layout(t: torch.Tensor, layout: Layout) -> torch.Tensor:
-    """``[1, heads, S*P, D]`` (global) or ``[S, heads, P, D]`` (run per frame) -> ``[heads, S*P, D]``."""
+    """``[1, heads, T, D]`` (global) or ``[S, heads, P, D]`` (run per frame, without the
+    scene's extra tokens, which are zero here) -> ``[heads, T, D]``."""
     if t.shape[0] == 1:
         return t[0]
-    return t.transpose(0, 1).reshape(t.shape[1], layout.num_tokens, t.shape[-1])
+    frames = t.transpose(0, 1).reshape(t.shape[1], layout.frames * layout.tokens_per_frame, t.shape[-1])
+    return torch.cat([frames, frames.new_zeros(t.shape[1], layout.extra, t.shape[-1])], dim=1)
 
 
 @torch.no_grad()
@@ -142,8 +144,6 @@ def capture(model: nn.Module, images: torch.Tensor, layers: Iterable[int] | None
     inside a forward hook, so the outputs are unchanged and only one layer's ``q, k`` is
     alive at a time. ``full=True`` also keeps each patch-to-patch matrix (small inputs only)."""
     adapter = detect(model)
-    images = _as_scene(images)
-    layout = adapter.image_layout(images)
     blocks = adapter.global_blocks()
     stats: list[LayerStats] = []
 
@@ -151,14 +151,36 @@ def capture(model: nn.Module, images: torch.Tensor, layers: Iterable[int] | None
         def hook(attn, args, kwargs, output):
             pos = adapter.bind(f"global layer {g}, analysed,", "attention", args[1:], kwargs)
             q, k, _ = adapter.attention_qkv(attn, args[0], pos)
+            layout = seen[-1]
             stats.append(attention_stats(_global_layout(q, layout), _global_layout(k, layout), layout, g, topk, attn.scale, full))
 
         return hook
 
     handles = [blocks[g].attn.register_forward_hook(hook_for(g), with_kwargs=True) for g in _layers(adapter, layers)]
     try:
-        model(images)
+        with entry_layouts(adapter) as seen:
+            model(_as_scene(images) if torch.is_tensor(images) else images)
     finally:
         for h in handles:
             h.remove()
+    if seen and seen[-1].batch != 1:
+        raise ValueError(f"capture analyses one scene; the model ran {seen[-1].batch}")
     return stats
+
+
+@contextmanager
+def entry_layouts(adapter: FamilyAdapter):
+    """While active, every call of the model's entry method appends its layout to the
+    yielded list (an instance attribute shadows the method, and is removed after)."""
+    entry, name = adapter.entry(), adapter.entry_method
+    method, seen = getattr(entry, name), []
+
+    def observed(*args, **kwargs):
+        seen.append(adapter.call_layout(args, kwargs)[0])
+        return method(*args, **kwargs)
+
+    setattr(entry, name, observed)
+    try:
+        yield seen
+    finally:
+        delattr(entry, name)
