@@ -5,8 +5,9 @@
    per forward, the bytes each rank received at each SGA layer (counted at the
    collectives) beside the bytes the layer needs (the kept keys and values of the other
    ranks, plus the small dropped-sum exchange), and each process's peak activation memory
-   (tracked storage bytes, ``avggt.bench.PeakMemory``) and peak RSS. Every run, the single
-   process too, is a fresh process.
+   (tracked storage bytes, ``avggt.bench.PeakMemory``: of the forward with each rank
+   keeping its own frames' outputs, and of one with the outputs joined on rank 0) and peak
+   RSS. Every run, the single process too, is a fresh process.
 2. Modelled: per-rank time and memory of VGGT-1B and pi3 at 518 x 392 for several frame
    counts and GPU counts, from the planned FLOPs and memory (``avggt.plan``'s fake-tensor
    forward) and the collective sizes: compute FLOPs / ranks at a share of the card's peak,
@@ -38,7 +39,7 @@ from avggt.testing import build, random_images
 INTERCONNECT_GBPS = {"nvlink": 450.0, "pcie": 50.0}  # per GPU and direction: H100 NVLink 4, PCIe 5 x16 in practice
 LATENCY_S = 30e-6  # per collective
 MEASURE_COLUMNS = ["family", "ranks", "rank", "frames", "seconds", "speedup", "SGA layer MB received", "needed MB",
-                   "received / needed", "peak activations MB", "activations vs 1 process", "peak RSS MB"]
+                   "received / needed", "peak activations MB", "activations vs 1 process", "with outputs on rank 0 MB", "peak RSS MB"]
 MODEL_COLUMNS = ["family", "setting", "frames", "GPUs", "compute s", "comm s", "total s", "speedup", "memory GB / GPU", "fits"]
 
 
@@ -71,8 +72,11 @@ def measure_worker(rank: int, spec: dict, out: str) -> None:
     try:
         model = _model(spec)
         stats = avggt.distributed.CommStats()
-        found = _forward(spec, lambda x: avggt.distributed.run(model, x, stats=stats))
-        runs = 2 + spec["repeats"]
+        found = _forward(spec, lambda x: avggt.distributed.run(model, x, stats=stats, gather="none"))
+        with torch.no_grad(), PeakMemory() as joined:  # the same forward, the outputs joined on rank 0
+            avggt.distributed.run(model, random_images(1, spec["frames"], spec["size"], spec["size"]))
+        found["with outputs on rank 0 MB"] = joined.peak / 1e6
+        runs = 3 + spec["repeats"]
         layers = [n for w, n in stats.received if w == "kept keys and values"]
         meta = [n for w, n in stats.received if w == "dropped sums and counts"]
         if layers:
@@ -121,6 +125,7 @@ def measure(args) -> list[dict]:
                 "speedup": single["seconds"] / f["seconds"], "SGA layer MB received": f["received"] / 1e6,
                 "needed MB": f["needed"] / 1e6, "received / needed": f["received"] / f["needed"],
                 "peak activations MB": f["peak activations MB"], "peak RSS MB": f["peak RSS MB"],
+                "with outputs on rank 0 MB": f["with outputs on rank 0 MB"],
                 "activations vs 1 process": f["peak activations MB"] / single["peak activations MB"],
             })
     return rows

@@ -4,6 +4,7 @@ global blocks by hand (through forward hooks), never touching avggt's code paths
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from contextlib import contextmanager
 
@@ -11,17 +12,16 @@ import torch
 import torch.nn.functional as F
 
 
-def kept_mask_loop(frames, grid, specials, strides, whole_frames=(), frame_offset=0):
-    """Bool ``[frames * P]``: which tokens of one scene are kept, decided one token at a time."""
+def kept_mask_loop(frames, grid, specials, strides, whole_frames=(), frame_offset=0, specials_last=False, extra=0):
+    """Bool ``[frames * P + extra]``: which tokens of one scene are kept, decided one token at
+    a time (specials before or after each frame's patches; the scene's extra tokens last)."""
     n_h, n_w = grid
     s_h, s_w = strides
     keep = []
     for f in range(frames):
-        keep += [True] * specials
-        for r in range(n_h):
-            for c in range(n_w):
-                keep.append(f + frame_offset in whole_frames or (r % s_h == 0 and c % s_w == 0))
-    return torch.tensor(keep)
+        patches = [f + frame_offset in whole_frames or (r % s_h == 0 and c % s_w == 0) for r in range(n_h) for c in range(n_w)]
+        keep += patches + [True] * specials if specials_last else [True] * specials + patches
+    return torch.tensor(keep + [True] * extra)
 
 
 def dense_sga(q, k, v, keep, *, diagonal=True, mean=True, count=False):
@@ -49,8 +49,11 @@ def _qkv_by_hand(attn, h, pos):
     B, N, C = h.shape
     qkv = attn.qkv(h).view(B, N, 3, attn.num_heads, C // attn.num_heads)
     q, k, v = (qkv[:, :, i].transpose(1, 2) for i in range(3))
-    q, k = attn.q_norm(q), attn.k_norm(k)
-    return attn.rope(q, pos), attn.rope(k, pos), v
+    if getattr(attn, "q_norm", None) is not None:
+        q, k = attn.q_norm(q), attn.k_norm(k)
+    if getattr(attn, "rope", None) is not None and pos is not None:
+        q, k = attn.rope(q, pos), attn.rope(k, pos)
+    return q, k.to(q.dtype), v.to(q.dtype)
 
 
 def block_by_hand(block, x, pos, attend):
@@ -63,30 +66,40 @@ def block_by_hand(block, x, pos, attend):
 
 
 def global_blocks_of(model):
+    """The global blocks of each stand-in family, read off its structure here."""
     if hasattr(model, "decoder"):
         return list(model.decoder)[1::2]
+    for m in model.modules():
+        if hasattr(m, "inter_frame_blocks"):  # VGGT-Omega: the "global" inter-frame layers
+            return [b for b, kind in zip(m.inter_frame_blocks, m.inter_frame_attention_types) if kind == "global"]
+        if hasattr(m, "alt_start"):  # Depth Anything 3: odd blocks from alt_start on
+            return [b for i, b in enumerate(m.blocks) if i >= m.alt_start and i % 2 == 1]
+        if hasattr(m, "self_attention_blocks"):  # MapAnything: even layers
+            return list(m.self_attention_blocks)[0::2]
     return list(getattr(model, "aggregator", model).global_blocks)
 
 
 @contextmanager
 def reference_model(model, modes, frames, grid, specials, keep=None, diagonal=True, mean=True, count=False):
     """While active, global block ``g`` of the (unpatched) ``model`` runs as ``modes[g]``:
-    ``"global"`` (untouched), ``"frame"`` (per-frame layout), ``"mean"`` (G2M: every query
-    gets the mean value) or ``"sga"`` (the dense masked formula with the kept mask ``keep``)."""
+    ``"global"`` (untouched), ``"frame"`` (per-frame layout; tokens after the frames pass
+    by), ``"mean"`` (G2M: every query gets the mean value) or ``"sga"`` (the dense masked
+    formula with the kept mask ``keep``)."""
     P = specials + grid[0] * grid[1]
 
     def hook_for(mode):
         def hook(block, args, kwargs, output):
             x = args[0]
-            pos = kwargs.get("pos", kwargs.get("xpos"))
+            pos = kwargs.get("pos", kwargs.get("xpos", args[1] if len(args) > 1 else None))
+            pos = pos if torch.is_tensor(pos) else None
             B = x.shape[0]
             if mode == "mean":
                 return block_by_hand(block, x, pos, lambda q, k, v: v.mean(2, keepdim=True).expand_as(v))
             if mode == "frame":
-                out = block_by_hand(
-                    block, x.reshape(B * frames, P, -1), pos.reshape(B * frames, P, 2), F.scaled_dot_product_attention
-                )
-                return out.reshape(x.shape)
+                n = frames * P
+                frame_pos = None if pos is None else pos[:, :n].reshape(B * frames, P, 2)
+                out = block_by_hand(block, x[:, :n].reshape(B * frames, P, -1), frame_pos, F.scaled_dot_product_attention)
+                return torch.cat([out.reshape(B, n, -1), x[:, n:]], dim=1)
             return block_by_hand(
                 block, x, pos, lambda q, k, v: dense_sga(q, k, v, keep, diagonal=diagonal, mean=mean, count=count)
             )
@@ -113,31 +126,40 @@ def schedule(num_global, t_early, t_end=None, sga=True):
     ]
 
 
-def trunk_outputs(model, images):
-    """Every tensor the trunk hands the heads, stacked: VGGT's aggregator list, pi3's last
-    two decoder blocks; plus the model's head outputs."""
+def tensors_of(found):
+    """Every tensor in nested dicts, lists, tuples and dataclasses, flattened into one; a
+    dict's "images" (the input, passed through) left out."""
+    if dataclasses.is_dataclass(found):
+        found = [getattr(found, f.name) for f in dataclasses.fields(found)]
+    if isinstance(found, dict):
+        found = [v for k, v in sorted(found.items()) if k != "images"]
+    if isinstance(found, (list, tuple)):
+        parts = [tensors_of(f) for f in found if f is not None and not isinstance(f, (int, float, str))]
+        return torch.cat([p for p in parts if p.numel()]) if parts else torch.zeros(0)
+    return found.reshape(-1)
+
+
+def trunk_module(model):
+    """The module whose output is what the trunk hands the heads, per stand-in family."""
+    for name in ("info_sharing", "backbone", "aggregator"):
+        if hasattr(model, name):
+            return getattr(model, name)
+    return model
+
+
+def trunk_outputs(model, inputs):
+    """Every tensor the trunk hands the heads, stacked (pi3: its last two decoder blocks;
+    the others: their trunk module's output); plus the model's head outputs."""
     captured = []
-    if hasattr(model, "decoder"):
-        handles = [b.register_forward_hook(lambda m, a, o: captured.append(o)) for b in list(model.decoder)[-2:]]
-        try:
-            heads = model(images)
-        finally:
-            for h in handles:
-                h.remove()
-        trunk = torch.cat([c.reshape(-1) for c in captured])
-    else:
-        agg = getattr(model, "aggregator", model)
-        handle = agg.register_forward_hook(lambda m, a, o: captured.append(o[0]))
-        try:
-            heads = model(images)
-        finally:
-            handle.remove()
-        trunk = torch.cat([t.reshape(-1) for t in captured[0]])
-    if isinstance(heads, dict):
-        heads = torch.cat([v.reshape(-1) for k, v in sorted(heads.items()) if torch.is_tensor(v) and k != "images"])
-    else:
-        heads = trunk
-    return trunk, heads
+    hooked = list(model.decoder)[-2:] if hasattr(model, "decoder") else [trunk_module(model)]
+    handles = [m.register_forward_hook(lambda m, a, o: captured.append(o)) for m in hooked]
+    try:
+        heads = model(inputs)
+    finally:
+        for h in handles:
+            h.remove()
+    trunk = tensors_of(captured)
+    return trunk, (tensors_of(heads) if isinstance(heads, (dict, list)) else trunk)
 
 
 def rel(a, b):

@@ -52,6 +52,18 @@ def test_patched_model_compiles_to_as_few_graphs_as_the_original(family):
         assert graphs_and_breaks(model, images) == original, variant
 
 
+@pytest.mark.parametrize("family", ["vggt_omega", "da3", "mapanything"])
+def test_the_newer_families_compile_to_one_graph(family):
+    from test_families import make, scene
+
+    model = make(family)
+    inputs, _ = scene(family)
+    assert graphs_and_breaks(model, inputs) == (1, 0)
+    for variant in (dict(), dict(early="mean", selection="norm_high"), dict(sigma=1, t_early=0, backend="reference")):
+        avggt.patch_model(model, **variant)
+        assert graphs_and_breaks(model, inputs) == (1, 0), variant
+
+
 def test_the_full_vggt_with_heads_compiles_to_one_graph():
     torch.manual_seed(0)
     model = avggt.patch_model(build("vggt").requires_grad_(False), keep_intermediates="heads")

@@ -62,9 +62,15 @@ def test_one_layer_decomposes_into_shards(backend, sigma, sizes, whole):
 
 # ---- real process groups ------------------------------------------------------------------
 
-FAMILIES = ["vggt", "pi3", "pi3x"]
+FAMILIES = ["vggt", "pi3", "pi3x", "vggt_omega", "da3"]
 SETTINGS = [None, dict(sigma=4, mean_weight="count"), dict(sigma=9, flip_first=True, early="mean", t_early=3)]
-FRAMES, SIZE = 5, (70, 98)
+FRAMES = 5
+SIZES = {"vggt_omega": (64, 96)}  # VGGT-Omega's patches are 16 pixels; the others' 14
+CALL = {"da3": dict(ref_view_strategy="first")}  # DA3's reference view must be the first one across shards
+
+
+def images_for(family, frames=FRAMES):
+    return random_images(1, frames, *SIZES.get(family, (70, 98)))
 
 
 def model_for(family, settings):
@@ -73,7 +79,7 @@ def model_for(family, settings):
     if settings is not None:
         settings = dict(settings)
         if settings.pop("flip_first", False):
-            settings["keep_first_frame"] = family != "vggt"
+            settings["keep_first_frame"] = family in ("pi3", "pi3x")
         avggt.patch_model(model, keep_intermediates="heads" if family == "vggt" else "all", **settings)
     return model
 
@@ -92,14 +98,13 @@ def worker(rank, world, init, out_dir, shard_plan):
     torch.distributed.init_process_group("gloo", init_method=init, rank=rank, world_size=world,
                                          timeout=datetime.timedelta(seconds=60))
     try:
-        images = random_images(1, FRAMES, *SIZE)
         results = {}
         for family in FAMILIES:
             for i, settings in enumerate(SETTINGS):
                 model = model_for(family, settings)
                 stats = avggt.distributed.CommStats()
                 with torch.no_grad():
-                    out = avggt.distributed.run(model, images, stats=stats)
+                    out = avggt.distributed.run(model, images_for(family), stats=stats, **CALL.get(family, {}))
                 if rank == 0:
                     results[family, i] = (flat(out), stats.received)
                 else:
@@ -108,13 +113,16 @@ def worker(rank, world, init, out_dir, shard_plan):
         if shard_plan is not None:  # each rank passes only its own frames, in rank order
             start = sum(shard_plan[:rank])
             with torch.no_grad():
-                out = avggt.distributed.run(model_for("vggt", SETTINGS[1]), images[:, start:start + shard_plan[rank]],
+                out = avggt.distributed.run(model_for("vggt", SETTINGS[1]), images_for("vggt")[:, start:start + shard_plan[rank]],
                                             sharded=True, gather="all")
             results["sharded", rank] = flat(out)
-        try:
-            avggt.distributed.run(model_for("pi3", SETTINGS[1]), images[:, : world - 1])
-        except ValueError as err:
-            results["too few frames"] = str(err)
+        for name, call in [("too few frames", lambda: avggt.distributed.run(model_for("pi3", SETTINGS[1]), images_for("pi3", world - 1))),
+                           ("da3 reference", lambda: avggt.distributed.run(model_for("da3", SETTINGS[1]), images_for("da3"))),
+                           ("mapanything", lambda: avggt.distributed.run(model_for("mapanything", SETTINGS[1]), images_for("da3")))]:
+            try:
+                call()
+            except (ValueError, RuntimeError) as err:
+                results[name] = str(err)
         if rank == 0 or shard_plan is not None:
             torch.save(results, Path(out_dir) / f"rank{rank}.pt")
     finally:
@@ -134,9 +142,8 @@ def spawn(world, tmp_path, shard_plan=None):
 
 
 def one_process():
-    images = random_images(1, FRAMES, *SIZE)
     with torch.no_grad():
-        return {(f, i): flat(model_for(f, s)(images)) for f in FAMILIES for i, s in enumerate(SETTINGS)}
+        return {(f, i): flat(model_for(f, s)(images_for(f), **CALL.get(f, {}))) for f in FAMILIES for i, s in enumerate(SETTINGS)}
 
 
 def assert_same(got, want, what):
@@ -154,11 +161,10 @@ def single():
 def test_the_tolerance_catches_a_shard_that_forgets_a_term(single):
     """Settings 1 without the mean column, or with the first-frame rule flipped, move some
     output by far more than TOL: a shard that lost either could not pass the tests below."""
-    images = random_images(1, FRAMES, *SIZE)
     for family in FAMILIES:
-        for change in (dict(mean=False), dict(keep_first_frame=family != "vggt")):
+        for change in (dict(mean=False), dict(keep_first_frame=family in ("pi3", "pi3x"))):
             with torch.no_grad():
-                wrong = flat(model_for(family, {**SETTINGS[1], **change})(images))
+                wrong = flat(model_for(family, {**SETTINGS[1], **change})(images_for(family), **CALL.get(family, {})))
             worst = max(((wrong[n] - w).norm() / w.norm()).item() for n, w in single[family, 1].items())
             assert worst > 100 * TOL, (family, change, worst)
 
@@ -170,6 +176,8 @@ def test_two_processes_equal_one(tmp_path, single):
         assert_same(got, want, (key, "2 ranks, shards [3, 2]"))
         assert received, key
     assert "2 processes but 1 frames" in saved["too few frames"]
+    assert "ref_view_strategy='saddle_balanced'" in saved["da3 reference"] and "rank 0 of 2 failed" in saved["da3 reference"]
+    assert "mapanything models cannot run frame-parallel" in saved["mapanything"]
     # an SGA layer gathers the kept keys only: far fewer bytes than a dense layer's
     dense = sum(n for w, n in saved["vggt", 0][1] if w == "kept keys and values")
     sparse = sum(n for w, n in saved["vggt", 1][1] if w == "kept keys and values")

@@ -16,7 +16,10 @@ from typing import Any, Union
 
 from .selection import selection_rules
 
-FAMILIES = ("vggt", "pi3", "pi3x")
+FAMILIES = ("vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything")
+# Families without a calibrated t_early convert VGGT's share of its global layers (9 of 24),
+# rounded half up: a starting point; `avggt analyze` calibrates it on real weights.
+T_EARLY_SHARE = 9 / 24
 MEAN_WEIGHTS = ("single", "count")
 BACKENDS = ("auto", "reference", "sdpa", "flash_attn")
 KEEP_INTERMEDIATES = ("all", "heads")
@@ -56,7 +59,8 @@ class AVGGTConfig:
     """Everything that decides what a patched model computes.
 
     ``t_early`` and ``keep_first_frame`` may stay ``None``: :meth:`resolve` fills them from
-    the model family's preset. ``t_end=None`` converts no late layers.
+    the model family's preset (a preset without ``t_early`` takes :data:`T_EARLY_SHARE` of
+    the model's global layers). ``t_end=None`` converts no late layers.
     ``keep_intermediates="heads"`` keeps only the trunk outputs the heads read (VGGT).
     ``early="mean"`` runs the converted layers as G2M (one mean key/value for the whole
     sequence) instead of frame attention; ``selection_seed`` seeds ``selection="random"``.
@@ -110,9 +114,10 @@ class AVGGTConfig:
         if self.family is not None and _family_group(self.family) != _family_group(family):
             raise ValueError(f"config is for family {self.family!r} but the model is {family!r}")
         preset = get_preset(family)
+        t_early = preset.t_early if preset.t_early is not None else math.floor(T_EARLY_SHARE * num_global + 0.5)
         cfg = self.replace(
             family=family,
-            t_early=preset.t_early if self.t_early is None else self.t_early,
+            t_early=t_early if self.t_early is None else self.t_early,
             keep_first_frame=preset.keep_first_frame if self.keep_first_frame is None else self.keep_first_frame,
         )
         if cfg.t_early > num_global:

@@ -23,12 +23,13 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
+from .adapters import detect
 from .context import STATE
 from .kernels import KeySet
 from .patch import is_patched, patch_model, unpatch_model
 from .selection import Layout
 
-GATHER = ("rank0", "all")
+GATHER = ("rank0", "all", "none")
 
 
 def shard_sizes(frames: int, world: int) -> list[int]:
@@ -114,9 +115,12 @@ class Shard:
     def gather_outputs(self, outputs: Any, to: str = "rank0", dim: int = 1) -> Any:
         """Every tensor of ``outputs`` (dicts, lists, tuples of per-shard tensors whose axis
         ``dim`` holds this shard's frames) joined over all shards: on rank 0 only (``None``
-        elsewhere) or, with ``to="all"``, on every process."""
+        elsewhere), with ``to="all"`` on every process, with ``to="none"`` not at all (each
+        process keeps its own frames)."""
         if to not in GATHER:
             raise ValueError(f"gather must be one of {', '.join(map(repr, GATHER))}; got {to!r}")
+        if to == "none":
+            return outputs
         joined = _map_frames(outputs, [self.frames], dim, self._gather_to(to, dim))
         return joined if to == "all" or self.rank == 0 else None
 
@@ -196,28 +200,37 @@ def run(
     sharded: bool = False,
     gather: str = "rank0",
     stats: CommStats | None = None,
+    **model_kwargs: Any,
 ) -> Any:
     """``model(images)`` with the frames split over the processes of ``group`` (the default
     group if ``None``); the outputs of one process, joined along the frame axis, on rank 0
-    (``None`` on the others) or on every process with ``gather="all"``.
+    (``None`` on the others), on every process with ``gather="all"``, or with
+    ``gather="none"`` each process's outputs for its own frames.
 
     ``images``: ``[S, 3, H, W]`` or ``[B, S, 3, H, W]``, the whole sequence on every process
     (each runs its contiguous shard, the remainder of ``S / world`` to the lowest ranks), or
     with ``sharded=True`` this process's own shard (any sizes, in rank order). An unpatched
     model runs as the original (every global layer dense); a patched one as patched. With
-    one process this is ``model(images)``. ``stats`` receives the bytes of each collective.
+    one process this is ``model(images)``. ``stats`` receives the bytes of each collective;
+    other keywords go to the model.
     """
     if not (dist.is_available() and dist.is_initialized()):
         raise RuntimeError("avggt.distributed.run needs torch.distributed.init_process_group() first (torchrun sets its environment)")
     if gather not in GATHER:
         raise ValueError(f"gather must be one of {', '.join(map(repr, GATHER))}; got {gather!r}")
+    adapter = detect(model)
+    reason = adapter.frame_parallel_refusal()
+    if reason is not None:
+        raise ValueError(f"avggt.distributed: {adapter.family_of()} models cannot run frame-parallel: {reason}")
+    if not torch.is_tensor(images):
+        raise ValueError(f"images must be a tensor [S, 3, H, W] or [B, S, 3, H, W]; got {type(images).__name__}")
     if images.ndim == 4:
         images = images.unsqueeze(0)
     if images.ndim != 5:
         raise ValueError(f"images must be [S, 3, H, W] or [B, S, 3, H, W]; got shape {tuple(images.shape)}")
     world, rank = dist.get_world_size(group), dist.get_rank(group)
     if world == 1:
-        return model(images)
+        return model(images, **model_kwargs)
     sizes = _agree_on_sizes(images, group, world, rank, sharded)
     local = images if sharded else images[:, sum(sizes[:rank]) : sum(sizes[: rank + 1])]
     shard = Shard(group, sizes, stats)
@@ -226,7 +239,7 @@ def run(
         patch_model(model, sigma=1, t_early=0)
     previous, STATE.shard = STATE.shard, shard
     try:
-        outputs = model(local)
+        outputs = model(local, **model_kwargs)
         return shard.gather_outputs(outputs, gather)
     except Exception as err:
         raise RuntimeError(f"avggt.distributed: rank {rank} of {world} failed: {type(err).__name__}: {err}") from err

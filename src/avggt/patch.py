@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
 from torch import nn
 
 from .adapters import FamilyAdapter, detect
@@ -81,7 +82,8 @@ def _check_tokens(module: nn.Module, x: Any, layout: Layout) -> None:
 
 
 class _FrameBlock:
-    """G2F: the block's own forward, run on the per-frame layout ``(B*S, P, C)``."""
+    """G2F: the block's own forward, run on the per-frame layout ``(B*S, P, C)``; a scene's
+    extra tokens pass by, as they pass by the family's own per-frame layers."""
 
     def forward(self, x, *args, **kwargs):
         call = _current_call(self)
@@ -90,9 +92,11 @@ class _FrameBlock:
         layout = call.layout
         _check_tokens(self, x, layout)
         frames, per_frame = layout.batch * layout.frames, layout.tokens_per_frame
-        frame_pos = None if pos is None else pos.reshape(frames, per_frame, pos.shape[-1])
-        out = super().forward(x.reshape(frames, per_frame, x.shape[-1]), **{adapter.pos_name: frame_pos})
-        return out.reshape(x.shape)
+        in_frames = layout.frames * per_frame
+        frame_pos = None if pos is None else pos[:, :in_frames].reshape(frames, per_frame, pos.shape[-1])
+        out = super().forward(x[:, :in_frames].reshape(frames, per_frame, x.shape[-1]), **{adapter.pos_name: frame_pos})
+        out = out.reshape(layout.batch, in_frames, x.shape[-1])
+        return torch.cat([out, x[:, in_frames:]], dim=1) if layout.extra else out
 
 
 class _PatchedAttention:
@@ -145,6 +149,7 @@ def _entry_mixin(method: str) -> type:
         cfg = state.config
         shard = None if STATE.shard is None else STATE.shard.begin(layout)
         if shard is not None:
+            state.adapter.check_frame_parallel(args, kwargs, sum(shard.shard.sizes))
             layout = shard.layout
         selection = select_tokens(layout, cfg.strides, state.whole_frames, cfg.selection, device, cfg.selection_seed)
         previous = STATE.call

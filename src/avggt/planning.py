@@ -20,7 +20,7 @@ from torch._subclasses.fake_tensor import FakeTensorMode
 from torch.utils.flop_counter import FlopCounterMode
 
 from .bench import PeakMemory
-from .config import FAMILIES, sigma_to_strides
+from .config import sigma_to_strides
 from .inference import DTYPES
 from .patch import patch_model
 
@@ -126,8 +126,8 @@ def plan(
     frame counts, checked by planning that count). ``gpu`` names a card of :data:`GPUS`;
     ``tflops`` / ``mem_gb`` override its throughput and memory. Weights stay in float32 and
     ``dtype`` runs under autocast, as the upstream demos run."""
-    if model not in FAMILIES:
-        raise ValueError(f"model must be one of {', '.join(FAMILIES)}; got {model!r}")
+    if model not in STAND_IN_SIZES:
+        raise ValueError(f"model must be one of {', '.join(STAND_IN_SIZES)}; got {model!r}")
     frames = sorted(set(frames))
     if not frames or any(not isinstance(f, int) or f < 1 for f in frames):
         raise ValueError(f"frames must be positive integers; got {frames!r}")

@@ -7,9 +7,12 @@ import operator
 from typing import Any, Callable
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from ..config import AVGGTConfig
+from ..context import STATE
+from ..kernels import KeySet
 from ..selection import Layout
 
 
@@ -113,13 +116,28 @@ class FamilyAdapter:
         """``q, k, v`` as ``[B, heads, N, head_dim]``, exactly as the family's attention feeds its softmax."""
         raise NotImplementedError
 
+    def later_frame_specials(self) -> torch.Tensor:
+        """``[1, n, C]``: the first ``n`` special tokens of every frame but frame 0, for
+        families that give frame 0 its own (see :class:`FirstFrameSpecials`)."""
+        raise NotImplementedError
+
+    def frame_parallel_refusal(self) -> str | None:
+        """Why the family cannot run in the frame-parallel mode at all; ``None`` if it can."""
+        return None
+
+    def check_frame_parallel(self, args: tuple, kwargs: dict[str, Any], frames: int) -> None:
+        """Raise if this call of the entry method cannot run split over shards of ``frames``."""
+
+    def specials(self) -> int:
+        """Special tokens in front of each frame's patches."""
+        return self.entry().patch_start_idx
+
     def image_layout(self, images: torch.Tensor) -> Layout:
         """The layout of a call on ``images [B, S, 3, H, W]`` (or ``[S, 3, H, W]``)."""
         if images.ndim == 4:
             images = images.unsqueeze(0)
         B, S, _, H, W = images.shape
-        entry = self.entry()
-        return self.grid_layout(B, S, H, W, entry.patch_start_idx, entry.patch_size)
+        return self.grid_layout(B, S, H, W, self.specials(), self.entry().patch_size)
 
     def grid_layout(self, batch: int, frames: int, height: int, width: int, specials: int, patch: int) -> Layout:
         if height % patch or width % patch:
@@ -131,6 +149,44 @@ class FamilyAdapter:
         # of the graph, so with dynamic shapes too a new shape compiles once, without a break.
         batch, frames, height, width = map(operator.index, (batch, frames, height, width))
         return Layout(batch=batch, frames=frames, grid=(height // patch, width // patch), specials=specials)
+
+
+class FirstFrameSpecials:
+    """On the block where a family's frame-0 special tokens first take effect: on a shard
+    that does not hold the sequence's first frame, give the shard's first frame the special
+    tokens of the later frames (``adapter.later_frame_specials()``), as upstream gives them
+    to every frame but frame 0."""
+
+    def _avggt_first_frame(self, x: torch.Tensor) -> torch.Tensor:
+        call = STATE.call
+        if call is None or call.layout.frame_offset == 0:
+            return x
+        layout = call.layout
+        B, S, P = layout.batch, layout.frames, layout.tokens_per_frame
+        frames = x.reshape(B, S, P, x.shape[-1])
+        later = call.state.adapter.later_frame_specials().to(x.dtype)
+        first = torch.cat([later.expand(B, -1, -1)[:, None], frames[:, :1, later.shape[1] :]], dim=2)
+        return torch.cat([first, frames[:, 1:]], dim=1).reshape(x.shape)
+
+    def forward(self, x, *args, **kwargs):
+        return super().forward(self._avggt_first_frame(x), *args, **kwargs)
+
+
+class CrossFrameAttention:
+    """An attention across frames that avggt leaves as it is (VGGT-Omega's register layers,
+    where only special tokens attend across frames): unchanged in one process; in the
+    frame-parallel mode its queries attend to the keys and values of every shard."""
+
+    def forward(self, x, *args, **kwargs):
+        call = STATE.call
+        if call is None or call.shard is None or call.state is not self._avggt_state:
+            return super().forward(x, *args, **kwargs)
+        adapter = call.state.adapter
+        pos = adapter.bind(f"cross-frame layer ({type(self).__name__})", "attention", args, kwargs)
+        q, k, v = adapter.attention_qkv(self, x, pos)
+        keys = call.shard.combine_keys(KeySet(k, v, 0))
+        out = F.scaled_dot_product_attention(q, keys.keys, keys.values, scale=self.scale)
+        return self.proj_drop(self.proj(out.transpose(1, 2).reshape(x.shape[0], x.shape[1], -1)))
 
 
 def _named_parameters(function: Callable[..., Any]) -> list[str]:

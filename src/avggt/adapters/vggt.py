@@ -10,7 +10,7 @@ from torch import nn
 from ..config import AVGGTConfig
 from ..context import STATE
 from ..selection import Layout
-from .base import FamilyAdapter
+from .base import FamilyAdapter, FirstFrameSpecials
 
 DPT_LAYERS = (4, 11, 17, 23)
 
@@ -19,33 +19,19 @@ class _Embedded(Exception):
     """Raised by the first trunk block once upstream's forward has built the tokens."""
 
 
-class _TrunkStart:
+class _TrunkStart(FirstFrameSpecials):
     """The first trunk block. In a trimmed forward it takes the tokens and positions
     upstream built and stops upstream's forward there (a class swap rather than a hook,
-    since ``torch.compile`` cannot trace registering a hook inside a forward). On a shard
-    that does not hold the sequence's first frame it gives the shard's first frame the
-    special tokens of the later frames, as upstream gives them to every frame but frame 0."""
+    since ``torch.compile`` cannot trace registering a hook inside a forward); on a shard,
+    the first frame's special tokens as :class:`FirstFrameSpecials` makes them."""
 
     def forward(self, x, *args, **kwargs):
-        call = STATE.call
-        if call is not None and call.layout.frame_offset > 0:
-            x = _later_frame_specials(self._avggt_state.adapter.entry(), x, call.layout)
         wanted = STATE.trunk_input
         if wanted is None:
             return super().forward(x, *args, **kwargs)
-        wanted["tokens"], wanted["pos"] = x, kwargs.get("pos", args[0] if args else None)
+        wanted["tokens"] = self._avggt_first_frame(x)
+        wanted["pos"] = kwargs.get("pos", args[0] if args else None)
         raise _Embedded
-
-
-def _later_frame_specials(agg: nn.Module, x: torch.Tensor, layout) -> torch.Tensor:
-    """``x`` (any layout of ``B x S x P`` tokens) with frame 0's camera and register tokens
-    replaced by those upstream gives every later frame (index 1 of ``camera_token`` and
-    ``register_token``)."""
-    B, S, P = layout.batch, layout.frames, layout.tokens_per_frame
-    frames = x.reshape(B, S, P, x.shape[-1])
-    later = torch.cat([agg.camera_token[:, 1:], agg.register_token[:, 1:]], dim=2).to(x.dtype)
-    first = torch.cat([later.expand(B, 1, -1, -1), frames[:, :1, layout.specials :]], dim=2)
-    return torch.cat([first, frames[:, 1:]], dim=1).reshape(x.shape)
 
 
 class _GatheredCameraHead:
@@ -57,14 +43,10 @@ class _GatheredCameraHead:
         shard = STATE.shard
         if shard is None:
             return super().forward(aggregated_tokens_list, *args, **kwargs)
-        specials = self._avggt_state.adapter.entry().patch_start_idx
+        specials = self._avggt_state.adapter.specials()
         last = shard.gather_frames(aggregated_tokens_list[-1][:, :, :specials].contiguous())
         out = super().forward([None] * (len(aggregated_tokens_list) - 1) + [last], *args, **kwargs)
         return shard.local_frames(out)
-
-
-def _is_aggregator(module: nn.Module) -> bool:
-    return all(hasattr(module, name) for name in ("frame_blocks", "global_blocks", "patch_start_idx", "patch_size"))
 
 
 class VGGTAdapter(FamilyAdapter):
@@ -78,13 +60,19 @@ class VGGTAdapter(FamilyAdapter):
         "cache when streaming), which avggt's subsampled attention does not implement",
     }
 
+    aggregator_attributes = ("frame_blocks", "global_blocks", "patch_start_idx", "patch_size")
+
+    @classmethod
+    def is_aggregator(cls, module: nn.Module) -> bool:
+        return all(hasattr(module, name) for name in cls.aggregator_attributes)
+
     @classmethod
     def matches(cls, model: nn.Module) -> bool:
         aggregator = getattr(model, "aggregator", None)
-        return _is_aggregator(model) or (isinstance(aggregator, nn.Module) and _is_aggregator(aggregator))
+        return cls.is_aggregator(model) or (isinstance(aggregator, nn.Module) and cls.is_aggregator(aggregator))
 
     def entry(self) -> nn.Module:
-        return self.model if _is_aggregator(self.model) else self.model.aggregator
+        return self.model if self.is_aggregator(self.model) else self.model.aggregator
 
     def global_blocks(self) -> list[nn.Module]:
         return list(self.entry().global_blocks)
@@ -111,10 +99,17 @@ class VGGTAdapter(FamilyAdapter):
         read = [set(m.intermediate_layer_idx) for m in self.model.modules() if id(m) not in trunk and hasattr(m, "intermediate_layer_idx")]
         return (set().union(*read) if read else set(DPT_LAYERS)) | {len(entry.global_blocks) - 1}
 
-    def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
+    def later_frame_specials(self) -> torch.Tensor:
+        """``[1, specials, C]``: the camera and register tokens of every frame but frame 0."""
         agg = self.entry()
-        first = {"frame": agg.frame_blocks[0], "global": agg.global_blocks[0]}[agg.aa_order[0]]
-        swaps = [(first, _TrunkStart)]
+        return torch.cat([agg.camera_token[:, 1], agg.register_token[:, 1]], dim=1)
+
+    def first_block(self) -> nn.Module:
+        agg = self.entry()
+        return {"frame": agg.frame_blocks[0], "global": agg.global_blocks[0]}[agg.aa_order[0]]
+
+    def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
+        swaps = [(self.first_block(), _TrunkStart)]
         if isinstance(getattr(self.model, "camera_head", None), nn.Module):
             swaps.append((self.model.camera_head, _GatheredCameraHead))
         return swaps

@@ -9,18 +9,31 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from . import da3, mapanything, vggt_omega
+from .da3 import DepthAnything3Net
+from .mapanything import MapAnything
 from .pi3 import Pi3, Pi3X
 from .vggt import VGGT, Aggregator
+from .vggt_omega import VGGTOmega
 
-__all__ = ["Aggregator", "Pi3", "Pi3X", "VGGT", "build", "make_sensitive", "random_images"]
+__all__ = [
+    "Aggregator", "DepthAnything3Net", "MapAnything", "Pi3", "Pi3X", "VGGT", "VGGTOmega", "build", "make_sensitive", "random_images",
+]
+
+CLASSES = {
+    "vggt": VGGT, "vggt_aggregator": Aggregator, "pi3": Pi3, "pi3x": Pi3X,
+    "vggt_omega": VGGTOmega, "vggt_omega_aggregator": vggt_omega.Aggregator,
+    "da3": DepthAnything3Net, "da3_backbone": da3.DinoVisionTransformer,
+    "mapanything": MapAnything, "mapanything_trunk": mapanything.MultiViewAlternatingAttentionTransformerIFR,
+}
 
 
 def build(family: str, **kwargs) -> nn.Module:
-    """A stand-in model of ``family`` ("vggt", "vggt_aggregator", "pi3", "pi3x") in eval mode."""
-    classes = {"vggt": VGGT, "vggt_aggregator": Aggregator, "pi3": Pi3, "pi3x": Pi3X}
-    if family not in classes:
-        raise ValueError(f"family must be one of {sorted(classes)}; got {family!r}")
-    return classes[family](**kwargs).eval()
+    """A stand-in model of ``family`` (one of :data:`CLASSES`) in eval mode, with what
+    upstream leaves to a checkpoint (VGGT-Omega's key-bias masks) set."""
+    if family not in CLASSES:
+        raise ValueError(f"family must be one of {sorted(CLASSES)}; got {family!r}")
+    return vggt_omega.init_bias_masks(CLASSES[family](**kwargs)).eval()
 
 
 @torch.no_grad()

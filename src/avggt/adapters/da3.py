@@ -1,0 +1,80 @@
+"""Depth Anything 3 (ByteDance-Seed/Depth-Anything-3): its DINOv2 backbone runs block ``i``
+as global attention when ``i >= alt_start`` and ``i`` is odd, through ``process_attention``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..config import AVGGTConfig
+from ..selection import Layout
+from .base import FamilyAdapter, FirstFrameSpecials
+
+_BACKBONE = ("blocks", "alt_start", "patch_start_idx", "camera_token", "process_attention", "_get_intermediate_layers_not_chunked")
+
+
+def _backbone(model: nn.Module) -> nn.Module | None:
+    """The first module of ``model`` that is a DA3 backbone with global layers (``alt_start != -1``)."""
+    for module in model.modules():
+        if all(hasattr(module, name) for name in _BACKBONE) and module.alt_start != -1:
+            return module
+    return None
+
+
+class DA3Adapter(FamilyAdapter):
+    """One camera token per view in the class-token slot (specials 1, before the patches),
+    patch 14; global layers see ``pos_nodiff`` positions (every patch at (1, 1)), which G2F
+    keeps; the view upstream chose as reference is frame 0 of every global layer."""
+
+    family = "da3"
+    entry_method = "_get_intermediate_layers_not_chunked"
+    pos_name = "pos"
+    block_params = ("pos", "attn_mask")  # Block.forward(x, pos=None, attn_mask=None)
+    attention_params = ("pos", "attn_mask")  # Attention.forward(x, pos=None, attn_mask=None)
+    none_params = ("attn_mask",)
+
+    @classmethod
+    def matches(cls, model: nn.Module) -> bool:
+        return _backbone(model) is not None
+
+    def entry(self) -> nn.Module:
+        return _backbone(self.model)
+
+    def global_blocks(self) -> list[nn.Module]:
+        vit = self.entry()
+        return [b for i, b in enumerate(vit.blocks) if i >= vit.alt_start and i % 2 == 1]
+
+    def call_layout(self, args: tuple, kwargs: dict[str, Any]) -> tuple[Layout, torch.device]:
+        x = args[0] if args else kwargs["x"]
+        if x.ndim != 5:
+            raise ValueError(f"images must be [B, S, 3, H, W] at the backbone; got shape {tuple(x.shape)}")
+        return self.image_layout(x), x.device
+
+    def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
+        B, N, C = x.shape
+        q, k, v = attn.qkv(x).reshape(B, N, 3, attn.num_heads, C // attn.num_heads).permute(2, 0, 3, 1, 4).unbind(0)
+        q, k = attn.q_norm(q), attn.k_norm(k)
+        if attn.rope is not None and pos is not None:
+            q, k = attn.rope(q, pos), attn.rope(k, pos)
+        return q, k, v
+
+    def later_frame_specials(self) -> torch.Tensor:
+        return self.entry().camera_token[:, 1:]
+
+    def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
+        vit = self.entry()
+        return [(vit.blocks[vit.alt_start], FirstFrameSpecials)]  # the camera tokens are written just before it
+
+    def check_frame_parallel(self, args: tuple, kwargs: dict[str, Any], frames: int) -> None:
+        if kwargs.get("cam_token") is not None:
+            raise ValueError("avggt.distributed: Depth Anything 3 with given camera tokens (cam_token, from extrinsics) "
+                             "is not supported in the frame-parallel mode")
+        strategy = kwargs.get("ref_view_strategy", "saddle_balanced")
+        if frames >= 3 and strategy != "first":
+            raise ValueError(
+                f"avggt.distributed: Depth Anything 3 chooses its reference view from all {frames} views "
+                f"(ref_view_strategy={strategy!r}) and moves it to the front, across shards; run it frame-parallel "
+                "with ref_view_strategy='first' (the first view as reference)"
+            )
