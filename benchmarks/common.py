@@ -9,7 +9,7 @@ from typing import Callable
 import torch
 
 import avggt
-from avggt.testing import Aggregator, Pi3, random_images
+from avggt.testing import Aggregator, Pi3, da3, mapanything, random_images, vggt_omega
 
 METHOD_HELP = (
     "methods: original, g2f (early global layers as frame attention only), sigmaN (AVGGT(N), the family preset), "
@@ -42,20 +42,37 @@ class Method:
             avggt.patch_model(model, sigma=1, t_early=0, keep_intermediates=keep)
 
 
+TRUNKS = {  # the trunk of each family at its released depth (the width is a parameter)
+    "vggt": lambda w, h: Aggregator(embed_dim=w, num_heads=h),  # 24 frame + 24 global blocks
+    "pi3": lambda w, h: Pi3(embed_dim=w, num_heads=h),  # 36 decoder blocks, 18 global
+    "vggt_omega": lambda w, h: vggt_omega.Aggregator(embed_dim=w, num_heads=h),  # 24 + 24, 19 global
+    "da3": lambda w, h: da3.DinoVisionTransformer(embed_dim=w, depth=24, num_heads=h, alt_start=8, qknorm_start=8, rope_start=8),  # large: 8 global
+    "mapanything": lambda w, h: mapanything.MultiViewAlternatingAttentionTransformerIFR(w, w, depth=16, num_heads=h),  # V1.1: 8 global
+}
+
+
 def build_trunk(family: str, width: int, heads: int, dtype: torch.dtype = torch.float32, device: str = "cpu") -> torch.nn.Module:
-    """A random-weight VGGT aggregator (24 + 24 blocks) or pi3 (36 decoder blocks) of ``width``."""
+    """A random-weight trunk of ``family`` (see :data:`TRUNKS`) of ``width``."""
     torch.manual_seed(0)
-    model = Aggregator(embed_dim=width, num_heads=heads) if family == "vggt" else Pi3(embed_dim=width, num_heads=heads)
+    model = vggt_omega.init_bias_masks(TRUNKS[family](width, heads))
     return model.eval().requires_grad_(False).to(device=device, dtype=dtype)
 
 
 def trunk_call(model: torch.nn.Module, family: str, frames: int, height: int, width: int) -> Callable[[], torch.Tensor]:
-    """A call that runs only the trunk: VGGT's aggregator on images, pi3's ``decode`` on random encoder tokens."""
+    """A call that runs only the trunk: the aggregators and DA3's backbone on images, pi3's
+    ``decode`` on random encoder tokens, MapAnything's trunk on random 14-pixel features."""
     param = next(model.parameters())
-    if family == "vggt":
-        images = random_images(1, frames, height, width).to(param.device, param.dtype)
-        return lambda: model(images)[0][-1]
+    images = random_images(1, frames, height, width).to(param.device, param.dtype)
     gen = torch.Generator().manual_seed(0)
+    if family in ("vggt", "vggt_omega"):
+        return lambda: model(images)[0][-1]
+    if family == "da3":
+        return lambda: model._get_intermediate_layers_not_chunked(images, n=1)[0][-1][1]
+    if family == "mapanything":
+        C, h, w = model.dim, height // 14, width // 14
+        views = [torch.randn(1, C, h, w, generator=gen).to(param.device, param.dtype) for _ in range(frames)]
+        model_input = mapanything.MultiViewTransformerInput(views, [v.mean((2, 3))[..., None] for v in views], views[0].mean((2, 3))[..., None])
+        return lambda: model(model_input)[0].features[-1]
     hidden = torch.randn(frames, (height // 14) * (width // 14), model.dec_embed_dim, generator=gen)
     hidden = hidden.to(param.device, param.dtype)
     return lambda: model.decode(hidden, frames, height, width)[0]

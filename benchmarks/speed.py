@@ -25,7 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import METHOD_HELP, Method, build_trunk, trunk_call  # noqa: E402
+from common import METHOD_HELP, TRUNKS, Method, build_trunk, trunk_call  # noqa: E402
 
 from avggt.bench import format_table, write_rows  # noqa: E402
 
@@ -129,7 +129,7 @@ def plot(rows: list[dict], path: Path) -> bool:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, epilog=METHOD_HELP)
-    p.add_argument("--families", nargs="+", default=["vggt", "pi3"], choices=["vggt", "pi3"])
+    p.add_argument("--families", nargs="+", default=["vggt", "pi3"], choices=sorted(TRUNKS))
     p.add_argument("--frames", type=int, nargs="+", default=[4, 8, 16, 32])
     p.add_argument("--methods", nargs="+", default=["original", "g2f", "sigma2", "sigma4", "sigma9"])
     p.add_argument("--size", type=int, default=224, help="square image side (multiple of 14)")
