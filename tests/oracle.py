@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 from contextlib import contextmanager
 
 import torch
@@ -160,6 +161,32 @@ def trunk_outputs(model, inputs):
             h.remove()
     trunk = tensors_of(captured)
     return trunk, (tensors_of(heads) if isinstance(heads, (dict, list)) else trunk)
+
+
+def assert_same_in_two_threads(run, inputs, want, rounds=3):
+    """``run(inputs[i])`` in thread ``i`` of two, ``rounds`` times, each round started together
+    (so calls on different shapes overlap), equals ``want[i]`` every time."""
+    barrier = threading.Barrier(2)
+    errors, results = [], {}
+
+    def work(i):
+        try:
+            with torch.no_grad():
+                for r in range(rounds):
+                    barrier.wait()
+                    results[i, r] = run(inputs[i])
+        except Exception as err:  # noqa: BLE001 - reported below
+            errors.append(err)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert len(results) == 2 * rounds
+    for (i, _), got in results.items():
+        torch.testing.assert_close(got, want[i], atol=1e-6, rtol=1e-6)
 
 
 def rel(a, b):

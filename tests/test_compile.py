@@ -1,14 +1,13 @@
 """torch.compile: one graph and no breaks where the unpatched model has none, compiled
 equals eager, one compilation per shape, per-call layouts across threads."""
 
-import threading
-
 import pytest
 import torch
 from torch._dynamo.testing import CompileCounter
 
 import avggt
 from avggt.testing import build, make_sensitive, random_images
+from oracle import assert_same_in_two_threads
 
 SIZE = (70, 98)
 SMALL = {"vggt": dict(depth=3), "pi3": dict(dec_depth=6), "pi3x": dict(dec_depth=6)}  # fast to trace
@@ -107,24 +106,4 @@ def test_two_threads_with_different_shapes_compiled():
         want = [trunk(model(x)) for x in inputs]
     torch._dynamo.reset()
     compiled = torch.compile(model, backend="eager", fullgraph=True, dynamic=False)
-    barrier = threading.Barrier(2)
-    errors, results = [], {}
-
-    def work(i):
-        try:
-            with torch.no_grad():
-                for r in range(3):
-                    barrier.wait()
-                    results[i, r] = trunk(compiled(inputs[i]))
-        except Exception as err:  # noqa: BLE001 - reported below
-            errors.append(err)
-
-    threads = [threading.Thread(target=work, args=(i,)) for i in range(2)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert not errors, errors
-    assert len(results) == 6
-    for (i, _), got in results.items():
-        torch.testing.assert_close(got, want[i], atol=1e-6, rtol=1e-6)
+    assert_same_in_two_threads(lambda x: trunk(compiled(x)), inputs, want)

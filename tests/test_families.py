@@ -2,14 +2,12 @@
 VGGT and pi3 adapters have: the patched model against a model-level reference through
 hooks, sigma 1 without G2F equal to the original, exact unpatching, refusals, threads."""
 
-import threading
-
 import pytest
 import torch
 
 import avggt
 from avggt.testing import build, make_sensitive, random_images
-from oracle import global_blocks_of, kept_mask_loop, reference_model, rel, schedule, tensors_of, trunk_outputs
+from oracle import assert_same_in_two_threads, global_blocks_of, kept_mask_loop, reference_model, rel, schedule, tensors_of, trunk_outputs
 
 FP32_TOL = 1e-5
 
@@ -133,25 +131,7 @@ def test_two_threads_with_different_shapes(family):
     model = avggt.patch_model(make(family), mean_weight="count")
     inputs = [scene(family, frames=3, seed=1)[0], scene(family, frames=2, batch=2, size=(32, 48) if family == "vggt_omega" else (28, 56), seed=2)[0]]
     want = [trunk_outputs(model, x)[1] for x in inputs]
-    barrier, errors, results = threading.Barrier(2), [], {}
-
-    def work(i):
-        try:
-            for r in range(3):
-                barrier.wait()
-                results[i, r] = tensors_of(model(inputs[i]))
-        except Exception as err:  # noqa: BLE001 - reported below
-            errors.append(err)
-
-    threads = [threading.Thread(target=work, args=(i,)) for i in range(2)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert not errors, errors
-    assert len(results) == 6
-    for (i, _), got in results.items():
-        torch.testing.assert_close(got, want[i], atol=1e-6, rtol=1e-6)
+    assert_same_in_two_threads(lambda x: tensors_of(model(x)), inputs, want)
 
 
 # ---- family specifics ------------------------------------------------------------------------

@@ -1,14 +1,12 @@
 """patch_model on the stand-in VGGT, pi3 and Pi3X models against model-level references."""
 
-import threading
-
 import pytest
 import torch
 
 import avggt
 from avggt import BackendUnavailable
 from avggt.testing import build, make_sensitive, random_images
-from oracle import global_blocks_of, kept_mask_loop, reference_model, rel, schedule, trunk_outputs
+from oracle import assert_same_in_two_threads, global_blocks_of, kept_mask_loop, reference_model, rel, schedule, trunk_outputs
 
 # The paper's settings (from the issue), written here rather than read from avggt.
 PAPER = {"vggt": dict(t_early=9, keep_first_frame=True), "pi3": dict(t_early=10, keep_first_frame=False)}
@@ -217,26 +215,7 @@ def test_two_threads_with_different_shapes():
     inputs = [random_images(1, 3, *SIZE, seed=1), random_images(2, 2, 56, 84, seed=2)]
     run = lambda x: torch.cat([t.reshape(-1) for t in model.aggregator(x)[0]])  # noqa: E731 - no hooks: they are shared
     want = [run(x) for x in inputs]
-    barrier = threading.Barrier(2)
-    errors, results = [], {}
-
-    def work(i):
-        try:
-            for r in range(3):
-                barrier.wait()
-                results[i, r] = run(inputs[i])
-        except Exception as err:  # noqa: BLE001 - reported below
-            errors.append(err)
-
-    threads = [threading.Thread(target=work, args=(i,)) for i in range(2)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert not errors, errors
-    for (i, _), got in results.items():
-        torch.testing.assert_close(got, want[i], atol=1e-6, rtol=1e-6)
-    assert len(results) == 6
+    assert_same_in_two_threads(run, inputs, want)
 
 
 def test_selection_is_built_once_per_forward(monkeypatch):

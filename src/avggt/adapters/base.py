@@ -100,9 +100,15 @@ class FamilyAdapter:
                 )
         return bound.get(self.pos_name)
 
+    images_name = "images"  # the entry method's first parameter, when it takes images
+
     def call_layout(self, args: tuple, kwargs: dict[str, Any]) -> tuple[Layout, torch.device]:
-        """The layout and device of one call of the entry method."""
-        raise NotImplementedError
+        """The layout and device of one call of the entry method; by default one on images
+        ``[B, S, 3, H, W]``, its first argument."""
+        images = args[0] if args else kwargs[self.images_name]
+        if images.ndim != 5:
+            raise ValueError(f"images must be [B, S, 3, H, W] at the {type(self.entry()).__name__}; got shape {tuple(images.shape)}")
+        return self.image_layout(images), images.device
 
     def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
         """Further modules to class-swap (with these mixins) for ``config``, beyond the global layers."""
@@ -149,6 +155,14 @@ class FamilyAdapter:
         # of the graph, so with dynamic shapes too a new shape compiles once, without a break.
         batch, frames, height, width = map(operator.index, (batch, frames, height, width))
         return Layout(batch=batch, frames=frames, grid=(height // patch, width // patch), specials=specials)
+
+
+def first_module_with(model: nn.Module, attributes: tuple[str, ...], where: Callable[[nn.Module], bool] = lambda m: True) -> nn.Module | None:
+    """The first module of ``model`` (itself included) that has every one of ``attributes`` and satisfies ``where``."""
+    for module in model.modules():
+        if all(hasattr(module, name) for name in attributes) and where(module):
+            return module
+    return None
 
 
 class FirstFrameSpecials:

@@ -9,18 +9,14 @@ import torch
 from torch import nn
 
 from ..config import AVGGTConfig
-from ..selection import Layout
-from .base import FamilyAdapter, FirstFrameSpecials
+from .base import FamilyAdapter, FirstFrameSpecials, first_module_with
 
 _BACKBONE = ("blocks", "alt_start", "patch_start_idx", "camera_token", "process_attention", "_get_intermediate_layers_not_chunked")
 
 
 def _backbone(model: nn.Module) -> nn.Module | None:
-    """The first module of ``model`` that is a DA3 backbone with global layers (``alt_start != -1``)."""
-    for module in model.modules():
-        if all(hasattr(module, name) for name in _BACKBONE) and module.alt_start != -1:
-            return module
-    return None
+    """The DA3 backbone of ``model`` that has global layers (``alt_start != -1``)."""
+    return first_module_with(model, _BACKBONE, lambda m: m.alt_start != -1)
 
 
 class DA3Adapter(FamilyAdapter):
@@ -34,6 +30,7 @@ class DA3Adapter(FamilyAdapter):
     block_params = ("pos", "attn_mask")  # Block.forward(x, pos=None, attn_mask=None)
     attention_params = ("pos", "attn_mask")  # Attention.forward(x, pos=None, attn_mask=None)
     none_params = ("attn_mask",)
+    images_name = "x"
 
     @classmethod
     def matches(cls, model: nn.Module) -> bool:
@@ -45,12 +42,6 @@ class DA3Adapter(FamilyAdapter):
     def global_blocks(self) -> list[nn.Module]:
         vit = self.entry()
         return [b for i, b in enumerate(vit.blocks) if i >= vit.alt_start and i % 2 == 1]
-
-    def call_layout(self, args: tuple, kwargs: dict[str, Any]) -> tuple[Layout, torch.device]:
-        x = args[0] if args else kwargs["x"]
-        if x.ndim != 5:
-            raise ValueError(f"images must be [B, S, 3, H, W] at the backbone; got shape {tuple(x.shape)}")
-        return self.image_layout(x), x.device
 
     def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
         B, N, C = x.shape

@@ -9,16 +9,13 @@ import torch
 from torch import nn
 
 from ..selection import Layout
-from .base import FamilyAdapter
+from .base import FamilyAdapter, first_module_with
 
 _TRUNK = ("self_attention_blocks", "proj_embed", "distinguish_ref_and_non_ref_views")
 
 
 def _trunk(model: nn.Module) -> nn.Module | None:
-    for module in model.modules():
-        if all(hasattr(module, name) for name in _TRUNK):
-            return module
-    return None
+    return first_module_with(model, _TRUNK)
 
 
 class MapAnythingAdapter(FamilyAdapter):

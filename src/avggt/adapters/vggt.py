@@ -9,7 +9,6 @@ from torch import nn
 
 from ..config import AVGGTConfig
 from ..context import STATE
-from ..selection import Layout
 from .base import FamilyAdapter, FirstFrameSpecials
 
 DPT_LAYERS = (4, 11, 17, 23)
@@ -76,12 +75,6 @@ class VGGTAdapter(FamilyAdapter):
 
     def global_blocks(self) -> list[nn.Module]:
         return list(self.entry().global_blocks)
-
-    def call_layout(self, args: tuple, kwargs: dict[str, Any]) -> tuple[Layout, torch.device]:
-        images = args[0] if args else kwargs["images"]
-        if images.ndim != 5:
-            raise ValueError(f"images must be [B, S, 3, H, W] at the aggregator; got shape {tuple(images.shape)}")
-        return self.image_layout(images), images.device
 
     def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
         B, N, _ = x.shape
