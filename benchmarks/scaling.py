@@ -76,12 +76,10 @@ def measure_worker(rank: int, spec: dict, out: str) -> None:
         with torch.no_grad(), PeakMemory() as joined:  # the same forward, the outputs joined on rank 0
             avggt.distributed.run(model, random_images(1, spec["frames"], spec["size"], spec["size"]))
         found["with outputs on rank 0 MB"] = joined.peak / 1e6
-        runs = 3 + spec["repeats"]
         layers = [n for w, n in stats.received if w == "kept keys and values"]
-        meta = [n for w, n in stats.received if w == "dropped sums and counts"]
+        meta = [n for w, n in stats.received if w == "dropped sums and counts"]  # one of each per SGA layer
         if layers:
-            per_layer = (sum(layers) + sum(meta)) / runs / (len(layers) // runs)
-            found.update(received=per_layer, needed=_needed_bytes(model, spec, rank))
+            found.update(received=(sum(layers) + sum(meta)) / len(layers), needed=_needed_bytes(model, spec, rank))
         Path(out, f"rank{rank}.json").write_text(json.dumps(found))
     finally:
         torch.distributed.destroy_process_group()
