@@ -149,8 +149,8 @@ def model_rows(args) -> list[dict]:
                 avggt.patch_model(model, sigma=sigma, keep_intermediates="heads")
             cfg = avggt.patch_config(model)
             blocks = avggt.adapters.detect(model).global_blocks()
-            dense = 0 if cfg is None else cfg.t_early
-            global_layers = len(blocks) - dense
+            per_frame = 0 if cfg is None else cfg.t_early + (0 if cfg.t_end is None else len(blocks) - 1 - cfg.t_end)
+            global_layers = len(blocks) - per_frame  # the layers that gather keys and values
             dim = blocks[0].attn.qkv.in_features
             for frames in args.model_frames:
                 flops, _ = forward_cost(model, fake, frames, width, height, "bf16")

@@ -63,7 +63,9 @@ def test_one_layer_decomposes_into_shards(backend, sigma, sizes, whole):
 # ---- real process groups ------------------------------------------------------------------
 
 FAMILIES = ["vggt", "pi3", "pi3x", "vggt_omega", "da3"]
-SETTINGS = [None, dict(sigma=4, mean_weight="count"), dict(sigma=9, flip_first=True, early="mean", t_early=3)]
+SETTINGS = [None, dict(sigma=4, mean_weight="count", selection="random"),
+            dict(sigma=9, flip_first=True, early="mean", t_early=3, selection="cell_mean")]
+NORM = dict(sigma=9, selection="norm_high")  # chosen by key norms: run in float64, where no near-tie can flip
 FRAMES = 5
 SIZES = {"vggt_omega": (64, 96)}  # VGGT-Omega's patches are 16 pixels; the others' 14
 CALL = {"da3": dict(ref_view_strategy="first")}  # DA3's reference view must be the first one across shards
@@ -106,17 +108,24 @@ def worker(rank, world, init, out_dir, shard_plan):
                 with torch.no_grad():
                     out = avggt.distributed.run(model, images_for(family), stats=stats, **CALL.get(family, {}))
                 if rank == 0:
-                    results[family, i] = (flat(out), stats.received)
+                    results[family, i] = (flat(out), stats.received, stats.total("kept keys and values"))
                 else:
                     assert out is None
                 assert avggt.is_patched(model) == (settings is not None)
+        with torch.no_grad():
+            out = avggt.distributed.run(model_for("pi3", NORM).double(), images_for("pi3").double())
+        if rank == 0:
+            results["norm_high"] = flat(out)
         if shard_plan is not None:  # each rank passes only its own frames, in rank order
             start = sum(shard_plan[:rank])
             with torch.no_grad():
                 out = avggt.distributed.run(model_for("vggt", SETTINGS[1]), images_for("vggt")[:, start:start + shard_plan[rank]],
                                             sharded=True, gather="all")
             results["sharded", rank] = flat(out)
+        aggregator_only = model_for("vggt", None)
+        avggt.patch_model(aggregator_only.aggregator)
         for name, call in [("too few frames", lambda: avggt.distributed.run(model_for("pi3", SETTINGS[1]), images_for("pi3", world - 1))),
+                           ("aggregator only", lambda: avggt.distributed.run(aggregator_only, images_for("vggt"))),
                            ("da3 reference", lambda: avggt.distributed.run(model_for("da3", SETTINGS[1]), images_for("da3"))),
                            ("mapanything", lambda: avggt.distributed.run(model_for("mapanything", SETTINGS[1]), images_for("da3")))]:
             try:
@@ -172,16 +181,18 @@ def test_the_tolerance_catches_a_shard_that_forgets_a_term(single):
 def test_two_processes_equal_one(tmp_path, single):
     saved = spawn(2, tmp_path)["rank0"]
     for key, want in single.items():
-        got, received = saved[key]
+        got, received, kept_bytes = saved[key]
         assert_same(got, want, (key, "2 ranks, shards [3, 2]"))
-        assert received, key
+        assert kept_bytes == sum(n for w, n in received if w == "kept keys and values") > 0, key
+    with torch.no_grad():
+        norm = flat(model_for("pi3", NORM).double()(images_for("pi3").double()))
+    assert max(((saved["norm_high"][n] - w).norm() / w.norm()).item() for n, w in norm.items()) < 1e-12
     assert "2 processes but 1 frames" in saved["too few frames"]
     assert "ref_view_strategy='saddle_balanced'" in saved["da3 reference"] and "rank 0 of 2 failed" in saved["da3 reference"]
     assert "mapanything models cannot run frame-parallel" in saved["mapanything"]
+    assert "patched through one of its parts" in saved["aggregator only"]
     # an SGA layer gathers the kept keys only: far fewer bytes than a dense layer's
-    dense = sum(n for w, n in saved["vggt", 0][1] if w == "kept keys and values")
-    sparse = sum(n for w, n in saved["vggt", 1][1] if w == "kept keys and values")
-    assert 0 < sparse < dense / 2
+    assert 0 < saved["vggt", 1][2] < saved["vggt", 0][2] / 2
 
 
 def test_three_processes_and_uneven_own_shards_equal_one(tmp_path, single):

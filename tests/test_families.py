@@ -154,13 +154,18 @@ def test_vggt_omega_image_size_must_fit_its_16_pixel_patches():
 
 
 def test_da3_reference_view_is_frame_0_of_the_global_layers():
-    """With 3 views or more upstream moves the reference view to the front first; the kept
-    whole frame is that view, whichever input position it came from."""
+    """With 3 views or more upstream moves the reference view to the front first, and the
+    frame kept whole is that view wherever it stood in the input: choosing view 2 as
+    reference ("middle" of 4) equals putting view 2 first and choosing the first."""
     model = make("da3")
     images, _ = scene("da3", frames=4)
+    order, back = [2, 0, 1, 3], [1, 2, 0, 3]
     avggt.patch_model(model, keep_first_frame=True, mean_weight="count")
-    got = {s: model(images, ref_view_strategy=s)["depth"] for s in ("first", "middle")}
-    assert rel(got["first"], got["middle"]) > 1e-4  # a different reference view, a different whole frame
+    middle = model(images, ref_view_strategy="middle")["depth"]
+    moved = model(images[:, order], ref_view_strategy="first")["depth"][:, back]
+    assert rel(moved, middle) < FP32_TOL
+    avggt.patch_model(model, keep_first_frame=False, mean_weight="count")
+    assert rel(model(images, ref_view_strategy="middle")["depth"], middle) > 1e-4  # the whole frame matters
 
 
 @pytest.mark.parametrize("family", ["da3", "mapanything"])

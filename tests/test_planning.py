@@ -54,8 +54,6 @@ def _tensors(out):
     return [v for v in values if torch.is_tensor(v)]
 
 
-''' + open('/tmp/meta_tests.py').read().split('\n', 2)[2] + '''
-
 def test_peak_memory_counts_new_storages_while_they_live():
     x = torch.randn(256, 256)  # made before: not counted
     with PeakMemory() as memory:

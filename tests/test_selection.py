@@ -117,3 +117,14 @@ def test_cell_mean_puts_each_windows_mean_at_its_grid_patch():
         pooled_v[:, :, members[0]] = v[:, :, members].mean(2)
     keep = ~select_tokens(VARIANT, STRIDES, ()).dropped
     torch.testing.assert_close(out, dense_sga(q, pooled_k, pooled_v, keep, count=True), atol=1e-12, rtol=1e-10)
+
+
+def test_a_rule_registered_again_replaces_the_cached_split():
+    from avggt import register_selection
+    from avggt.selection import grid_keep_mask
+
+    layout = Layout(batch=1, frames=2, grid=(3, 5), specials=1)
+    register_selection("test_again")(grid_keep_mask)
+    assert select_tokens(layout, (2, 2), (), "test_again").kept.numel() == 2 * (1 + 6)
+    register_selection("test_again")(lambda layout, strides, whole, device, seed=0: torch.ones(layout.frames, layout.tokens_per_frame, dtype=torch.bool))
+    assert select_tokens(layout, (2, 2), (), "test_again").kept.numel() == 2 * 16

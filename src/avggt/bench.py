@@ -15,6 +15,7 @@ from torch.utils import flop_counter
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 
+
 @dataclass
 class Measurement:
     """Median wall time over ``times``, FLOPs of one call and the output of the last call."""
@@ -157,8 +158,11 @@ def describe_deviation(output: torch.Tensor, reference: torch.Tensor) -> float |
     where the non-finite values are (never a bare ``nan``): "both +inf at the same 6 places",
     or how many each side has, and the deviation over the values finite in both."""
     out, ref = output.detach().double().cpu(), reference.detach().double().cpu()
+    if ref.numel() == 0:
+        return "empty"
     bad_out, bad_ref = ~torch.isfinite(out), ~torch.isfinite(ref)
     both = ~bad_out & ~bad_ref
+    finite = worst = None
     if both.any():
         scale = ref[both].abs().max()
         worst = (out[both] - ref[both]).abs().max()

@@ -13,11 +13,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .bench import describe_deviation, format_table
 from . import results
+from .bench import describe_deviation, format_table
 from .config import AVGGTConfig, available_configs
 from .viewer import MAX_POINTS as VIEW_MAX_POINTS
-
 
 
 def _demo(args: argparse.Namespace) -> int:

@@ -5,6 +5,7 @@ poses, confident coloured points), written with pycolmap (the ``colmap`` extra).
 from __future__ import annotations
 
 from pathlib import Path
+from types import ModuleType
 from typing import Sequence
 
 import numpy as np
@@ -14,11 +15,12 @@ from . import results
 MAX_POINTS = 500_000
 
 
-def require_pycolmap():
+def require_pycolmap(purpose: str = "writing a COLMAP model") -> ModuleType:
+    """The pycolmap module, or an ImportError naming ``purpose`` and the extra to install."""
     try:
         import pycolmap
     except ImportError:
-        raise ImportError("writing a COLMAP model needs pycolmap: pip install 'avggt[colmap]'") from None
+        raise ImportError(f"{purpose} needs pycolmap: pip install 'avggt[colmap]'") from None
     return pycolmap
 
 

@@ -163,10 +163,9 @@ def _read_colmap_text(model_dir: Path) -> tuple[list[tuple[str, torch.Tensor, to
 def _read_colmap_binary(model_dir: Path) -> tuple[list[tuple[str, torch.Tensor, torch.Tensor]], np.ndarray]:
     """The same from ``cameras.bin``, ``images.bin``, ``points3D.bin`` through pycolmap
     (registered images only: the others have no pose; points in id order, as text lists them)."""
-    try:
-        import pycolmap
-    except ImportError:
-        raise ImportError(f"reading the binary COLMAP model in {model_dir} needs pycolmap: pip install 'avggt[colmap]'") from None
+    from .colmap import require_pycolmap
+
+    pycolmap = require_pycolmap(f"reading the binary COLMAP model in {model_dir}")
     model = pycolmap.Reconstruction()
     model.read_binary(str(model_dir))
     images = []

@@ -26,7 +26,8 @@ import torch.distributed as dist
 from .adapters import detect
 from .context import STATE
 from .kernels import KeySet
-from .patch import is_patched, patch_model, unpatch_model
+from .kernels.terms import accumulation_dtype
+from .patch import is_patched, patch_model, patched_model, unpatch_model
 from .selection import Layout
 
 GATHER = ("rank0", "all", "none")
@@ -64,8 +65,9 @@ class CommStats:
 class Shard:
     """This process's contiguous frames of a sequence split over ``group``."""
 
-    def __init__(self, group: Any, sizes: list[int], stats: CommStats | None = None) -> None:
+    def __init__(self, group: Any, sizes: list[int], device: torch.device, stats: CommStats | None = None) -> None:
         self.group = group
+        self.device = device
         self.sizes = sizes
         self.rank = dist.get_rank(group)
         self.world = len(sizes)
@@ -75,6 +77,8 @@ class Shard:
 
     def begin(self, layout: Layout) -> ShardCall:
         """The shard's part of one call of a patched model's entry method."""
+        if layout.extra:
+            raise ValueError("avggt.distributed: scene tokens outside the frames (Layout.extra) cannot be split over shards")
         if layout.frames != self.frames:
             raise ValueError(
                 f"avggt.distributed: rank {self.rank} runs {self.frames} frames of the sequence but the model "
@@ -85,7 +89,8 @@ class Shard:
     def all_gather(self, t: torch.Tensor, lengths: list[int], dim: int, what: str) -> list[torch.Tensor]:
         """Every process's ``t``, whose size along ``dim`` is ``lengths[rank]``: one
         ``all_gather`` where the sizes agree, else one ``broadcast`` from each process (gloo
-        and NCCL gather only equal sizes, and padding to the longest would send more)."""
+        and NCCL gather only equal sizes, and padding to the longest would send more at
+        every SGA layer)."""
         t = t.contiguous()
         if len(set(lengths)) == 1:
             out = [torch.empty_like(t) for _ in range(self.world)]
@@ -110,24 +115,31 @@ class Shard:
 
     def local_frames(self, outputs: Any, dim: int = 1) -> Any:
         """This shard's frames of ``outputs`` (tensors of the whole sequence, in any nesting)."""
-        return _map_frames(outputs, self.sizes, dim, lambda t: t.narrow(dim, self.offset, self.frames))
+        return _map_frames(outputs, sum(self.sizes), dim, lambda t: t.narrow(dim, self.offset, self.frames))
 
     def gather_outputs(self, outputs: Any, to: str = "rank0", dim: int = 1) -> Any:
         """Every tensor of ``outputs`` (dicts, lists, tuples of per-shard tensors whose axis
         ``dim`` holds this shard's frames) joined over all shards: on rank 0 only (``None``
         elsewhere), with ``to="all"`` on every process, with ``to="none"`` not at all (each
-        process keeps its own frames)."""
+        process keeps its own frames). Every process first learns whether all outputs can be
+        joined, so none waits in a collective another left."""
         if to not in GATHER:
             raise ValueError(f"gather must be one of {', '.join(map(repr, GATHER))}; got {to!r}")
         if to == "none":
             return outputs
-        joined = _map_frames(outputs, [self.frames], dim, self._gather_to(to, dim))
+        problem = _frame_axis_problem(outputs, self.frames, dim)
+        failed = torch.tensor([problem is not None], dtype=torch.int64, device=self.device)
+        dist.all_reduce(failed, op=dist.ReduceOp.MAX, group=self.group)
+        if failed.item():
+            raise ValueError(f"avggt.distributed: cannot join the outputs over the shards: {problem or 'another rank has an output without a frame axis'}")
+        joined = _map_frames(outputs, self.frames, dim, self._gather_to(to, dim))
         return joined if to == "all" or self.rank == 0 else None
 
     def _gather_to(self, to: str, dim: int):
         def gather(t: torch.Tensor) -> torch.Tensor | None:
             if to == "all":
                 return self.gather_frames(t, dim)
+            # dist.gather takes equal sizes only; the outputs travel once a run, so pad them.
             longest = max(self.sizes)
             pad = list(t.shape)
             pad[dim] = longest - t.shape[dim]
@@ -152,23 +164,22 @@ class ShardCall:
 
     def combine_keys(self, keys: KeySet) -> KeySet:
         """The key set of the whole sequence, from this shard's: every shard's kept keys and
-        values (after q/k norm and RoPE) and its dropped sums and count, gathered."""
+        values (after q/k norm and RoPE) and its dropped count and sums (without the mean
+        column, none: every shard has the same settings), gathered."""
         shard = self.shard
         B, H, K, D = keys.keys.shape
-        zero = keys.keys.new_zeros((), dtype=torch.float64)
-        meta = torch.cat([
-            torch.tensor([K, keys.num_dropped], dtype=torch.float64, device=keys.keys.device),
-            (zero if keys.k_sum is None else keys.k_sum.double()).expand(B, H, D).reshape(-1),
-            (zero if keys.v_sum is None else keys.v_sum.double()).expand(B, H, D).reshape(-1),
-        ])
+        with_sums = keys.k_sum is not None
+        meta = torch.tensor([K, keys.num_dropped], dtype=torch.float64, device=keys.keys.device)
+        if with_sums:
+            meta = torch.cat([meta, keys.k_sum.double().reshape(-1), keys.v_sum.double().reshape(-1)])
         metas = shard.all_gather(meta, [meta.numel()] * shard.world, 0, "dropped sums and counts")
         lengths = [int(m[0]) for m in metas]
         kv = shard.all_gather(torch.stack([keys.keys, keys.values]), lengths, 3, "kept keys and values")
-        acc = torch.float32 if keys.keys.dtype != torch.float64 else torch.float64
+        acc = accumulation_dtype(keys.keys.dtype)
         parts = []
         for m, pair in zip(metas, kv):
-            k_sum, v_sum = (s.reshape(B, H, D).to(acc) for s in m[2:].split(B * H * D))
-            parts.append(KeySet(pair[0], pair[1], int(m[1]), *((k_sum, v_sum) if keys.k_sum is not None else ())))
+            sums = (s.reshape(B, H, D).to(acc) for s in m[2:].split(B * H * D)) if with_sums else ()
+            parts.append(KeySet(pair[0], pair[1], int(m[1]), *sums))
         return join_keys(parts)
 
     def sequence_mean(self, v: torch.Tensor) -> torch.Tensor:
@@ -179,17 +190,29 @@ class ShardCall:
         return (total / (sum(self.shard.sizes) * self.layout.tokens_per_frame)).to(v.dtype)
 
 
-def _map_frames(outputs: Any, sizes: list[int], dim: int, fn) -> Any:
-    """``fn`` applied to every tensor of ``outputs``; each must have one of ``sizes`` frames on ``dim``."""
+def _map_frames(outputs: Any, frames: int, dim: int, fn) -> Any:
+    """``fn`` applied to every tensor of ``outputs`` (dicts, lists, tuples; other leaves kept)."""
     if isinstance(outputs, dict):
-        return type(outputs)((k, _map_frames(v, sizes, dim, fn)) for k, v in outputs.items())
+        return type(outputs)((k, _map_frames(v, frames, dim, fn)) for k, v in outputs.items())
     if isinstance(outputs, (list, tuple)):
-        return type(outputs)(_map_frames(v, sizes, dim, fn) for v in outputs)
+        return type(outputs)(_map_frames(v, frames, dim, fn) for v in outputs)
     if torch.is_tensor(outputs):
-        if outputs.ndim <= dim or outputs.shape[dim] not in (sum(sizes), *sizes):
-            raise ValueError(f"avggt.distributed: an output of shape {tuple(outputs.shape)} has no frame axis {dim}; cannot join it")
+        problem = _frame_axis_problem(outputs, frames, dim)
+        if problem is not None:
+            raise ValueError(f"avggt.distributed: {problem}")
         return fn(outputs)
     return outputs
+
+
+def _frame_axis_problem(outputs: Any, frames: int, dim: int) -> str | None:
+    """Why a tensor of ``outputs`` has no axis ``dim`` of ``frames`` frames; ``None`` if all have one."""
+    if isinstance(outputs, dict):
+        outputs = list(outputs.values())
+    if isinstance(outputs, (list, tuple)):
+        return next((p for p in (_frame_axis_problem(o, frames, dim) for o in outputs) if p is not None), None)
+    if torch.is_tensor(outputs) and (outputs.ndim <= dim or outputs.shape[dim] != frames):
+        return f"an output of shape {tuple(outputs.shape)} has no axis {dim} of {frames} frames"
+    return None
 
 
 def run(
@@ -222,6 +245,15 @@ def run(
     reason = adapter.frame_parallel_refusal()
     if reason is not None:
         raise ValueError(f"avggt.distributed: {adapter.family_of()} models cannot run frame-parallel: {reason}")
+    for name in adapter.frame_parallel_unsupported:
+        if model_kwargs.get(name) is not None:
+            raise ValueError(f"avggt.distributed: {name} is not supported in the frame-parallel mode")
+    root = patched_model(model)
+    if root is not None and root is not model:
+        raise ValueError(
+            "avggt.distributed.run: the model was patched through one of its parts (patch_model(model.aggregator), say); "
+            "patch the model given here, so that its cross-frame heads gather over the shards too"
+        )
     if not torch.is_tensor(images):
         raise ValueError(f"images must be a tensor [S, 3, H, W] or [B, S, 3, H, W]; got {type(images).__name__}")
     if images.ndim == 4:
@@ -233,7 +265,7 @@ def run(
         return model(images, **model_kwargs)
     sizes = _agree_on_sizes(images, group, world, rank, sharded)
     local = images if sharded else images[:, sum(sizes[:rank]) : sum(sizes[: rank + 1])]
-    shard = Shard(group, sizes, stats)
+    shard = Shard(group, sizes, images.device, stats)
     patched = is_patched(model)
     if not patched:
         patch_model(model, sigma=1, t_early=0)

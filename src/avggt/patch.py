@@ -260,6 +260,15 @@ def is_patched(model: nn.Module) -> bool:
     return any(getattr(m, _STATE, None) is not None for m in model.modules())
 
 
+def patched_model(model: nn.Module) -> nn.Module | None:
+    """The module ``patch_model`` was given for the patch on ``model`` (``model`` itself, or
+    a part of it such as VGGT's aggregator); ``None`` if it is not patched."""
+    for m in model.modules():
+        if (state := getattr(m, _STATE, None)) is not None:
+            return state.adapter.model
+    return None
+
+
 def patch_config(model: nn.Module) -> AVGGTConfig | None:
     """The resolved config of the patch on ``model``, or ``None`` if it is not patched."""
     for m in model.modules():

@@ -122,8 +122,8 @@ def plan(
     """One row per setting (the original model, then AVGGT(sigma) with the family's preset)
     and frame count: FLOPs (``FlopCounterMode``'s count, and fvcore-style multiply-adds,
     half of it), predicted peak memory, predicted time, whether it fits the card, and the
-    largest frame count that fits (a linear fit of the peak memory between two planned
-    frame counts, checked by planning that count). ``gpu`` names a card of :data:`GPUS`;
+    largest frame count that fits, to within 1% (a linear fit of the peak memory between
+    two planned frame counts, checked by planning around it). ``gpu`` names a card of :data:`GPUS`;
     ``tflops`` / ``mem_gb`` override its throughput and memory. Weights stay in float32 and
     ``dtype`` runs under autocast, as the upstream demos run."""
     if model not in STAND_IN_SIZES:
@@ -168,8 +168,9 @@ def plan(
 
 
 def _largest_fitting(memory_at: Callable[[int], float], planned: dict[int, float], budget_gb: float) -> int:
-    """The largest frame count whose planned memory fits ``budget_gb`` (0 if none): a linear
-    fit through the two largest planned counts, then checked, and walked down, by planning it."""
+    """The largest frame count whose planned memory fits ``budget_gb`` (0 if none), to within
+    1%: a linear fit through the two largest planned counts, then walked down until it fits
+    and up while a step of 1% more still fits, planning each count it tries."""
     counts = sorted(planned)
     b = counts[-1]
     a = counts[-2] if len(counts) > 1 else (2 * b if b == 1 else b // 2)
@@ -180,4 +181,6 @@ def _largest_fitting(memory_at: Callable[[int], float], planned: dict[int, float
         if guess == 1:
             return 0
         guess = max(1, int(guess * 0.98))
+    while memory_at(guess + max(1, guess // 100)) <= budget_gb:
+        guess += max(1, guess // 100)
     return guess

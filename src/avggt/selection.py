@@ -80,9 +80,14 @@ _RULES: dict[str, SelectionRule] = {}
 
 
 def register_selection(name: str) -> Callable[[SelectionRule], SelectionRule]:
-    """Register a rule ``(layout, strides, whole_frames, device, seed) -> [S, P]`` bool keep-mask."""
+    """Register a rule ``(layout, strides, whole_frames, device, seed) -> [S, P]`` bool
+    keep-mask (frames numbered from ``layout.frame_offset`` in the whole sequence); a rule
+    registered again under a name replaces the old one (register before compiling: a
+    compiled graph holds the split it was traced with)."""
 
     def add(rule: SelectionRule) -> SelectionRule:
+        if name in _RULES:
+            _split.cache_clear()
         _RULES[name] = rule
         return rule
 
@@ -164,6 +169,11 @@ def layout_constant(build: Callable[..., tuple[torch.Tensor, ...]]) -> Callable[
         fields = tuple(getattr(layout, f.name) for f in dataclasses.fields(layout))
         return constant(fields, rest, torch.device(device))
 
+    def cache_clear() -> None:
+        on_cpu.cache_clear()
+        on_device.cache_clear()
+
+    call.cache_clear = cache_clear
     return call
 
 
@@ -264,7 +274,9 @@ def _cell_mean(q, k, v, layout, strides, whole_frames):
 _DATA_RULES = {"norm_high": _norm_rule(True), "norm_low": _norm_rule(False), "cell_mean": _cell_mean}
 
 
-def prepare_tokens(rule: str, q, k, v, layout: Layout, strides: tuple[int, int], whole_frames: tuple[int, ...]):
+def prepare_tokens(
+    rule: str, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, layout: Layout, strides: tuple[int, int], whole_frames: tuple[int, ...]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, Callable[[torch.Tensor], torch.Tensor]]:
     """For data-dependent rules, ``q, k, v`` rearranged so that the grid split keeps what the
     rule keeps, and a function mapping the attention output back; identity otherwise.
 

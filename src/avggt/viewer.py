@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import sys
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -23,7 +24,7 @@ def _viser():
 
 
 def serve(result: results.Result, host: str = "127.0.0.1", port: int = 8080, max_points: int = MAX_POINTS,
-          seed: int = 0, log=sys.stderr):
+          seed: int = 0, log: TextIO = sys.stderr) -> Any:
     """Start a viser server showing ``result`` and return it (it serves from background
     threads until ``.stop()``). It binds ``host`` only: the default, 127.0.0.1, admits this
     machine alone; ``0.0.0.0`` shares the viewer with the network.

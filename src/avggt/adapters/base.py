@@ -36,6 +36,7 @@ class FamilyAdapter:
     attention_params: tuple[str, ...]
     none_params: tuple[str, ...] = ()
     lookalikes: dict[str, str] = {}
+    frame_parallel_unsupported: tuple[str, ...] = ()  # model keywords the frame-parallel mode refuses
 
     @classmethod
     def matches(cls, model: nn.Module) -> bool:
@@ -85,6 +86,8 @@ class FamilyAdapter:
             raise TypeError(f"avggt: {where} received {len(args)} positional arguments after x; it takes (x, {', '.join(params)})")
         bound = dict(zip(params, args))
         for name, value in kwargs.items():
+            if name in bound:
+                raise TypeError(f"avggt: {where} received {name!r} both by position and by keyword")
             if name not in params:
                 raise ValueError(
                     f"avggt: {where} received the argument {name!r}, which it does not implement "

@@ -54,6 +54,7 @@ class VGGTAdapter(FamilyAdapter):
     pos_name = "pos"
     block_params = ("pos",)  # Block.forward(x, pos=None)
     attention_params = ("pos",)  # Attention.forward(x, pos=None)
+    frame_parallel_unsupported = ("query_points",)  # the track head follows frame 0's queries into every frame
     lookalikes = {
         "streamvggt": "StreamVGGT's global layers are causal (a block-causal attn_mask, or a key/value "
         "cache when streaming), which avggt's subsampled attention does not implement",

@@ -49,6 +49,8 @@ def rotation_test(model: nn.Module, images: torch.Tensor, layers: Iterable[int] 
     report per layer how many keep their place once mapped back."""
     from ..adapters import detect
 
+    if not torch.is_tensor(images):
+        raise ValueError(f"rotation_test rotates images: it needs an image tensor [S, 3, H, W]; got {type(images).__name__}")
     scene = images.unsqueeze(0) if images.ndim == 4 else images
     layout = detect(model).image_layout(scene)
     original = capture(model, scene, layers, topk)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Iterable, Iterator
 
 import torch
 from torch import nn
@@ -149,9 +149,11 @@ def capture(model: nn.Module, images: torch.Tensor, layers: Iterable[int] | None
 
     def hook_for(g: int):
         def hook(attn, args, kwargs, output):
+            layout = seen[-1]
+            if layout.batch != 1:
+                raise ValueError(f"capture analyses one scene; the model ran {layout.batch}")
             pos = adapter.bind(f"global layer {g}, analysed,", "attention", args[1:], kwargs)
             q, k, _ = adapter.attention_qkv(attn, args[0], pos)
-            layout = seen[-1]
             stats.append(attention_stats(_global_layout(q, layout), _global_layout(k, layout), layout, g, topk, attn.scale, full))
 
         return hook
@@ -163,13 +165,11 @@ def capture(model: nn.Module, images: torch.Tensor, layers: Iterable[int] | None
     finally:
         for h in handles:
             h.remove()
-    if seen and seen[-1].batch != 1:
-        raise ValueError(f"capture analyses one scene; the model ran {seen[-1].batch}")
     return stats
 
 
 @contextmanager
-def entry_layouts(adapter: FamilyAdapter):
+def entry_layouts(adapter: FamilyAdapter) -> Iterator[list[Layout]]:
     """While active, every call of the model's entry method appends its layout to the
     yielded list (an instance attribute shadows the method, and is removed after)."""
     entry, name = adapter.entry(), adapter.entry_method

@@ -8,13 +8,12 @@ mean columns in closed form; ``auto`` picks the fastest that can run on the tens
 from __future__ import annotations
 
 import warnings
+from typing import Callable
 
 import torch
 import torch.nn.functional as F
 
 from ..config import BACKENDS, MEAN_WEIGHTS
-from typing import Callable
-
 from .lse import BackendUnavailable, flash_attn_support, flash_attn_with_lse, sdpa_support, sdpa_with_lse
 from .merged import merged_attention
 from .reference import reference_attention

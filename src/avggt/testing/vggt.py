@@ -149,6 +149,8 @@ class VGGT(nn.Module):
         self.track_head = None
 
     def forward(self, images: torch.Tensor, query_points: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        if query_points is not None:
+            raise NotImplementedError("the VGGT stand-in has no track head")
         if images.ndim == 4:
             images = images.unsqueeze(0)
         tokens_list, patch_start_idx = self.aggregator(images)
