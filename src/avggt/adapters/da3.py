@@ -36,8 +36,12 @@ class DA3Adapter(FamilyAdapter):
     def matches(cls, model: nn.Module) -> bool:
         return _backbone(model) is not None
 
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__(model)
+        self._entry = _backbone(model)  # found once: entry() is asked on every forward
+
     def entry(self) -> nn.Module:
-        return _backbone(self.model)
+        return self._entry
 
     def global_blocks(self) -> list[nn.Module]:
         vit = self.entry()

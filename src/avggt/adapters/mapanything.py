@@ -35,8 +35,12 @@ class MapAnythingAdapter(FamilyAdapter):
     def matches(cls, model: nn.Module) -> bool:
         return _trunk(model) is not None
 
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__(model)
+        self._entry = _trunk(model)  # found once: entry() is asked on every forward
+
     def entry(self) -> nn.Module:
-        return _trunk(self.model)
+        return self._entry
 
     def global_blocks(self) -> list[nn.Module]:
         return list(self.entry().self_attention_blocks)[0::2]
