@@ -168,6 +168,33 @@ def first_module_with(model: nn.Module, attributes: tuple[str, ...], where: Call
     return None
 
 
+class SearchedEntryAdapter(FamilyAdapter):
+    """A family whose entry module may sit anywhere in the model (DA3's backbone,
+    MapAnything's trunk): the first module with every one of ``entry_attributes`` that
+    :meth:`accepts`, found once (``entry()`` is asked on every forward)."""
+
+    entry_attributes: tuple[str, ...]
+
+    @classmethod
+    def accepts(cls, module: nn.Module) -> bool:
+        return True
+
+    @classmethod
+    def find_entry(cls, model: nn.Module) -> nn.Module | None:
+        return first_module_with(model, cls.entry_attributes, cls.accepts)
+
+    @classmethod
+    def matches(cls, model: nn.Module) -> bool:
+        return cls.find_entry(model) is not None
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__(model)
+        self._entry = self.find_entry(model)
+
+    def entry(self) -> nn.Module:
+        return self._entry
+
+
 class FirstFrameSpecials:
     """On the block where a family's frame-0 special tokens first take effect: on a shard
     that does not hold the sequence's first frame, give the shard's first frame the special

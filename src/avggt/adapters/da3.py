@@ -9,17 +9,9 @@ import torch
 from torch import nn
 
 from ..config import AVGGTConfig
-from .base import FamilyAdapter, FirstFrameSpecials, first_module_with
+from .base import FirstFrameSpecials, SearchedEntryAdapter
 
-_BACKBONE = ("blocks", "alt_start", "patch_start_idx", "camera_token", "process_attention", "_get_intermediate_layers_not_chunked")
-
-
-def _backbone(model: nn.Module) -> nn.Module | None:
-    """The DA3 backbone of ``model`` that has global layers (``alt_start != -1``)."""
-    return first_module_with(model, _BACKBONE, lambda m: m.alt_start != -1)
-
-
-class DA3Adapter(FamilyAdapter):
+class DA3Adapter(SearchedEntryAdapter):
     """One camera token per view in the class-token slot (specials 1, before the patches),
     patch 14; global layers see ``pos_nodiff`` positions (every patch at (1, 1)), which G2F
     keeps; the view upstream chose as reference is frame 0 of every global layer."""
@@ -31,17 +23,12 @@ class DA3Adapter(FamilyAdapter):
     attention_params = ("pos", "attn_mask")  # Attention.forward(x, pos=None, attn_mask=None)
     none_params = ("attn_mask",)
     images_name = "x"
+    entry_attributes = ("blocks", "alt_start", "patch_start_idx", "camera_token", "process_attention",
+                        "_get_intermediate_layers_not_chunked")
 
     @classmethod
-    def matches(cls, model: nn.Module) -> bool:
-        return _backbone(model) is not None
-
-    def __init__(self, model: nn.Module) -> None:
-        super().__init__(model)
-        self._entry = _backbone(model)  # found once: entry() is asked on every forward
-
-    def entry(self) -> nn.Module:
-        return self._entry
+    def accepts(cls, module: nn.Module) -> bool:
+        return module.alt_start != -1  # a backbone with global layers (not DA3's metric / mono ones)
 
     def global_blocks(self) -> list[nn.Module]:
         vit = self.entry()

@@ -9,16 +9,9 @@ import torch
 from torch import nn
 
 from ..selection import Layout
-from .base import FamilyAdapter, first_module_with
+from .base import SearchedEntryAdapter
 
-_TRUNK = ("self_attention_blocks", "proj_embed", "distinguish_ref_and_non_ref_views")
-
-
-def _trunk(model: nn.Module) -> nn.Module | None:
-    return first_module_with(model, _TRUNK)
-
-
-class MapAnythingAdapter(FamilyAdapter):
+class MapAnythingAdapter(SearchedEntryAdapter):
     """Each view's own tokens come after its patches (``specials_last``); one scene scale
     token follows all views and only global layers see it (``extra``): it is always kept,
     attends like every query (to the kept keys, itself and the mean), and passes by G2F
@@ -30,17 +23,7 @@ class MapAnythingAdapter(FamilyAdapter):
     pos_name = "xpos"
     block_params = ("xpos",)  # SelfAttentionBlock.forward(x, xpos=None)
     attention_params = ("xpos",)  # Attention.forward(x, xpos=None)
-
-    @classmethod
-    def matches(cls, model: nn.Module) -> bool:
-        return _trunk(model) is not None
-
-    def __init__(self, model: nn.Module) -> None:
-        super().__init__(model)
-        self._entry = _trunk(model)  # found once: entry() is asked on every forward
-
-    def entry(self) -> nn.Module:
-        return self._entry
+    entry_attributes = ("self_attention_blocks", "proj_embed", "distinguish_ref_and_non_ref_views")
 
     def global_blocks(self) -> list[nn.Module]:
         return list(self.entry().self_attention_blocks)[0::2]
