@@ -73,3 +73,22 @@ def test_keep_intermediates_is_off_in_training_and_a_no_op_for_pi3():
 def test_keep_intermediates_value_is_checked():
     with pytest.raises(ValueError, match="keep_intermediates must be one of 'all', 'heads'"):
         avggt.patch_model(build("vggt"), keep_intermediates="some")
+
+
+@pytest.mark.parametrize("outer_keep,inner_keep", [("heads", "all"), ("heads", "heads"), ("all", "heads")])
+def test_a_patched_vggt_run_inside_another_ones_forward_leaves_both_as_they_are_alone(outer_keep, inner_keep):
+    """The issue's scenario: a patched VGGT called from a forward pre-hook on another patched
+    VGGT's patch_embed. Each model's trimmed forward owns its trunk input: neither runs its
+    trunk on the other's tokens, and the outer one's survives the inner call."""
+    torch.manual_seed(0)
+    outer = avggt.patch_model(make_sensitive(build("vggt")).requires_grad_(False), keep_intermediates=outer_keep)
+    torch.manual_seed(1)
+    inner = avggt.patch_model(make_sensitive(build("vggt")).requires_grad_(False), keep_intermediates=inner_keep)
+    images, inner_images = random_images(1, 3, 70, 98, seed=0), random_images(1, 3, 70, 98, seed=1)
+    want, inner_want = outer(images)["depth"], inner(inner_images)["depth"]
+    seen = []
+    handle = outer.aggregator.patch_embed.register_forward_pre_hook(lambda m, args: seen.append(inner(inner_images)["depth"]))
+    got = outer(images)["depth"]
+    handle.remove()
+    assert len(seen) == 1 and torch.equal(seen[0], inner_want)
+    assert torch.equal(got, want)

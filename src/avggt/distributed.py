@@ -63,10 +63,13 @@ class CommStats:
 
 
 class Shard:
-    """This process's contiguous frames of a sequence split over ``group``."""
+    """This process's contiguous frames of a sequence split over ``group``, for the model
+    whose entry module is ``entry`` (no other patched model on the thread runs sharded)."""
 
-    def __init__(self, group: Any, sizes: list[int], device: torch.device, stats: CommStats | None = None) -> None:
+    def __init__(self, group: Any, sizes: list[int], device: torch.device, stats: CommStats | None = None,
+                 entry: torch.nn.Module | None = None) -> None:
         self.group = group
+        self.entry = entry
         self.device = device
         self.sizes = sizes
         self.rank = dist.get_rank(group)
@@ -265,7 +268,7 @@ def run(
         return model(images, **model_kwargs)
     sizes = _agree_on_sizes(images, group, world, rank, sharded)
     local = images if sharded else images[:, sum(sizes[:rank]) : sum(sizes[: rank + 1])]
-    shard = Shard(group, sizes, images.device, stats)
+    shard = Shard(group, sizes, images.device, stats, entry=adapter.entry())
     patched = is_patched(model)
     if not patched:
         patch_model(model, sigma=1, t_early=0)

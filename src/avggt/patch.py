@@ -147,7 +147,7 @@ def _entry_mixin(method: str) -> type:
         state: PatchState = getattr(self, _STATE)
         layout, device = state.adapter.call_layout(args, kwargs)
         cfg = state.config
-        shard = None if STATE.shard is None else STATE.shard.begin(layout)
+        shard = None if (own := STATE.shard_of(self)) is None else own.begin(layout)
         if shard is not None:
             state.adapter.check_frame_parallel(args, kwargs, sum(shard.shard.sizes))
             layout = shard.layout

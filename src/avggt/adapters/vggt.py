@@ -22,12 +22,15 @@ class _TrunkStart(FirstFrameSpecials):
     """The first trunk block. In a trimmed forward it takes the tokens and positions
     upstream built and stops upstream's forward there (a class swap rather than a hook,
     since ``torch.compile`` cannot trace registering a hook inside a forward); on a shard,
-    the first frame's special tokens as :class:`FirstFrameSpecials` makes them."""
+    the first frame's special tokens as :class:`FirstFrameSpecials` makes them. Only the
+    trimmed call of this block's own model, the running one, is stopped: another patched
+    VGGT run from inside that call (a hook) runs as it would alone."""
 
     def forward(self, x, *args, **kwargs):
-        wanted = STATE.trunk_input
-        if wanted is None:
+        trimmed = STATE.trunk_input
+        if trimmed is None or trimmed[0] is not STATE.call or STATE.call.state is not self._avggt_state:
             return super().forward(x, *args, **kwargs)
+        wanted = trimmed[1]
         wanted["tokens"] = self._avggt_first_frame(x)
         wanted["pos"] = kwargs.get("pos", args[0] if args else None)
         raise _Embedded
@@ -39,7 +42,7 @@ class _GatheredCameraHead:
     tokens a frame), and returns this process's frames."""
 
     def forward(self, aggregated_tokens_list, *args, **kwargs):
-        shard = STATE.shard
+        shard = STATE.shard_of(self._avggt_state.adapter.entry())
         if shard is None:
             return super().forward(aggregated_tokens_list, *args, **kwargs)
         specials = self._avggt_state.adapter.specials()
@@ -122,13 +125,13 @@ class VGGTAdapter(FamilyAdapter):
         """
         agg = self.entry()
         captured: dict[str, Any] = {}
-        STATE.trunk_input = captured
+        previous, STATE.trunk_input = STATE.trunk_input, (STATE.call, captured)
         try:
             method(*args, **kwargs)
         except _Embedded:
             pass
         finally:
-            STATE.trunk_input = None
+            STATE.trunk_input = previous
         tokens, pos = captured["tokens"], captured["pos"]
         images = args[0] if args else kwargs["images"]
         B, S = images.shape[:2]

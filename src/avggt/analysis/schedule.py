@@ -91,7 +91,8 @@ def suggest_schedule(stats: list[LayerStats], threshold: float = 0.5, hub_fracti
         reasons.append(f"no layer aligns at threshold {threshold}: every layer could run as frame attention")
         return {"t_early": last + 1, "t_end": None, "reasons": reasons}
     t_early, t_end = aligned[0], aligned[-1] if aligned[-1] < last else None
-    reasons.append(f"t_early = {t_early}: the first layer that aligns; layers 0..{t_early - 1} can run per frame")
+    early = f"layers 0..{t_early - 1} can run per frame" if t_early > 1 else "layer 0 can run per frame" if t_early else "no early layer can run per frame"
+    reasons.append(f"t_early = {t_early}: the first layer that aligns; {early}")
     if t_end is not None:
         reasons.append(f"t_end = {t_end}: no layer after it aligns; layers {t_end + 1}..{last} can run per frame")
     return {"t_early": t_early, "t_end": t_end, "reasons": reasons}
