@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Union
 
+from .memory import check_memory
 from .selection import selection_rules
 
 FAMILIES = ("vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything")
@@ -22,7 +23,6 @@ FAMILIES = ("vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything")
 T_EARLY_SHARE = 9 / 24
 MEAN_WEIGHTS = ("single", "count")
 BACKENDS = ("auto", "reference", "sdpa", "flash_attn")
-KEEP_INTERMEDIATES = ("all", "heads")
 EARLY_MODES = ("frame", "mean")
 
 Sigma = Union[int, tuple[int, int]]
@@ -61,7 +61,9 @@ class AVGGTConfig:
     ``t_early`` and ``keep_first_frame`` may stay ``None``: :meth:`resolve` fills them from
     the model family's preset (a preset without ``t_early`` takes :data:`T_EARLY_SHARE` of
     the model's global layers). ``t_end=None`` converts no late layers.
-    ``keep_intermediates="heads"`` keeps only the trunk outputs the heads read (VGGT).
+    ``memory`` is a memory mode of :data:`avggt.memory.MEMORY_MODES` (``"heads"`` keeps only
+    the trunk outputs the heads read; ``"chunked"`` and the modes after it also compute in
+    pieces of ``chunk_tokens`` tokens and ``chunk_frames`` frames).
     ``early="mean"`` runs the converted layers as G2M (one mean key/value for the whole
     sequence) instead of frame attention; ``selection_seed`` seeds ``selection="random"``.
     """
@@ -77,7 +79,9 @@ class AVGGTConfig:
     selection: str = "grid"
     selection_seed: int = 0
     early: str = "frame"
-    keep_intermediates: str = "all"
+    memory: str = "all"
+    chunk_tokens: int = 8192
+    chunk_frames: int = 8
     family: str | None = None
 
     def __post_init__(self) -> None:
@@ -95,7 +99,10 @@ class AVGGTConfig:
         _check_choice("mean_weight", self.mean_weight, MEAN_WEIGHTS)
         _check_choice("backend", self.backend, BACKENDS)
         _check_choice("selection", self.selection, selection_rules())
-        _check_choice("keep_intermediates", self.keep_intermediates, KEEP_INTERMEDIATES)
+        check_memory(self.memory)
+        for name in ("chunk_tokens", "chunk_frames"):
+            if not _is_pos_int(getattr(self, name)):
+                raise ValueError(f"{name} must be a positive int; got {getattr(self, name)!r}")
         _check_choice("early", self.early, EARLY_MODES)
         if not isinstance(self.selection_seed, int) or isinstance(self.selection_seed, bool):
             raise ValueError(f"selection_seed must be an int; got {self.selection_seed!r}")

@@ -30,6 +30,7 @@ from .adapters import FamilyAdapter, detect
 from .config import AVGGTConfig, Sigma, get_preset
 from .context import STATE
 from .kernels import subsampled_attention
+from .memory import memory_plan
 from .selection import Layout, Selection, prepare_tokens, select_tokens
 
 _STATE = "_avggt_state"
@@ -204,31 +205,46 @@ def patch_model(
     mean_weight: str | None = None,
     backend: str | None = None,
     selection: str | None = None,
-    keep_intermediates: str | None = None,
     early: str | None = None,
 ) -> nn.Module:
+    memory: str | None = None,
+    chunk_tokens: int | None = None,
+    chunk_frames: int | None = None,
+    keep_intermediates: str | None = None,
     """Make ``model`` (VGGT or its Aggregator, Pi3, Pi3X) an AVGGT model in place and return it.
 
     Settings come from ``config`` (an :class:`AVGGTConfig`, a JSON path or a name in
     ``configs/``; by default the family's preset), then from the keywords that are not
-    ``None``. A model patched before is unpatched first; bad settings raise before anything
-    changes.
+    ``None``. ``memory`` picks a memory mode of :data:`avggt.memory.MEMORY_MODES` ("all",
+    "heads", "chunked", "offload", "bf16"); ``sigma=1, t_early=0`` with a memory mode runs
+    the original maths with its savings. ``keep_intermediates`` is the older name of
+    ``memory`` ("all" / "heads"). A model patched before is unpatched first; bad settings
+    raise before anything changes.
     """
     adapter = detect(model)
+    if keep_intermediates is not None:
+        if memory is not None and memory != keep_intermediates:
+            raise ValueError(f"keep_intermediates is the older name of memory; got both ({keep_intermediates!r}, {memory!r})")
+        if keep_intermediates not in ("all", "heads"):
+            raise ValueError(f"keep_intermediates must be one of 'all', 'heads' (or pass memory=); got {keep_intermediates!r}")
+        memory = keep_intermediates
     family = adapter.family_of()
     blocks = adapter.global_blocks()
     overrides = dict(
         sigma=sigma, t_early=t_early, t_end=t_end, keep_first_frame=keep_first_frame, diagonal=diagonal,
-        mean=mean, mean_weight=mean_weight, backend=backend, selection=selection,
-        keep_intermediates=keep_intermediates, early=early,
+        mean=mean, mean_weight=mean_weight, backend=backend, selection=selection, early=early,
+        memory=memory, chunk_tokens=chunk_tokens, chunk_frames=chunk_frames,
     )
     cfg = _base_config(config, family).replace(**{k: v for k, v in overrides.items() if v is not None})
     cfg = cfg.resolve(family, len(blocks))
 
+    memory_swaps = memory_plan(adapter).swaps(cfg.memory)
     unpatch_model(model)
     names = {id(m): name for name, m in model.named_modules()}
     state = PatchState(cfg, adapter)
     entry = adapter.entry()
+    for module, mixin in memory_swaps:  # first, so the AVGGT layers wrap the chunked blocks
+        _swap(module, mixin, state)
     method = adapter.entry_method
     _swap(entry, _ENTRY_MIXINS.setdefault(method, _entry_mixin(method)), state)
     for g, block in enumerate(blocks):

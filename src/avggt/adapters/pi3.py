@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import nn
 
+from ..config import AVGGTConfig
+from ..memory import STORING_MODES, store, stored_done
 from ..selection import Layout
 from .base import FamilyAdapter
 
@@ -41,6 +43,17 @@ class Pi3Adapter(FamilyAdapter):
         hidden, N, H, W = (values[n] for n in names)
         B = hidden.shape[0] if hidden.ndim == 4 else hidden.shape[0] // N
         return self.grid_layout(B, N, H, W, self.model.patch_start_idx, self.model.patch_size), hidden.device
+
+    def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
+        """``decode``; in the memory modes that store what the heads read, its trunk output
+        kept there (the head decoders bring it back a chunk of frames at a time)."""
+        out = method(*args, **kwargs)
+        if config.memory not in STORING_MODES or self.model.training:
+            return out
+        hidden, *rest = out
+        stored = store(hidden, config.memory)
+        stored_done(hidden.device)
+        return (stored, *rest)
 
     def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
         B, N, C = x.shape

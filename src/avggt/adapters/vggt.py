@@ -9,6 +9,7 @@ from torch import nn
 
 from ..config import AVGGTConfig
 from ..context import STATE
+from ..memory import STORING_MODES, store_into, stored_done, stored_like
 from .base import FamilyAdapter, FirstFrameSpecials
 
 DPT_LAYERS = (4, 11, 17, 23)
@@ -113,12 +114,13 @@ class VGGTAdapter(FamilyAdapter):
 
     def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
         entry = self.entry()
-        if config.keep_intermediates != "heads" or entry.training:
+        if config.memory == "all" or entry.training:
             return method(*args, **kwargs)
-        return self._trimmed_forward(method, args, kwargs, self.head_layers())
+        return self._trimmed_forward(method, args, kwargs, self.head_layers(), config.memory)
 
-    def _trimmed_forward(self, method, args, kwargs, keep: set[int]) -> tuple[list[torch.Tensor | None], int]:
-        """Upstream's aggregator, keeping only the outputs in ``keep`` (``None`` elsewhere).
+    def _trimmed_forward(self, method, args, kwargs, keep: set[int], memory: str) -> tuple[list[torch.Tensor | None], int]:
+        """Upstream's aggregator, keeping only the outputs in ``keep`` (``None`` elsewhere),
+        where the ``memory`` mode keeps them (:func:`avggt.memory.store`).
 
         Upstream's own forward builds the tokens and positions; the first block takes them
         and stops it there (:class:`_TrunkStart`), and the block loop runs here.
@@ -149,5 +151,17 @@ class VGGTAdapter(FamilyAdapter):
                     tokens = next(blocks[kind])(tokens, pos=kind_pos)
                     stage[kind].append(tokens.reshape(B, S, P, C))
             for frame_out, global_out in zip(stage["frame"], stage["global"]):
-                outputs.append(torch.cat([frame_out, global_out], dim=-1) if len(outputs) in keep else None)
+                outputs.append(_kept(frame_out, global_out, memory) if len(outputs) in keep else None)
+        stored_done(tokens.device)
         return outputs, agg.patch_start_idx
+
+
+def _kept(frame_out: torch.Tensor, global_out: torch.Tensor, memory: str) -> torch.Tensor:
+    """One kept aggregator output, ``[frame | global]`` on the last dim, where ``memory`` keeps it."""
+    if memory not in STORING_MODES:
+        return torch.cat([frame_out, global_out], dim=-1)
+    C = frame_out.shape[-1]
+    out = stored_like(frame_out, (*frame_out.shape[:-1], 2 * C), memory)
+    store_into(out[..., :C], frame_out)
+    store_into(out[..., C:], global_out)
+    return out

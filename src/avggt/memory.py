@@ -1,0 +1,374 @@
+"""Memory modes: where a forward keeps what it holds, and in what pieces it computes it.
+
+One name per mode, the same in :func:`avggt.patch_model` (``memory=``), the config files,
+:func:`avggt.inference.predict` and the planner (:data:`MEMORY_MODES`, re-exported as
+``avggt.planning.MEMORY_MODES``, maps each name to whether its outputs are exact):
+
+- ``"all"``: upstream's forward, every trunk output kept (exact);
+- ``"heads"``: only the trunk outputs the heads read are kept (VGGT; pi3 keeps only those
+  anyway) (exact);
+- ``"chunked"``: ``"heads"``, plus the per-token work of every trunk block (frame layout:
+  the whole block a chunk of frames at a time; global layout: the MLP half a chunk of
+  tokens at a time, added in place) and the per-frame modules (VGGT's patch embedding and
+  DPT heads, pi3's encoder and point / confidence / camera decoders) a chunk of frames at
+  a time. Exact: the same operations on the same rows; matrix products over fewer rows may
+  sum in another order, so outputs agree to float rounding (measured 0 to 1e-15 relative in
+  float64, ~1e-7 in float32);
+- ``"offload"``: ``"chunked"``, with what the heads read moved to (pinned) host memory as it
+  is produced, on a side stream on CUDA, and streamed back a chunk of frames at a time
+  (exact: copies only; on a CPU model it is ``"chunked"``);
+- ``"bf16"``: ``"chunked"``, with what the heads read stored in bfloat16 and widened back a
+  chunk at a time. Lossy: on the stand-ins with raised layer scales the heads' outputs move
+  by about 3e-3 of their scale (relative max), on upstream VGGT / pi3 with random weights
+  by about 1e-2 (``tests/test_memory.py`` and the README give the measured values).
+
+The chunked modes are pieces swapped into the model by class (as the AVGGT layers are), so
+parameters and ``state_dict`` keys never change and unpatching restores the model. What a
+family's heads read and which modules run per frame is the family's :class:`MemoryPlan`.
+Everything here runs on meta and fake tensors (no data-dependent branch, no pinning then),
+so the planner can trace it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Any, Iterator
+
+import torch
+from torch import nn
+from torch._subclasses.fake_tensor import is_fake
+from torch.utils._pytree import tree_flatten, tree_unflatten
+
+from .context import STATE
+
+MEMORY_MODES: dict[str, bool] = {"all": True, "heads": True, "chunked": True, "offload": True, "bf16": False}
+CHUNKED_MODES = ("chunked", "offload", "bf16")
+STORING_MODES = ("offload", "bf16")  # what the heads read is kept elsewhere or narrower
+
+
+def check_memory(value: Any) -> None:
+    """Raise a clear error unless ``value`` is one of :data:`MEMORY_MODES`."""
+    if value not in MEMORY_MODES:
+        accepted = ", ".join(f"{k!r} ({'exact' if v else 'lossy'})" for k, v in MEMORY_MODES.items())
+        raise ValueError(f"memory must be one of {accepted}; got {value!r}")
+
+
+# --- where what the heads read is kept ------------------------------------------------------
+
+_SIDE_STREAMS: dict[torch.device, Any] = {}
+
+
+def _side_stream(device: torch.device) -> Any:
+    if device not in _SIDE_STREAMS:
+        _SIDE_STREAMS[device] = torch.cuda.Stream(device)
+    return _SIDE_STREAMS[device]
+
+
+def _is_real_accelerator(t: torch.Tensor) -> bool:
+    return t.device.type == "cuda" and not is_fake(t)
+
+
+def stored_like(t: torch.Tensor, shape: tuple[int, ...], memory: str) -> torch.Tensor:
+    """An empty tensor of ``shape`` where ``memory`` keeps head inputs made like ``t``:
+    bfloat16 for ``"bf16"``, pinned host memory for ``"offload"`` (host memory unpinned for
+    fake tensors; the device itself on meta, where nothing can move), else like ``t``."""
+    if memory == "bf16" and t.is_floating_point():
+        return t.new_empty(shape, dtype=torch.bfloat16)
+    if memory == "offload" and t.device.type not in ("cpu", "meta"):
+        return torch.empty(shape, dtype=t.dtype, device="cpu", pin_memory=_is_real_accelerator(t))
+    return t.new_empty(shape)
+
+
+def store_into(target: torch.Tensor, source: torch.Tensor) -> None:
+    """``target.copy_(source)``; a device-to-host copy runs on a side stream, so the next
+    layers compute while it moves (``source`` is kept alive for that stream)."""
+    if target.device.type == "cpu" and _is_real_accelerator(source):
+        stream = _side_stream(source.device)
+        stream.wait_stream(torch.cuda.current_stream(source.device))
+        with torch.cuda.stream(stream):
+            target.copy_(source, non_blocking=True)
+        source.record_stream(stream)
+    else:
+        target.copy_(source)
+
+
+def store(t: torch.Tensor, memory: str) -> torch.Tensor:
+    """``t`` kept as ``memory`` keeps head inputs (itself outside the storing modes)."""
+    if memory not in STORING_MODES:
+        return t
+    out = stored_like(t, tuple(t.shape), memory)
+    store_into(out, t)
+    return out
+
+
+def stored_done(device: torch.device) -> None:
+    """Make the current CUDA stream wait for the host copies made on ``device``'s side stream."""
+    if device.type == "cuda" and device in _SIDE_STREAMS:
+        torch.cuda.current_stream(device).wait_stream(_SIDE_STREAMS[device])
+
+
+def restore(t: torch.Tensor | None, like: nn.Module) -> torch.Tensor | None:
+    """A stored piece back on the device and in the dtype of the module ``like`` that reads it."""
+    if t is None:
+        return None
+    param = next(like.parameters(), None)
+    if param is None:
+        return t
+    dtype = param.dtype if t.is_floating_point() else t.dtype
+    return t.to(device=param.device, dtype=dtype, non_blocking=True)
+
+
+# --- chunked pieces (class-swapped in, like the AVGGT layers) -------------------------------
+
+
+def _config(module: nn.Module):
+    return module._avggt_state.config
+
+
+def _runs_plain(module: nn.Module) -> bool:
+    return module.training or torch.is_grad_enabled()
+
+
+def _row_chunks(rows: int, size: int) -> Iterator[slice]:
+    for start in range(0, rows, max(1, size)):
+        yield slice(start, min(start + size, rows))
+
+
+def _assemble(pieces: list[Any], dim: int) -> Any:
+    """Concatenate the tensors of same-structured outputs along ``dim`` (other leaves from the first)."""
+    leaves, spec = tree_flatten(pieces[0])
+    columns = [tree_flatten(p)[0] for p in pieces]
+    out = []
+    for i, leaf in enumerate(leaves):
+        if isinstance(leaf, torch.Tensor) and leaf.ndim > dim:
+            out.append(torch.cat([c[i] for c in columns], dim=dim) if len(columns) > 1 else leaf)
+        else:
+            out.append(leaf)
+    return tree_unflatten(out, spec)
+
+
+def run_in_row_chunks(fn, x: torch.Tensor, size: int, args: tuple = (), kwargs: dict | None = None) -> Any:
+    """``fn(x, *args, **kwargs)`` a chunk of ``size`` rows (dim 0) at a time, every tensor
+    argument with as many rows sliced alike; outputs written into one preallocated result
+    (so only one chunk's transients are alive at once)."""
+    kwargs = kwargs or {}
+    rows = x.shape[0]
+    if rows <= size:
+        return fn(x, *args, **kwargs)
+
+    def part(value: Any, rows_: slice) -> Any:
+        return value[rows_] if isinstance(value, torch.Tensor) and value.ndim and value.shape[0] == rows else value
+
+    result = None
+    for rows_ in _row_chunks(rows, size):
+        piece = fn(x[rows_], *(part(a, rows_) for a in args), **{k: part(v, rows_) for k, v in kwargs.items()})
+        leaves, spec = tree_flatten(piece)
+        if result is None:
+            result = [
+                leaf.new_empty((rows, *leaf.shape[1:])) if isinstance(leaf, torch.Tensor) and leaf.ndim and leaf.shape[0] == rows_.stop - rows_.start else leaf
+                for leaf in leaves
+            ]
+            result_spec = spec
+        for target, leaf in zip(result, leaves):
+            if isinstance(target, torch.Tensor) and target is not leaf and target.shape[0] == rows:
+                target[rows_].copy_(leaf)
+    return tree_unflatten(result, result_spec)
+
+
+class ChunkedBlock:
+    """A trunk block computed in pieces, exactly. On the frame layout (``[B*S, P, C]``) the
+    block's own forward runs on a chunk of frames at a time; on the global layout
+    (``[B, S*P, C]``) the attention half runs whole (it mixes tokens) and the MLP half,
+    ``x + ls2(mlp(norm2(x)))``, a chunk of tokens at a time, added in place."""
+
+    def forward(self, x, *args, **kwargs):
+        call = STATE.call
+        if _runs_plain(self) or call is None or call.state is not self._avggt_state:
+            return super().forward(x, *args, **kwargs)
+        adapter = call.state.adapter
+        cfg = call.state.config
+        pos = adapter.bind(lambda: f"trunk block ({type(self).__name__}), chunked for memory,", "block", args, kwargs)
+        layout = call.layout
+        if x.shape[0] == layout.batch * layout.frames and x.shape[0] > layout.batch:
+            frames = max(1, cfg.chunk_tokens // x.shape[1])
+            return run_in_row_chunks(lambda t, p: super(ChunkedBlock, self).forward(t, **{adapter.pos_name: p}), x, frames, (pos,))
+        h = x + self.ls1(self.attn(self.norm1(x), **{adapter.pos_name: pos}))
+        step = max(1, cfg.chunk_tokens // h.shape[0])
+        for start in range(0, h.shape[1], step):
+            part = h[:, start : start + step]
+            part += self.ls2(self.mlp(self.norm2(part)))
+        return h
+
+
+class FrameChunked:
+    """A per-frame module (an image encoder, a per-frame head decoder) run on a chunk of
+    ``chunk_frames`` frames (rows of its first argument) at a time."""
+
+    _avggt_reads_stored = False
+
+    def forward(self, x, *args, **kwargs):
+        if _runs_plain(self):
+            return super().forward(x, *args, **kwargs)
+        cfg = _config(self)
+        run = super().forward
+        if self._avggt_reads_stored and cfg.memory in STORING_MODES:
+            plain = run
+            run = lambda t, *a, **k: plain(restore(t, self), *a, **k)  # noqa: E731
+        return run_in_row_chunks(run, x, cfg.chunk_frames, args, kwargs)
+
+
+class FrameChunkedReader(FrameChunked):
+    """:class:`FrameChunked` for a module that reads a stored trunk output (pi3's head
+    decoders): in the storing modes each chunk is brought back to the device and widened to
+    the module's dtype first."""
+
+    _avggt_reads_stored = True
+
+
+class FrameChunkedDenseHead:
+    """A VGGT dense (DPT) head ``forward(tokens_list, images, patch_start_idx, ...)`` run on a
+    chunk of frames at a time, each reading only its frames of the stored trunk outputs
+    (brought back to the device, in the head's dtype, in the storing modes). A caller's
+    ``frames_chunk_size`` is honoured; ``chunk_frames`` otherwise."""
+
+    def forward(self, tokens_list, images, patch_start_idx, *args, **kwargs):
+        if _runs_plain(self):
+            return super().forward(tokens_list, images, patch_start_idx, *args, **kwargs)
+        size = kwargs.get("frames_chunk_size") or _config(self).chunk_frames
+        frames = images.shape[1]
+        pieces = []
+        for rows in _row_chunks(frames, size):
+            part = [None if t is None else restore(t[:, rows], self) for t in tokens_list]
+            pieces.append(super().forward(part, images[:, rows], patch_start_idx, *args, **kwargs))
+        return _assemble(pieces, 1)
+
+
+class StoredCameraHead:
+    """VGGT's camera head in the storing modes: it reads only the special tokens of the last
+    trunk output, brought back to the device and widened to its dtype."""
+
+    def forward(self, tokens_list, *args, **kwargs):
+        if _runs_plain(self) or tokens_list[-1] is None:
+            return super().forward(tokens_list, *args, **kwargs)
+        specials = self._avggt_state.adapter.specials()
+        last = restore(tokens_list[-1][:, :, :specials], self)
+        return super().forward([None] * (len(tokens_list) - 1) + [last], *args, **kwargs)
+
+
+# --- what each family holds where ---------------------------------------------------------
+
+
+class MemoryPlan:
+    """A family's facts for the memory modes: its trunk blocks, the modules that run per
+    frame, and the heads that read stored trunk outputs. ``swaps`` lists the class swaps a
+    mode needs (empty for ``"all"`` / ``"heads"``, which the family's adapter runs)."""
+
+    modes: tuple[str, ...] = ("all", "heads")
+    why_not: str = "its trunk blocks and heads are not mapped for chunking yet"
+
+    def __init__(self, adapter) -> None:
+        self.adapter = adapter
+
+    def check(self, memory: str) -> None:
+        check_memory(memory)
+        if memory not in self.modes:
+            raise ValueError(
+                f"memory={memory!r} is not supported for family {self.adapter.family_of()!r} "
+                f"({type(self.adapter.model).__name__}): {self.why_not}; supported: {', '.join(map(repr, self.modes))}"
+            )
+
+    def swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
+        self.check(memory)
+        if memory not in CHUNKED_MODES:
+            return []
+        return self.chunked_swaps(memory)
+
+    def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
+        raise NotImplementedError
+
+
+class VGGTMemory(MemoryPlan):
+    """VGGT: frame and global blocks, the patch embedding (DINOv2) per chunk of frames, the
+    DPT heads (``intermediate_layer_idx``) per chunk of frames, the camera head on the
+    specials of the last output."""
+
+    modes = tuple(MEMORY_MODES)
+
+    def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
+        agg = self.adapter.entry()
+        swaps = [(b, ChunkedBlock) for b in [*agg.frame_blocks, *agg.global_blocks]]
+        swaps.append((agg.patch_embed, FrameChunked))
+        trunk = {id(m) for m in agg.modules()}
+        heads = [m for m in self.adapter.model.modules() if id(m) not in trunk and hasattr(m, "intermediate_layer_idx")]
+        swaps += [(h, FrameChunkedDenseHead) for h in heads]
+        camera = getattr(self.adapter.model, "camera_head", None)
+        if memory in STORING_MODES and isinstance(camera, nn.Module):
+            swaps.append((camera, StoredCameraHead))
+        return swaps
+
+
+PI3_DECODERS = ("point_decoder", "conf_decoder", "camera_decoder")
+
+
+class Pi3Memory(MemoryPlan):
+    """pi3 / Pi3X: the decoder blocks, the encoder per chunk of frames, and the point /
+    confidence / camera decoders, which read the trunk output, per chunk of frames."""
+
+    modes = tuple(MEMORY_MODES)
+
+    def decoders(self) -> list[nn.Module]:
+        return [d for name in PI3_DECODERS if isinstance(d := getattr(self.adapter.model, name, None), nn.Module)]
+
+    def check(self, memory: str) -> None:
+        super().check(memory)
+        if memory in STORING_MODES and not self.decoders():
+            raise ValueError(
+                f"memory={memory!r} needs pi3's point / confidence / camera decoders to read the stored trunk "
+                f"output a chunk at a time, and this {type(self.adapter.model).__name__} has none; use 'chunked'"
+            )
+
+    def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
+        model = self.adapter.model
+        swaps = [(b, ChunkedBlock) for b in model.decoder]
+        swaps.append((model.encoder, FrameChunked))
+        swaps += [(d, FrameChunkedReader) for d in self.decoders()]
+        return swaps
+
+
+class Pi3XMemory(Pi3Memory):
+    """Pi3X: as pi3, but its metric decoder reads the trunk output of every frame at once,
+    so that output stays on the device in its own dtype (no ``"offload"`` / ``"bf16"``)."""
+
+    modes = ("all", "heads", "chunked")
+    why_not = "Pi3X's metric decoder reads the trunk output of all frames at once, so it cannot be stored elsewhere and streamed back per chunk"
+
+
+PLANS: dict[str, type[MemoryPlan]] = {"vggt": VGGTMemory, "pi3": Pi3Memory, "pi3x": Pi3XMemory}
+
+
+def memory_plan(adapter) -> MemoryPlan:
+    """The memory plan of ``adapter``'s family (only ``"all"`` / ``"heads"`` for a family without one)."""
+    return PLANS.get(adapter.family_of(), MemoryPlan)(adapter)
+
+
+@contextlib.contextmanager
+def memory_mode(model: nn.Module, memory: str) -> Iterator[nn.Module]:
+    """Run ``model`` under ``memory`` for the duration of the block, then put back how it was
+    patched (or unpatched): an unpatched model runs its original maths (``sigma=1,
+    t_early=0``), a patched one keeps its settings."""
+    from .patch import patch_config, patch_model, patched_model, unpatch_model
+
+    check_memory(memory)
+    target = patched_model(model) or model
+    before = patch_config(model)
+    if before is not None and before.memory == memory:
+        yield model
+        return
+    settings = dict(config=before) if before is not None else dict(sigma=1, t_early=0)
+    patch_model(target, memory=memory, **settings)
+    try:
+        yield model
+    finally:
+        unpatch_model(target)
+        if before is not None:
+            patch_model(target, config=before)
