@@ -1,6 +1,7 @@
 """``avggt run`` end to end on stand-in models and checkpoints written here; ``avggt demo`` in small."""
 
 import argparse
+import json
 import subprocess
 import sys
 
@@ -11,6 +12,7 @@ from PIL import Image
 from safetensors.torch import load_file, save_file
 
 import avggt
+import avggt.io
 from avggt.cli import main
 from avggt.demo import run_demo
 from avggt.inference import predict
@@ -74,11 +76,13 @@ def test_run_pi3_from_a_pt_checkpoint_and_a_glob(scene):
     ("no_images", "no images"),
     ("bad_image", "cannot read image"),
     ("mixed_sizes", "images must all have one size; got 2 sizes"),
-    ("wrong_weights", "do not fit VGGT"),
+    ("wrong_weights", "are a pi3 checkpoint (keys such as 'decoder.*'), not vggt: run with --model pi3"),
+    ("unfitting_weights", "do not fit VGGT"),
     ("missing_weights", "does not exist"),
     ("pickle", "not a plain-tensor checkpoint"),
+    ("junk_pt", "is not a PyTorch checkpoint: it is neither the zip archive torch.save writes nor a pickle"),
     ("no_package", "cannot import vggt.models.vggt"),
-    ("bad_width", "width must be a multiple of 14"),
+    ("bad_width", "width must be a positive multiple of 14"),
 ])
 def test_run_errors_are_clear(scene, capsys, case, message):
     images, weights, extra = scene / "images", scene / "vggt.safetensors", []
@@ -91,6 +95,12 @@ def test_run_errors_are_clear(scene, capsys, case, message):
         Image.new("RGB", (80, 60)).save(images / "small.png")
     elif case == "wrong_weights":
         weights = scene / "pi3.pt"
+    elif case == "unfitting_weights":
+        weights = scene / "partial.safetensors"
+        save_file({k: v for k, v in load_file(scene / "vggt.safetensors").items() if "camera_head" not in k}, weights)
+    elif case == "junk_pt":
+        weights = scene / "junk.pt"
+        weights.write_bytes(b"\x00\x01junk" * 100)
     elif case == "missing_weights":
         weights = scene / "nothing.safetensors"
     elif case == "pickle":
@@ -127,21 +137,25 @@ def test_demo_rows_in_small():
 def test_hub_id_downloads_safetensors_else_pt(scene, monkeypatch):
     """No network here: hf_hub_download is replaced by a stand-in serving this folder."""
     import huggingface_hub
-    from huggingface_hub.errors import EntryNotFoundError
+    from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
 
     from avggt.io import load_state_dict
 
     asked = []
 
-    def fake_download(repo_id, filename):
-        asked.append((repo_id, filename))
+    def fake_download(repo_id, filename, local_files_only=False):
+        asked.append((repo_id, filename, local_files_only))
+        if local_files_only:
+            raise LocalEntryNotFoundError("not in the cache")
         if filename == "model.safetensors":
             raise EntryNotFoundError("no such file")
         return str(scene / "pi3.pt")
 
     monkeypatch.setattr(huggingface_hub, "hf_hub_download", fake_download)
+    monkeypatch.setattr(avggt.io, "_hub_reachable", lambda: None)
     state = load_state_dict("someone/Pi3")
-    assert asked == [("someone/Pi3", "model.safetensors"), ("someone/Pi3", "model.pt")]
+    assert asked == [("someone/Pi3", "model.safetensors", True), ("someone/Pi3", "model.pt", True),
+                     ("someone/Pi3", "model.safetensors", False), ("someone/Pi3", "model.pt", False)]
     assert set(state) == set(build("pi3").state_dict())
 
 
@@ -181,14 +195,20 @@ def test_run_colmap_and_preview_of_a_stand_in_run(scene, capsys):
     np.testing.assert_allclose(written, np.array(sorted(map(tuple, saved["points"][keep].astype(np.float64)))), rtol=1e-6)
     assert Image.open(preview).size == (1200, 600)
     printed = capsys.readouterr().out
-    assert f"{int(keep.sum())} points" in printed and str(preview) in printed
+    assert f"{int(keep.sum()):,} points" in printed and str(preview) in printed
 
 
-def test_run_colmap_refuses_unusable_cameras_after_saving_the_npz(scene, capsys):
+def test_run_writes_every_output_it_can_when_colmap_is_refused(scene, capsys):
+    """Random cameras have unusable focals: COLMAP is refused, the npz, PLY and preview are still written, exit 1."""
+    out, ply, preview = scene / "r.npz", scene / "p.ply", scene / "preview.png"
     rc = run_cli("run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", scene / "vggt.safetensors",
-                 "--images", scene / "images", "--width", 70, "--out", scene / "r.npz", "--colmap", scene / "colmap")
-    assert rc == 2 and (scene / "r.npz").exists()
-    assert "have unusable focal lengths" in capsys.readouterr().err
+                 "--images", scene / "images", "--width", 70, "--out", out, "--colmap", scene / "colmap", "--ply", ply,
+                 "--preview", preview, "--quiet")
+    captured = capsys.readouterr()
+    assert rc == 1 and out.exists() and ply.exists() and preview.exists()
+    assert "--colmap" in captured.err and "have unusable focal lengths" in captured.err
+    assert f"wrote {preview}" in captured.out and f"wrote {ply}" in captured.out
+    assert captured.err.count("avggt run:") == 1  # the one failure, and no progress lines under --quiet
 
 
 def test_run_checks_colmap_and_preview_needs_before_the_model(scene, capsys, monkeypatch):
@@ -209,3 +229,178 @@ def test_compare_reports_infinities_instead_of_nan(scene, capsys):
     row = next(line for line in table.splitlines() if line.startswith("| intrinsic |"))
     assert "both +inf at the same 6 places" in row and "over the 21 finite in both" in row
     assert "nan" not in table
+
+
+@pytest.mark.parametrize("flags,message", [
+    (["--sigma", 0], "--sigma must be a positive integer"),
+    (["--config", "pi3_sigma4"], "config 'pi3_sigma4' is for pi3, but --model is vggt; configs for vggt: vggt"),
+    (["--out", "nodir/r.npz"], "--out nodir/r.npz: the folder nodir does not exist"),
+    (["--ply", "nodir/p.ply"], "--ply nodir/p.ply: the folder nodir does not exist"),
+    (["--every", 0], "--every and --max-frames must be positive integers"),
+])
+def test_run_checks_arguments_before_reading_weights(scene, capsys, monkeypatch, flags, message):
+    """The weights do not exist: an argument error must come first."""
+    monkeypatch.chdir(scene)
+    rc = run_cli("run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", scene / "nothing.pt",
+                 "--images", scene / "images", "--width", 70, *flags)
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and "nothing.pt" not in err
+
+
+def test_run_takes_a_shell_expanded_list_of_files_and_samples_them(scene):
+    files = sorted((scene / "images").iterdir())
+    rc = run_cli("run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", scene / "vggt.safetensors",
+                 "--images", *files, "--every", 2, "--width", 70, "--out", scene / "two", "--quiet")
+    assert rc == 0
+    saved = np.load(scene / "two.npz")
+    want = load_images([files[0], files[2]], width=70).numpy()
+    np.testing.assert_array_equal(saved["images"], want)
+
+
+@pytest.mark.parametrize("family,cls,size", [
+    ("vggt_omega", "VGGTOmega", 64), ("da3", "DepthAnything3Net", 70), ("mapanything", "MapAnything", 70),
+])
+def test_run_newer_families_from_checkpoints(scene, family, cls, size):
+    """Each newer family's stand-in through ``avggt run``: what the patched model predicts is what is written."""
+    torch.manual_seed(2)
+    model = build(family)
+    save_file(model.state_dict(), scene / f"{family}.safetensors")
+    out = scene / f"{family}.npz"
+    rc = run_cli("run", "--model", family, "--model-class", f"avggt.testing:{cls}", "--weights", scene / f"{family}.safetensors",
+                 "--images", scene / "images", "--width", size, "--out", out, "--quiet")
+    assert rc == 0
+    saved = np.load(out)
+    avggt.patch_model(model, sigma=4)
+    images = load_images(sorted((scene / "images").iterdir()), width=size, patch=16 if family == "vggt_omega" else 14)
+    want = predict(model, family, images)
+    assert saved["points"].shape == (3, *images.shape[-2:], 3)
+    np.testing.assert_allclose(saved["points"], want["points"].numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_weights_random_uses_the_stand_in_when_upstream_is_missing(scene, capsys):
+    rc = run_cli("run", "--model", "pi3", "--weights", "random", "--images", scene / "images", "--width", 70,
+                 "--out", scene / "r.npz", "--quiet")
+    printed = capsys.readouterr().out
+    assert rc == 0 and (scene / "r.npz").exists()
+    assert "avggt's small stand-in pi3" in printed and "cannot import pi3.models.pi3" in printed
+
+
+def test_run_prints_settings_times_and_memory(scene, capsys):
+    rc = run_cli("run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", scene / "vggt.safetensors",
+                 "--images", scene / "images", "--width", 70, "--out", scene / "r.npz", "--config", "vggt_sigma9")
+    printed = capsys.readouterr()
+    assert rc == 0
+    assert "AVGGT: vggt, sigma 9 (strides 3x3), t_early 9" in printed.out and "backend" in printed.out
+    assert "load " in printed.out and "AVGGT forward" in printed.out and "peak RSS" in printed.out
+    assert "... loading vggt weights" in printed.err  # stderr is not a terminal here: status lines, no bar
+
+
+def test_hub_offline_says_so_quickly(monkeypatch, tmp_path):
+    """HF_HUB_OFFLINE set and nothing cached: no retries, advice instead."""
+    from huggingface_hub import constants
+
+    from avggt.io import HubUnreachable, load_state_dict
+
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path))
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path))
+    with pytest.raises(HubUnreachable, match="could not reach the Hugging Face hub.*pass a local file.*HF_HUB_OFFLINE=1"):
+        load_state_dict("someone/model")
+
+
+def test_hub_unreachable_is_found_in_seconds(monkeypatch, tmp_path):
+    """A hub endpoint nobody answers (a closed local port): refused at once, no 50 s of retries."""
+    from huggingface_hub import constants
+
+    from avggt.io import HubUnreachable, load_state_dict
+
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path))
+    monkeypatch.setattr(constants, "ENDPOINT", "http://127.0.0.1:9")
+    for var in ("HTTPS_PROXY", "https_proxy", "ALL_PROXY", "all_proxy"):
+        monkeypatch.delenv(var, raising=False)
+    import time
+
+    start = time.perf_counter()
+    with pytest.raises(HubUnreachable, match="127.0.0.1"):
+        load_state_dict("someone/model")
+    assert time.perf_counter() - start < 10
+
+
+def test_table_cells_read_as_the_readme():
+    from avggt.cli import table
+
+    text = table([{"seconds": 69870.0, "fits": True, "frames": 2000, "max deviation": 5.1e-07, "rot_err": 0.25}])
+    assert "69,870" in text and "| yes |" in text and "2,000" in text and "5.1e-07" in text
+    assert "e+" not in text and "True" not in text
+    assert "time (s)" in text and "max deviation (relative)" in text and "rot_err (deg)" in text
+
+
+def test_help_shows_every_flag_with_help_and_an_example():
+    from avggt.cli import parser
+
+    top = parser()
+    commands = top._subparsers._group_actions[0].choices
+    assert set(commands) == {"demo", "run", "eval", "analyze", "plan", "view"}
+    for name, sub in commands.items():
+        for action in sub._actions:
+            if action.dest != "help":
+                assert action.help, f"avggt {name} {action.option_strings} has no help text"
+        text = sub.format_help()
+        assert "example:" in text and f"avggt {name}" in text.split("example:")[1]
+        assert "(default:" in text
+    run_help = commands["run"].format_help()
+    assert "(default: result.npz)" in run_help and "random" in run_help
+
+
+def test_every_family_is_a_choice_of_run_eval_and_plan():
+    from avggt.cli import parser
+
+    families = {"vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything"}
+    commands = parser()._subparsers._group_actions[0].choices
+    for name in ("run", "eval", "plan", "analyze"):
+        model = next(a for a in commands[name]._actions if a.dest == "model")
+        assert set(model.choices) == families
+
+
+def test_analyze_random_says_how_many_images_and_adds_json(scene, capsys, monkeypatch):
+    monkeypatch.chdir(scene)
+    rc = run_cli("analyze", "--model", "vggt", "--weights", "random", "--images", scene / "images", "--max-frames", 2,
+                 "--width", 70, "--out", "report", "--quiet")
+    captured = capsys.readouterr()
+    assert rc == 0 and (scene / "report.json").exists() and not (scene / "report").exists()
+    assert "using 2 of 3 images" in captured.err and "layers 0..-1" not in captured.out
+    assert json.loads((scene / "report.json").read_text())["images"] == ["frame_0.png", "frame_1.png"]
+
+
+def test_view_random_result_has_what_the_viewer_needs():
+    from avggt.cli import _random_result, parser
+    from avggt.results import REQUIRED
+
+    args = parser().parse_args(["view", "--weights", "random", "--model", "vggt"])
+    arrays, what = _random_result(args)
+    assert all(k in arrays for k in REQUIRED) and "random weights" in what
+
+
+@pytest.mark.slow
+def test_python_dash_m_run_on_a_video(tmp_path):
+    """As a person runs it: a video written here, ``python -m avggt run`` on it, every 2nd frame, at most 3."""
+    av = pytest.importorskip("av")
+    video = tmp_path / "clip.mp4"
+    with av.open(str(video), "w") as container:
+        stream = container.add_stream("mpeg4", rate=10)
+        stream.width, stream.height, stream.pix_fmt = 96, 64, "yuv420p"
+        for i in range(7):
+            frame = np.full((64, 96, 3), 30 * i, dtype=np.uint8)
+            for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    done = subprocess.run([sys.executable, "-m", "avggt", "run", "--model", "vggt", "--weights", "random", "--images", str(video),
+                           "--every", "2", "--max-frames", "3", "--width", "70", "--out", str(tmp_path / "r.npz"), "--quiet"],
+                          capture_output=True, text=True, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    saved = np.load(tmp_path / "r.npz")
+    assert saved["images"].shape[:2] == (3, 3)
+    means = saved["images"].mean(axis=(1, 2, 3)) * 255
+    np.testing.assert_allclose(means, [0, 60, 120], atol=6)  # frames 0, 2, 4
+    assert done.stderr == ""
