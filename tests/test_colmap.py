@@ -1,5 +1,6 @@
 """COLMAP export: read back with pycolmap (an independent reader) and checked by projection."""
 
+import re
 import sys
 
 import numpy as np
@@ -106,3 +107,20 @@ def test_export_limits_points_and_refuses_what_colmap_cannot_hold(tmp_path, monk
     monkeypatch.setitem(sys.modules, "pycolmap", None)
     with pytest.raises(ImportError, match=r"pip install 'avggt\[colmap\]'"):
         write_colmap(result, tmp_path / "none")
+
+
+@pytest.mark.parametrize("escape", ["../outside.png", "sub/../../outside.png", "ABSOLUTE", ""])
+def test_image_names_must_stay_inside_the_images_folder(tmp_path, escape):
+    result, _ = consistent_result(seed=4)
+    escape = str(tmp_path / "outside.png") if escape == "ABSOLUTE" else escape
+    with pytest.raises(ValueError, match=rf"image_names must be relative paths inside the model's images/ folder .*got {re.escape(repr(escape))}"):
+        write_colmap(result, tmp_path / "out", image_names=["a.png", escape, "b.png"])
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == []  # nothing written, inside or out
+
+
+def test_image_names_may_name_subfolders_of_the_images_folder(tmp_path):
+    result, _ = consistent_result(seed=4)
+    write_colmap(result, tmp_path, image_names=["a.png", "left/b.png", "left/c.png"])
+    assert sorted(p.relative_to(tmp_path / "images").as_posix() for p in (tmp_path / "images").rglob("*.png")) == [
+        "a.png", "left/b.png", "left/c.png"]
+    assert sorted(image.name for image in read(tmp_path).images.values()) == ["a.png", "left/b.png", "left/c.png"]

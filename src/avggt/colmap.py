@@ -4,7 +4,7 @@ poses, confident coloured points), written with pycolmap (the ``colmap`` extra).
 
 from __future__ import annotations
 
-from pathlib import Path
+from pathlib import Path, PurePath
 from types import ModuleType
 from typing import Sequence
 
@@ -45,7 +45,9 @@ def write_colmap(
       ``max_points`` (a seeded random subset), coloured by their pixel; each has a one-view
       track, observed at the centre of the pixel it was predicted for.
     - ``images/NAME`` holds the input images as the model saw them (resized and cropped), so
-      the cameras fit them; ``image_names`` default to ``frame_0000.png``, ...
+      the cameras fit them; ``image_names`` default to ``frame_0000.png``, ...; a given name
+      is a path relative to ``images/`` (``sub/a.png`` makes ``images/sub``) and must stay
+      inside it: an absolute name or a ``..`` part is refused before anything is written.
 
     Binary files by default, ``text=True`` for ``.txt``.
     """
@@ -58,6 +60,8 @@ def write_colmap(
     names = list(image_names) if image_names is not None else [f"frame_{i:04d}.png" for i in range(frames)]
     if len(names) != frames or len(set(names)) != frames:
         raise ValueError(f"image_names must be {frames} distinct names; got {len(names)} ({len(set(names))} distinct)")
+    for name in names:
+        _check_image_name(name)
     if max_points < 1:
         raise ValueError(f"max_points must be positive; got {max_points}")
     keep = results.confident(result, conf_quantile)
@@ -84,6 +88,7 @@ def write_colmap(
         image = pycolmap.Image(name=names[i], keypoints=keypoints, camera_id=i + 1, image_id=i + 1)
         model.add_image_with_trivial_frame(image, pycolmap.Rigid3d(extrinsic[i, :3, :4]))
         pixels = (np.asarray(result["images"][i]).transpose(1, 2, 0).clip(0, 1) * 255).round().astype(np.uint8)
+        (image_dir / names[i]).parent.mkdir(parents=True, exist_ok=True)
         Image.fromarray(pixels).save(image_dir / names[i])
     for p in range(len(xyz)):
         track = pycolmap.Track()
@@ -91,3 +96,13 @@ def write_colmap(
         model.add_point3D(xyz[p], track, rgb[p])
     (model.write_text if text else model.write_binary)(str(sparse))
     return {"cameras": frames, "images": frames, "points": len(xyz)}
+
+
+def _check_image_name(name: str) -> None:
+    """Refuse an image name that would not stay inside ``images/``: COLMAP joins it there."""
+    parts = PurePath(name).parts if isinstance(name, str) else ()
+    if not parts or PurePath(name).anchor or ".." in parts:
+        raise ValueError(
+            f"image_names must be relative paths inside the model's images/ folder (such as 'a.png' or 'sub/a.png'), "
+            f"without an absolute start or '..' parts; got {name!r}"
+        )
