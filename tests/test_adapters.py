@@ -81,9 +81,9 @@ def test_a_patched_vggt_run_inside_another_ones_forward_leaves_both_as_they_are_
     VGGT's patch_embed. Each model's trimmed forward owns its trunk input: neither runs its
     trunk on the other's tokens, and the outer one's survives the inner call."""
     torch.manual_seed(0)
-    outer = avggt.patch_model(make_sensitive(build("vggt")).requires_grad_(False), keep_intermediates=outer_keep)
+    outer = avggt.patch_model(make_sensitive(build("vggt")).requires_grad_(False), memory=outer_keep)
     torch.manual_seed(1)
-    inner = avggt.patch_model(make_sensitive(build("vggt")).requires_grad_(False), keep_intermediates=inner_keep)
+    inner = avggt.patch_model(make_sensitive(build("vggt")).requires_grad_(False), memory=inner_keep)
     images, inner_images = random_images(1, 3, 70, 98, seed=0), random_images(1, 3, 70, 98, seed=1)
     want, inner_want = outer(images)["depth"], inner(inner_images)["depth"]
     seen = []
