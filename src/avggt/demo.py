@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import sys
 from typing import Iterable
 
 import torch
-from huggingface_hub.utils import tqdm
+from tqdm import tqdm
 
 from .bench import format_table, max_deviation, measure_in_turns
 from .patch import patch_model, unpatch_model
@@ -35,7 +36,7 @@ def run_demo(
     model = Aggregator(embed_dim=width, num_heads=heads, depth=24).eval().requires_grad_(False)
     frames, sigmas = list(frames), list(sigmas)
     rows = []
-    steps = tqdm(total=len(frames) * (1 + len(sigmas)) * (1 + repeats), desc="avggt demo", disable=not progress)
+    steps = tqdm(total=len(frames) * (1 + len(sigmas)) * (1 + repeats), desc="avggt demo", disable=not progress, file=sys.stderr)
     setups = {"original": lambda: unpatch_model(model)}
     setups.update({f"AVGGT({sigma})": lambda sigma=sigma: patch_model(model, sigma=sigma) for sigma in sigmas})
     for S in frames:

@@ -1,0 +1,122 @@
+"""The family guarantees on the real upstream classes where a registry publishes them: Depth
+Anything 3 (``depth-anything-3``) and UniCeption's MapAnything trunk (``uniception``),
+installed by ``.ci/run`` without their heavy optional dependencies. Each: the patch at sigma
+1 without G2F equals the unpatched model, and AVGGT equals the hand-written reference
+(:mod:`oracle`) in float64 and, through the fused path, in float32."""
+
+import warnings
+
+import pytest
+import torch
+
+import avggt
+from avggt.testing import make_sensitive
+from oracle import kept_mask_loop, reference_model, rel, schedule, trunk_outputs
+from test_families import FP32_TOL
+
+warnings.filterwarnings("ignore", message="register_new_resolver")
+
+
+def real_da3(seed=0):
+    """Depth Anything 3's smallest released architecture (ViT-S backbone, DualDPT head), random weights."""
+    pytest.importorskip("depth_anything_3.model.da3")
+    from depth_anything_3.cfg import create_object, load_config
+    from depth_anything_3.registry import MODEL_REGISTRY
+
+    torch.manual_seed(seed)
+    return make_sensitive(create_object(load_config(MODEL_REGISTRY["da3-small"]))).eval().requires_grad_(False)
+
+
+def real_uniception_trunk(seed=0, depth=8):
+    """UniCeption's ``MultiViewAlternatingAttentionTransformerIFR`` (MapAnything's trunk), narrow, random weights."""
+    module = pytest.importorskip("uniception.models.info_sharing.alternating_attention_transformer")
+    torch.manual_seed(seed)
+    trunk = module.MultiViewAlternatingAttentionTransformerIFR(
+        name="trunk", input_embed_dim=32, dim=32, depth=depth, num_heads=2, indices=[3, 5], init_values=0.5)
+    return trunk.eval().requires_grad_(False)
+
+
+def trunk_inputs(frames=3, grid=(3, 5), dtype=torch.float32, seed=0):
+    from uniception.models.info_sharing.base import MultiViewTransformerInput
+
+    gen = torch.Generator().manual_seed(seed)
+    features = [torch.randn(1, 32, *grid, generator=gen).to(dtype) for _ in range(frames)]
+    per_view = [torch.randn(1, 32, 1, generator=gen).to(dtype) for _ in range(frames)]
+    scene = torch.randn(1, 32, 1, generator=gen).to(dtype)
+    return MultiViewTransformerInput(features=features, additional_input_tokens_per_view=per_view, additional_input_tokens=scene)
+
+
+def da3_images(frames=3, dtype=torch.float32):
+    return avggt.testing.random_images(1, frames, 42, 70, seed=1, dtype=dtype)
+
+
+CASES = {
+    "da3": dict(make=real_da3, inputs=da3_images, layout=dict(grid=(3, 5), specials=1), t_early=2, num_global=4,
+                part=lambda m: m.backbone, trunk=lambda m: m.pretrained),  # its camera decoder runs in float32 only
+    "mapanything": dict(make=real_uniception_trunk, inputs=trunk_inputs, t_early=2, num_global=4,
+                        layout=dict(grid=(3, 5), specials=1, specials_last=True, extra=1), part=lambda m: m, trunk=lambda m: m),
+}
+
+
+@pytest.mark.parametrize("family", CASES)
+def test_sigma1_without_g2f_equals_the_unpatched_real_class(family):
+    case = CASES[family]
+    model, inputs = case["make"](), case["inputs"]()
+    with torch.no_grad():
+        want_trunk, want_heads = trunk_outputs(model, inputs)
+        avggt.patch_model(model, sigma=1, t_early=0)
+        trunk, heads = trunk_outputs(model, inputs)
+    assert rel(trunk, want_trunk) < 1e-6 and rel(heads, want_heads) < 1e-6
+    avggt.unpatch_model(model)
+
+
+@pytest.mark.parametrize("family", CASES)
+@pytest.mark.parametrize("settings", [dict(sigma=4), dict(sigma=(3, 2), keep_first_frame=False, t_end=2, mean_weight="count")])
+def test_sga_on_the_real_class_matches_the_reference(family, settings):
+    case = CASES[family]
+    layout = case["layout"]
+    keep_first = settings.get("keep_first_frame", True)
+    model = case["part"](case["make"]()).double()
+    inputs = case["inputs"](dtype=torch.float64)
+    keep = kept_mask_loop(3, layout["grid"], layout["specials"], avggt.sigma_to_strides(settings["sigma"]),
+                          (0,) if keep_first else (), specials_last=layout.get("specials_last", False), extra=layout.get("extra", 0))
+    modes = schedule(case["num_global"], case["t_early"], settings.get("t_end"))
+    count = settings.get("mean_weight") == "count"
+    with torch.no_grad():
+        with reference_model(case["trunk"](model), modes, 3, layout["grid"], layout["specials"], keep, count=count):
+            want_trunk, want_heads = trunk_outputs(model, inputs)
+        avggt.patch_model(model, backend="reference", t_early=case["t_early"], **settings)
+        trunk, heads = trunk_outputs(model, inputs)
+        assert rel(trunk, want_trunk) < 1e-10 and rel(heads, want_heads) < 1e-10
+
+        model.float()
+        avggt.patch_model(model, backend="sdpa", t_early=case["t_early"], **settings)
+        trunk, heads = trunk_outputs(model, case["inputs"]())
+    assert rel(trunk, want_trunk) < FP32_TOL and rel(heads, want_heads) < FP32_TOL
+    avggt.unpatch_model(model)
+
+
+def test_avggt_run_builds_the_real_da3_from_a_checkpoint(tmp_path):
+    """``avggt run --model da3`` with a da3-small checkpoint: the upstream class, the preset found from the width."""
+    from PIL import Image
+    from safetensors.torch import save_file
+
+    import numpy as np
+
+    from avggt.cli import main
+    from avggt.inference import predict
+
+    model = real_da3(seed=3)
+    save_file({f"model.{k}": v.clone() for k, v in model.state_dict().items()}, tmp_path / "da3.safetensors")  # as the hub wraps it
+    folder = tmp_path / "images"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        Image.fromarray((rng.random((60, 100, 3)) * 255).astype("uint8")).save(folder / f"{i}.png")
+    assert main(["run", "--model", "da3", "--weights", str(tmp_path / "da3.safetensors"), "--images", str(folder),
+                 "--width", "70", "--out", str(tmp_path / "r.npz"), "--quiet"]) == 0
+    saved = np.load(tmp_path / "r.npz")
+    avggt.patch_model(model)
+    want = predict(model, "da3", torch.from_numpy(saved["images"]))
+    np.testing.assert_allclose(saved["depth"], want["depth"].numpy(), rtol=1e-4)
+    np.testing.assert_allclose(saved["extrinsic"], want["extrinsic"].numpy(), rtol=1e-4, atol=1e-5)
