@@ -38,6 +38,7 @@ def run_cli(*args):
     return main([str(a) for a in args])
 
 
+@pytest.mark.slow
 def test_run_vggt_writes_what_the_patched_model_predicts(scene, capsys):
     out, ply = scene / "r.npz", scene / "p.ply"
     rc = run_cli("run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", scene / "vggt.safetensors",
@@ -120,11 +121,13 @@ def test_unknown_model_name_is_refused(scene):
         run_cli("run", "--model", "dust3r", "--weights", scene / "vggt.safetensors", "--images", scene / "images")
 
 
+@pytest.mark.slow
 def test_python_dash_m_works():
     done = subprocess.run([sys.executable, "-m", "avggt", "--help"], capture_output=True, text=True)
     assert done.returncode == 0 and "demo" in done.stdout and "run" in done.stdout
 
 
+@pytest.mark.slow
 def test_demo_rows_in_small():
     rows = run_demo(frames=(2,), size=28, sigmas=(4, 9), repeats=1, progress=False)
     assert [r["method"] for r in rows] == ["original", "AVGGT(4)", "AVGGT(9)"]
@@ -220,6 +223,7 @@ def test_run_checks_colmap_and_preview_needs_before_the_model(scene, capsys, mon
         assert rc == 2 and f"avggt[{extra}]" in capsys.readouterr().err  # before the missing weights are noticed
 
 
+@pytest.mark.slow
 def test_compare_reports_infinities_instead_of_nan(scene, capsys):
     weights = vggt_with_field_of_view(scene / "vggt_inf.safetensors", 0.0)
     rc = run_cli("run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", weights, "--images", scene / "images",
@@ -258,7 +262,7 @@ def test_run_takes_a_shell_expanded_list_of_files_and_samples_them(scene):
 
 
 @pytest.mark.parametrize("family,cls,size", [
-    ("vggt_omega", "VGGTOmega", 64), ("da3", "DepthAnything3Net", 70), ("mapanything", "MapAnything", 70),
+    pytest.param("vggt_omega", "VGGTOmega", 64, marks=pytest.mark.slow), ("da3", "DepthAnything3Net", 70), ("mapanything", "MapAnything", 70),
 ])
 def test_run_newer_families_from_checkpoints(scene, family, cls, size):
     """Each newer family's stand-in through ``avggt run``: what the patched model predicts is what is written."""

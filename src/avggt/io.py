@@ -98,7 +98,7 @@ def check_checkpoint_family(keys: list[str], family_name: str, source: str) -> N
     group = {"pi3x": "pi3"}
     if found is not None and group.get(found, found) != group.get(family_name, family_name):
         mark = FAMILIES[found].key_marks[0]
-        raise ValueError(f"weights {source!r} are a {found} checkpoint (keys such as '{mark}...'), not {family_name}: "
+        raise ValueError(f"weights {source!r} are a {found} checkpoint (keys such as '{mark}*'), not {family_name}: "
                          f"run with --model {found}")
 
 
