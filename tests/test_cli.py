@@ -291,10 +291,12 @@ def test_weights_random_uses_the_stand_in_when_upstream_is_missing(scene, capsys
 
 def test_run_prints_settings_times_and_memory(scene, capsys):
     rc = run_cli("run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", scene / "vggt.safetensors",
-                 "--images", scene / "images", "--width", 70, "--out", scene / "r.npz", "--config", "vggt_sigma9")
+                 "--images", scene / "images", "--width", 70, "--out", scene / "r.npz", "--config", "vggt_sigma9",
+                 "--memory", "chunked")
     printed = capsys.readouterr()
     assert rc == 0
     assert "AVGGT: vggt, sigma 9 (strides 3x3), t_early 9" in printed.out and "backend" in printed.out
+    assert "memory chunked" in printed.out
     assert "load " in printed.out and "AVGGT forward" in printed.out and "peak RSS" in printed.out
     assert "... loading vggt weights" in printed.err  # stderr is not a terminal here: status lines, no bar
 

@@ -358,7 +358,7 @@ def _settings(model: torch.nn.Module) -> str:
     strides = "x".join(map(str, cfg.strides))
     return (f"{cfg.family}, sigma {cfg.sigma} (strides {strides}), t_early {cfg.t_early}, t_end {cfg.t_end}, "
             f"first frame kept whole: {'yes' if cfg.keep_first_frame else 'no'}, backend {cfg.backend}, "
-            f"memory {getattr(cfg, 'memory', 'all')}")
+            f"memory {cfg.memory}")
 
 
 def _run_model(args: argparse.Namespace, parallel: bool, fam: Family, config: AVGGTConfig | None,
@@ -382,7 +382,7 @@ def _run_model(args: argparse.Namespace, parallel: bool, fam: Family, config: AV
         start = time.perf_counter()
         reference = predict(model, fam.name, images, args.dtype, parallel)
         ref_seconds = time.perf_counter() - start
-    patch_model(model, sigma=args.sigma, config=config, keep_intermediates="all" if args.keep_all else "heads")
+    patch_model(model, sigma=args.sigma, config=config, memory=args.memory)
     feedback.step("the AVGGT model")
     start = time.perf_counter()
     result = predict(model, fam.name, images, args.dtype, parallel)
@@ -418,7 +418,8 @@ def _plan(args: argparse.Namespace) -> int:
         _check_output("--out", args.out)
     feedback = Feedback(args, 1, "avggt plan")
     feedback.step(f"tracing {args.model} on fake tensors for {len(args.frames)} frame counts")
-    rows = plan(args.model, args.frames, args.size, args.sigmas, args.dtype, args.gpu, args.tflops, args.mem_gb, args.efficiency)
+    rows = plan(args.model, args.frames, args.size, args.sigmas, args.dtype, args.gpu, args.tflops, args.mem_gb, args.efficiency,
+                memory=args.memory)
     feedback.close()
     first = rows[0]
     print(f"{args.model} at {args.size}, {args.dtype} (weights fp32, autocast), {first['gpu']}; model: {first['source']}")
@@ -508,7 +509,7 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default="result.npz", help="output .npz")
     run.add_argument("--ply", default=None, help="also write a coloured point cloud (.ply) here")
     run.add_argument("--compare", action="store_true", help="also run the unpatched model; print agreement and speedup")
-    run.add_argument("--keep-all", action="store_true", help="keep every trunk output, not only those the heads read (more memory)")
+    _memory(run)
     run.add_argument("--timeout", type=float, default=600.0, help="under torchrun: seconds a process waits for the others before failing")
     run.add_argument("--colmap", default=None, metavar="OUT_DIR",
                      help="also write a COLMAP model: OUT_DIR/sparse/0 and OUT_DIR/images (needs avggt[colmap])")
@@ -543,6 +544,7 @@ def parser() -> argparse.ArgumentParser:
     pl.add_argument("--mem-gb", type=float, default=None, help="the card's memory in GB")
     pl.add_argument("--efficiency", type=float, default=EFFICIENCY, help="share of the peak a forward reaches")
     pl.add_argument("--out", default=None, help="also write OUT.csv and OUT.md")
+    _memory(pl)
     _quiet(pl)
     pl.set_defaults(func=_plan)
 
@@ -566,6 +568,14 @@ def parser() -> argparse.ArgumentParser:
     view.add_argument("--max-points", type=int, default=VIEW_MAX_POINTS, help="draw at most this many points")
     view.set_defaults(func=_view)
     return top
+
+
+def _memory(p: argparse.ArgumentParser) -> None:
+    from .memory import MEMORY_MODES
+
+    modes = ", ".join(f"{k} ({'exact' if exact else 'lossy'})" for k, exact in MEMORY_MODES.items())
+    p.add_argument("--memory", default="heads", choices=list(MEMORY_MODES),
+                   help=f"memory mode: {modes}; 'all' keeps every trunk output, 'heads' only those the heads read")
 
 
 def _quiet(p: argparse.ArgumentParser) -> None:
