@@ -156,3 +156,92 @@ def test_attention_dropout_in_training_is_refused():
     model.train()
     with pytest.raises(ValueError, match="global layer 3 .* training mode with attention dropout"):
         model(random_images(1, 2, *SIZE))
+
+
+# ---- look-alikes of each family's trunk: every layer global, or none ----------------------
+
+def _refused(model, *fragments):
+    """``patch_model(model, sigma=4)`` refuses with every fragment in its message and leaves the model as it was."""
+    with pytest.raises(TypeError) as refusal:
+        avggt.patch_model(model, sigma=4)
+    for fragment in fragments:
+        assert fragment in str(refusal.value), (fragment, str(refusal.value))
+    assert not avggt.is_patched(model)
+    return str(refusal.value)
+
+
+def test_mapanything_with_the_all_global_trunk_is_refused_by_name():
+    from avggt.testing.mapanything import MultiViewGlobalAttentionTransformerIFR
+
+    model = build("mapanything")
+    alternating = model.info_sharing
+    model.info_sharing = MultiViewGlobalAttentionTransformerIFR(32, 32, 16, 2, (7, 11))
+    model.info_sharing.load_state_dict(alternating.state_dict())  # the same module tree: only the forward differs
+    _refused(model, "MapAnything looks like a mapanything model but avggt refuses it",
+             "its trunk MultiViewGlobalAttentionTransformerIFR", "runs every layer as global attention",
+             "avggt supports UniCeption's MultiViewAlternatingAttentionTransformerIFR trunk (even layers global, odd per view)")
+    from avggt.testing.mapanything import _MultiViewTransformer
+
+    model.info_sharing.__class__ = type("MultiViewCrossAttentionTransformerIFR", (_MultiViewTransformer,), {"_global": staticmethod(lambda i: i < 2)})
+    _refused(model, "its trunk MultiViewCrossAttentionTransformerIFR", "is not the alternating-attention trunk whose layer layout avggt knows")
+
+
+def _uniception_input(dim, views=3, grid=(3, 5), seed=0):
+    from uniception.models.info_sharing.base import MultiViewTransformerInput
+
+    gen = torch.Generator().manual_seed(seed)
+    return MultiViewTransformerInput(features=[torch.randn(1, dim, *grid, generator=gen) for _ in range(views)],
+                                     additional_input_tokens=torch.randn(1, dim, 1, generator=gen))
+
+
+def test_uniception_all_global_trunk_is_refused_and_its_alternating_one_patched():
+    """UniCeption's own classes (pip install --no-deps uniception, plus jaxtyping): the issue's
+    global look-alike (depth 6, width 128) is refused; the alternating trunk MapAnything
+    builds is patched, and at sigma 1 without G2F equals its original."""
+    from uniception.models.info_sharing.alternating_attention_transformer import MultiViewAlternatingAttentionTransformerIFR
+    from uniception.models.info_sharing.global_attention_transformer import MultiViewGlobalAttentionTransformerIFR
+
+    torch.manual_seed(0)
+    settings = dict(input_embed_dim=128, depth=6, dim=128, num_heads=4, indices=[1, 3], init_values=0.5)
+    look_alike = MultiViewGlobalAttentionTransformerIFR(name="global", **settings).eval()
+    _refused(look_alike, "MultiViewGlobalAttentionTransformerIFR looks like a mapanything model but avggt refuses it",
+             "(uniception.models.info_sharing.global_attention_transformer) runs every layer as global attention",
+             "avggt supports UniCeption's MultiViewAlternatingAttentionTransformerIFR trunk")
+
+    trunk = MultiViewAlternatingAttentionTransformerIFR(name="alternating", **settings).eval()
+    trunk.use_rand_idx_pe_for_non_reference_views = False  # upstream draws the other views' embeddings at random
+    inputs = _uniception_input(128)
+    with torch.no_grad():
+        want = trunk(inputs)[0]
+        avggt.patch_model(trunk, sigma=1, t_early=0)
+        assert len(avggt.adapters.detect(trunk).global_blocks()) == 3
+        same = trunk(inputs)[0]
+        avggt.patch_model(trunk, sigma=4)
+        changed = trunk(inputs)[0]
+    for a, b, c in zip(same.features, want.features, changed.features):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+        assert (c - b).norm() > 1e-3 * b.norm()
+
+
+@pytest.mark.parametrize("order", [["frame"], ["global"], ["frame", "global", "frame"]])
+def test_vggt_whose_aggregator_does_not_alternate_is_refused(order):
+    model = build("vggt")
+    model.aggregator.aa_order = order
+    _refused(model, f"VGGT looks like a vggt model but avggt refuses it: its aggregator runs aa_order={order}",
+             "avggt supports an Aggregator whose frame_blocks and global_blocks alternate (aa_order ['frame', 'global'] or ['global', 'frame'])")
+
+
+def test_vggt_omega_without_global_layers_or_with_unknown_ones_is_refused():
+    model = build("vggt_omega")
+    types = model.aggregator.inter_frame_attention_types
+    model.aggregator.inter_frame_attention_types = ["register"] * len(types)
+    _refused(model, "VGGTOmega looks like a vggt_omega model but avggt refuses it: its trunk has no global attention layers",
+             "it supports an Aggregator whose inter_frame_attention_types are 'global' (at least one) or 'register'")
+    model.aggregator.inter_frame_attention_types = ["frame"] + types[1:]
+    _refused(model, "its aggregator has inter-frame blocks of type 'frame', which avggt does not know")
+
+
+def test_da3_mono_and_metric_backbones_without_global_layers_are_refused():
+    mono = build("da3", alt_start=-1)
+    _refused(mono, "DepthAnything3Net looks like a da3 model but avggt refuses it: its trunk has no global attention layers",
+             "it supports a DINOv2 backbone with alternating attention from alt_start on")

@@ -25,8 +25,9 @@ class FamilyAdapter:
     entry module that runs the trunk), ``pos_name`` (the keyword that carries positions),
     ``block_params`` / ``attention_params`` (the parameters after ``x`` of the global blocks'
     and their attentions' forward, in order: the only ones a patched layer accepts),
-    ``none_params`` (accepted only as ``None``) and ``lookalikes`` (module-path fragments of
-    models built the same way that the patch must refuse, with the reason).
+    ``none_params`` (accepted only as ``None``), ``lookalikes`` (module-path fragments of
+    models built the same way that the patch must refuse, with the reason) and ``layout``
+    (which layers of the family's trunk are global, as refusals name what is supported).
     """
 
     family: str
@@ -36,6 +37,7 @@ class FamilyAdapter:
     attention_params: tuple[str, ...]
     none_params: tuple[str, ...] = ()
     lookalikes: dict[str, str] = {}
+    layout: str
     frame_parallel_unsupported: tuple[str, ...] = ()  # model keywords the frame-parallel mode refuses
 
     @classmethod
@@ -61,7 +63,10 @@ class FamilyAdapter:
 
         A lookalike's module path, or a global block or attention whose forward takes a
         parameter the patched layers do not implement (a mask, a cache), is refused here,
-        before anything is patched, instead of being ignored at run time."""
+        before anything is patched, instead of being ignored at run time; so is a trunk
+        without global layers, where a patch would silently change nothing."""
+        if not self.global_blocks():
+            return f"its trunk has no global attention layers, so avggt has nothing to change; it supports {self.layout}"
         for module in (self.model, self.entry()):
             path = type(module).__module__.lower()
             for fragment, reason in self.lookalikes.items():

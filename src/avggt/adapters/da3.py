@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from ..config import AVGGTConfig
-from .base import FirstFrameSpecials, SearchedEntryAdapter
+from .base import FirstFrameSpecials, SearchedEntryAdapter, first_module_with
 
 class DA3Adapter(SearchedEntryAdapter):
     """One camera token per view in the class-token slot (specials 1, before the patches),
@@ -25,14 +25,22 @@ class DA3Adapter(SearchedEntryAdapter):
     images_name = "x"
     entry_attributes = ("blocks", "alt_start", "patch_start_idx", "camera_token", "process_attention",
                         "_get_intermediate_layers_not_chunked")
+    layout = "a DINOv2 backbone with alternating attention from alt_start on (blocks[i] global for i >= alt_start and odd)"
 
     @classmethod
     def accepts(cls, module: nn.Module) -> bool:
         return module.alt_start != -1  # a backbone with global layers (not DA3's metric / mono ones)
 
+    @classmethod
+    def find_entry(cls, model: nn.Module) -> nn.Module | None:
+        """A backbone with global layers (the any-view one of a nested model); else a mono or
+        metric one (``alt_start=-1``, no camera token), found so that it is refused by name."""
+        mono = tuple(a for a in cls.entry_attributes if a != "camera_token")
+        return super().find_entry(model) or first_module_with(model, mono, lambda m: m.alt_start == -1)
+
     def global_blocks(self) -> list[nn.Module]:
         vit = self.entry()
-        return [b for i, b in enumerate(vit.blocks) if i >= vit.alt_start and i % 2 == 1]
+        return [b for i, b in enumerate(vit.blocks) if vit.alt_start != -1 and i >= vit.alt_start and i % 2 == 1]
 
     def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
         B, N, C = x.shape

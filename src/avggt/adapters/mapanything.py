@@ -11,6 +11,9 @@ from torch import nn
 from ..selection import Layout
 from .base import SearchedEntryAdapter
 
+ALTERNATING = "MultiViewAlternatingAttentionTransformer"  # the trunk class (and its IFR subclass) MapAnything builds
+
+
 class MapAnythingAdapter(SearchedEntryAdapter):
     """Each view's own tokens come after its patches (``specials_last``); one scene scale
     token follows all views and only global layers see it (``extra``): it is always kept,
@@ -24,11 +27,19 @@ class MapAnythingAdapter(SearchedEntryAdapter):
     block_params = ("xpos",)  # SelfAttentionBlock.forward(x, xpos=None)
     attention_params = ("xpos",)  # Attention.forward(x, xpos=None)
     entry_attributes = ("self_attention_blocks", "proj_embed", "distinguish_ref_and_non_ref_views")
+    layout = f"UniCeption's {ALTERNATING}IFR trunk (even layers global, odd per view)"
 
     def global_blocks(self) -> list[nn.Module]:
         return list(self.entry().self_attention_blocks)[0::2]
 
     def refusal(self) -> str | None:
+        trunk = type(self.entry())
+        if not any(c.__name__.startswith(ALTERNATING) for c in trunk.__mro__):
+            why = ("runs every layer as global attention, where the alternating layout avggt patches (even layers "
+                   "global, t_early counted over those) would leave the odd ones dense"
+                   if any(c.__name__.startswith("MultiViewGlobalAttentionTransformer") for c in trunk.__mro__)
+                   else "is not the alternating-attention trunk whose layer layout avggt knows")
+            return f"its trunk {trunk.__name__} ({trunk.__module__}) {why}; avggt supports {self.layout}"
         for g, block in enumerate(self.global_blocks()):
             attn = block.attn
             for flag in ("custom_positional_encoding", "use_scalable_softmax", "use_entropy_scaling"):

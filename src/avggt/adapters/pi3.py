@@ -20,6 +20,7 @@ class Pi3Adapter(FamilyAdapter):
     block_params = ("xpos",)  # BlockRope.forward(x, xpos=None)
     attention_params = ("attn_bias", "xpos")  # FlashAttentionRope.forward(x, attn_bias=None, xpos=None)
     none_params = ("attn_bias",)
+    layout = "a decoder whose odd blocks are global (decode alternates frame and global blocks)"
 
     @classmethod
     def matches(cls, model: nn.Module) -> bool:

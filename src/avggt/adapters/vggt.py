@@ -65,6 +65,13 @@ class VGGTAdapter(FamilyAdapter):
     }
 
     aggregator_attributes = ("frame_blocks", "global_blocks", "patch_start_idx", "patch_size")
+    layout = "an Aggregator whose frame_blocks and global_blocks alternate (aa_order ['frame', 'global'] or ['global', 'frame'])"
+
+    def refusal(self) -> str | None:
+        order = list(getattr(self.entry(), "aa_order", ["frame", "global"]))
+        if sorted(order) != ["frame", "global"]:
+            return f"its aggregator runs aa_order={order}, not frame and global blocks alternating; avggt supports {self.layout}"
+        return super().refusal()
 
     @classmethod
     def is_aggregator(cls, module: nn.Module) -> bool:

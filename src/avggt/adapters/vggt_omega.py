@@ -29,6 +29,14 @@ class VGGTOmegaAdapter(VGGTAdapter):
     none_params = ("rope_or_rope_list", "attn_bias", "rope")
     lookalikes: dict[str, str] = {}
     aggregator_attributes = ("frame_blocks", "inter_frame_blocks", "inter_frame_attention_types", "patch_token_start", "patch_size")
+    layout = "an Aggregator whose inter_frame_attention_types are 'global' (at least one) or 'register'"
+    inter_frame_types = ("global", "register")
+
+    def refusal(self) -> str | None:
+        unknown = sorted(set(self.entry().inter_frame_attention_types) - set(self.inter_frame_types))
+        if unknown:
+            return f"its aggregator has inter-frame blocks of type {', '.join(map(repr, unknown))}, which avggt does not know; it supports {self.layout}"
+        return super().refusal()
 
     def global_blocks(self) -> list[nn.Module]:
         agg = self.entry()

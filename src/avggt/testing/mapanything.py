@@ -2,7 +2,8 @@
 trunk, UniCeption's ``MultiViewAlternatingAttentionTransformerIFR`` (even layers global,
 odd per view; each view's patches followed by its own tokens; one scene "scale" token after
 all views, which only global layers update; no positional encoding; a reference-view
-embedding added once to view 0), with a light encoder and heads around it."""
+embedding added once to view 0), with a light encoder and heads around it; and its all-global
+look-alike, ``MultiViewGlobalAttentionTransformerIFR``, which avggt refuses."""
 
 from __future__ import annotations
 
@@ -69,8 +70,9 @@ class SelfAttentionBlock(nn.Module):
         return x + self.ls2(self.mlp(self.norm2(x)))
 
 
-class MultiViewAlternatingAttentionTransformerIFR(nn.Module):
-    """``forward(MultiViewTransformerInput) -> (final, intermediates at indices)``, outputs normalised."""
+class _MultiViewTransformer(nn.Module):
+    """``forward(MultiViewTransformerInput) -> (final, intermediates at indices)``, outputs
+    normalised; layer ``i`` is global where :meth:`_global` says, else per view."""
 
     def __init__(self, input_embed_dim: int = 32, dim: int = 32, depth: int = 16, num_heads: int = 2,
                  indices: tuple[int, ...] = (7, 11), init_values: float = 1e-5) -> None:
@@ -112,7 +114,7 @@ class MultiViewAlternatingAttentionTransformerIFR(nn.Module):
         per = h * w + T
         intermediates = []
         for i, block in enumerate(self.self_attention_blocks):
-            if i % 2 == 0:
+            if self._global(i):
                 tokens = block(tokens, positions)
             else:  # per view; the scene tokens pass by
                 head, tail = tokens[:, : V * per], tokens[:, V * per :]
@@ -121,6 +123,23 @@ class MultiViewAlternatingAttentionTransformerIFR(nn.Module):
             if i in self.indices:
                 intermediates.append(self._output(self.norm(tokens), V, h, w, T, T_g))
         return self._output(self.norm(tokens), V, h, w, T, T_g), intermediates
+
+
+class MultiViewAlternatingAttentionTransformerIFR(_MultiViewTransformer):
+    """MapAnything's trunk: even layers global, odd per view."""
+
+    @staticmethod
+    def _global(i: int) -> bool:
+        return i % 2 == 0
+
+
+class MultiViewGlobalAttentionTransformerIFR(_MultiViewTransformer):
+    """UniCeption's all-global look-alike (``global_attention_transformer.py``): the same
+    attributes and module tree, every layer global. avggt refuses it."""
+
+    @staticmethod
+    def _global(i: int) -> bool:
+        return True
 
 
 class Encoder(nn.Module):
