@@ -373,7 +373,7 @@ def _run_model(args: argparse.Namespace, parallel: bool, fam: Family, config: AV
     if lead and not args.quiet:
         processes = f", frames split over {torch.distributed.get_world_size()} processes" if parallel else ""
         chosen = f" ({len(names)} of {available})" if len(names) < available else ""
-        print(f"{len(names)} frames{chosen} -> {images.shape[-1]}x{images.shape[-2]} pixels{processes}", file=sys.stderr)
+        print(f"{len(names)} frame{'s' if len(names) != 1 else ''}{chosen} -> {images.shape[-1]}x{images.shape[-2]} pixels{processes}", file=sys.stderr)
     model, what, load_seconds = _load_model(args, fam, feedback)
     images = images.to(args.device)
     reference = None

@@ -1,0 +1,157 @@
+"""What ``avggt.io`` and ``avggt.inference`` make of a user's files: videos and sampling,
+checkpoints (their family, their format), and each family's outputs in the common names."""
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from safetensors.torch import save_file
+
+from avggt.geometry import quaternion_to_matrix
+from avggt.inference import model_inputs, standardize
+from avggt.io import checkpoint_family, checkpoint_keys, find_images, load_inputs, load_state_dict, read_video
+from avggt.testing import build
+
+
+def write_video(path, frames=7, size=(96, 64)):
+    """An mp4 whose frame ``i`` is flat grey ``30 i``."""
+    av = pytest.importorskip("av")
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("mpeg4", rate=10)
+        stream.width, stream.height, stream.pix_fmt = *size, "yuv420p"
+        for i in range(frames):
+            image = np.full((size[1], size[0], 3), 30 * i, dtype=np.uint8)
+            for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path
+
+
+@pytest.fixture()
+def folder(tmp_path):
+    for i in range(5):
+        Image.new("RGB", (100, 60), (40 * i, 0, 0)).save(tmp_path / f"{i}.png")
+    return tmp_path
+
+
+def test_video_frames_are_sampled_every_n_up_to_max(tmp_path):
+    video = write_video(tmp_path / "clip.mp4")
+    frames = read_video(video, every=3)
+    assert [round(np.asarray(f).mean() / 30) for f in frames] == [0, 3, 6]
+    assert len(read_video(video, every=2, max_frames=2)) == 2
+    images, names, available = load_inputs(video, width=70, every=2, max_frames=3)
+    assert images.shape == (3, 3, 42, 70) and names == ["clip_000000.png", "clip_000002.png", "clip_000004.png"]
+    assert available == 3
+    np.testing.assert_allclose(images.mean(dim=(1, 2, 3)).numpy() * 255, [0, 60, 120], atol=6)
+
+
+def test_a_broken_video_is_named(tmp_path):
+    pytest.importorskip("av")
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(b"not a video at all" * 10)
+    with pytest.raises(ValueError, match="cannot read video .*bad.mp4"):
+        read_video(bad)
+
+
+def test_folder_sampling_and_file_lists(folder):
+    images, names, available = load_inputs(folder, width=70, every=2)
+    assert names == ["0.png", "2.png", "4.png"] and available == 5
+    np.testing.assert_allclose(images[:, 0].mean(dim=(1, 2)).numpy() * 255, [0, 80, 160], atol=1)
+    _, names, _ = load_inputs([folder / "3.png", folder / "1.png"], width=70)
+    assert names == ["3.png", "1.png"]  # a shell's list, in its order
+    assert load_inputs(str(folder / "*.png"), width=70, max_frames=2)[1] == ["0.png", "1.png"]
+    with pytest.raises(ValueError, match="--every|stride and max_frames must be positive"):
+        load_inputs(folder, width=70, every=0)
+
+
+def test_a_video_among_images_is_refused(folder):
+    (folder / "clip.mp4").write_bytes(b"")
+    with pytest.raises(ValueError, match="one video or images"):
+        find_images([folder / "0.png", folder / "clip.mp4"])
+
+
+@pytest.mark.parametrize("family", ["vggt", "pi3", "vggt_omega", "da3", "mapanything"])
+def test_checkpoint_keys_name_their_family(tmp_path, family):
+    state = build(family).state_dict()
+    assert checkpoint_family(list(state)) == family
+    assert checkpoint_family([f"model.{k}" for k in state]) == family  # the hub's wrapped DA3 layout
+    save_file({f"model.{k}": v.clone() for k, v in state.items()}, tmp_path / "w.safetensors")
+    assert set(load_state_dict(tmp_path / "w.safetensors")) == set(state)
+    assert checkpoint_keys(tmp_path / "w.safetensors")[0].startswith("model.")
+
+
+def test_pi3x_is_told_apart_by_its_metric_token():
+    keys = list(build("pi3").state_dict())
+    assert checkpoint_family(keys + ["metric_token"]) == "pi3x"
+    assert checkpoint_family(["encoder.weight", "head.bias"]) is None
+
+
+@pytest.mark.parametrize("content,message", [
+    (b"\x00\x01junk" * 50, "is not a PyTorch checkpoint: it is neither the zip archive torch.save writes nor a pickle"),
+    (None, "does not hold a state dict of tensors"),
+])
+def test_unreadable_checkpoints_are_explained(tmp_path, content, message):
+    path = tmp_path / "w.pt"
+    if content is None:
+        torch.save([torch.zeros(2)], path)
+    else:
+        path.write_bytes(content)
+    with pytest.raises(ValueError, match=message):
+        load_state_dict(path)
+
+
+def project(points, extrinsic, intrinsic):
+    """Pixel coordinates and depth of world ``points [S, H, W, 3]`` in each frame's camera."""
+    camera = points @ extrinsic[:, None, :3, :3].transpose(-1, -2) + extrinsic[:, None, None, :3, 3]
+    uvw = camera @ intrinsic[:, None].transpose(-1, -2)
+    return uvw[..., :2] / uvw[..., 2:], camera[..., 2]
+
+
+def pose_enc(S, gen):
+    quat = torch.nn.functional.normalize(torch.randn(S, 4, generator=gen, dtype=torch.float64), dim=-1)
+    return torch.cat([torch.randn(S, 3, generator=gen, dtype=torch.float64), quat, torch.full((S, 2), 0.9, dtype=torch.float64)], -1)
+
+
+@pytest.mark.parametrize("family", ["vggt_omega", "da3"])
+def test_depth_families_get_points_that_project_back_to_their_pixels(family):
+    gen = torch.Generator().manual_seed(0)
+    S, H, W = 2, 5, 7
+    depth = 1 + torch.rand(S, H, W, generator=gen, dtype=torch.float64)
+    if family == "vggt_omega":
+        raw = {"pose_enc": [pose_enc(S, gen)[None]], "depth": depth[None, ..., None], "depth_conf": torch.ones(1, S, H, W)}
+    else:  # upstream DA3's world-to-camera extrinsics and intrinsics
+        R = quaternion_to_matrix(torch.randn(S, 4, generator=gen, dtype=torch.float64))
+        extrinsic = torch.cat([R, torch.randn(S, 3, 1, generator=gen, dtype=torch.float64)], -1)
+        K = torch.tensor([[6.0, 0, 3.5], [0, 5.0, 2.5], [0, 0, 1]], dtype=torch.float64).expand(S, 3, 3)
+        raw = {"depth": depth[None], "depth_conf": torch.ones(1, S, H, W), "extrinsics": extrinsic[None], "intrinsics": K[None]}
+    out = standardize(family, raw, H, W)
+    uv, z = project(out["points"].double(), out["extrinsic"].double(), out["intrinsic"].double())
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    torch.testing.assert_close(uv, torch.stack([u, v], -1).expand(S, H, W, 2), atol=1e-4, rtol=0)
+    torch.testing.assert_close(z, depth, atol=1e-5, rtol=0)
+    torch.testing.assert_close(out["camera_to_world"][:, :3].double() @ torch.cat([out["extrinsic"].double(), torch.tensor([[[0, 0, 0, 1.0]]]).expand(S, 1, 4).double()], 1),
+                               torch.eye(4, dtype=torch.float64)[:3].expand(S, 3, 4), atol=1e-5, rtol=0)
+
+
+def test_mapanything_views_become_one_scene_with_cameras():
+    gen = torch.Generator().manual_seed(1)
+    quats = torch.nn.functional.normalize(torch.randn(3, 4, generator=gen), dim=-1)
+    views = [{"pts3d": torch.randn(1, 4, 6, 3, generator=gen), "conf": torch.rand(1, 4, 6, generator=gen),
+              "cam_trans": torch.randn(1, 3, generator=gen), "cam_quats": quats[i : i + 1]} for i in range(3)]
+    out = standardize("mapanything", views, 4, 6)
+    torch.testing.assert_close(out["points"][1], views[1]["pts3d"][0])
+    torch.testing.assert_close(out["camera_to_world"][2, :3, 3], views[2]["cam_trans"][0])
+    torch.testing.assert_close(out["camera_to_world"][2, :3, :3], quaternion_to_matrix(quats[2]))
+    torch.testing.assert_close(out["extrinsic"][2], torch.linalg.inv(out["camera_to_world"][2])[:3])
+
+
+def test_model_inputs_follow_each_family():
+    images = torch.rand(3, 3, 28, 42)
+    (vggt,) = model_inputs("vggt", images)
+    assert torch.equal(vggt, images[None])
+    (da3,) = model_inputs("da3", images)
+    torch.testing.assert_close(da3[0, :, 1] * 0.224 + 0.456, images[:, 1])  # ImageNet-normalised
+    (views,) = model_inputs("mapanything", images)
+    assert len(views) == 3 and views[2]["data_norm_type"] == ["dinov2"]
+    torch.testing.assert_close(views[2]["img"][0], da3[0, 2])
