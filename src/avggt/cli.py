@@ -482,7 +482,13 @@ def _sub(sub: Any, name: str, help: str) -> argparse.ArgumentParser:
 
 
 class Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Defaults shown after each help text; the epilog's examples kept as written."""
+    """Defaults shown after each help text (not for required flags, switches and unset
+    options, where "default: None" would say nothing); the epilog's examples kept as written."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.required or action.default in (None, False) or isinstance(action.default, list) and not action.default:
+            return action.help or ""
+        return super()._get_help_string(action)
 
 
 def parser() -> argparse.ArgumentParser:
