@@ -1,8 +1,12 @@
 """``avggt view`` as a person uses it: the server started from the command line on a stand-in
-run's result, the page opened in headless Chromium, and the screenshot checked for the points.
+run's result, the page opened in headless Chromium, and its screenshots polled until the points show
+(or a deadline passes).
 
 Needs Debian's ``chromium`` (``.ci/run`` installs it). All traffic stays on 127.0.0.1."""
 
+import base64
+import io
+import json
 import os
 import shutil
 import signal
@@ -27,17 +31,69 @@ def free_port():
         return s.getsockname()[1]
 
 
-def screenshot(url, path, profile):
+def chromium_binary():
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
         pytest.fail("headless Chromium is needed: apt-get install chromium (.ci/run installs it)")
+    return chromium
+
+
+def wait_for_drawing(url, path, profile, drawn, deadline=120.0):
+    """Open ``url`` in headless Chromium and screenshot the page (DevTools protocol) every
+    half second until ``drawn(pixels)`` holds or ``deadline`` seconds pass: the points come
+    over a websocket after the page loads, sooner or later on a loaded machine. Saves and
+    returns the last screenshot."""
+    from websockets.sync.client import connect
+
     flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
              "--disable-component-update", "--disable-sync", f"--user-data-dir={profile}",
              "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",  # nothing but loopback
-             "--window-size=1000,700", "--virtual-time-budget=10000", f"--screenshot={path}"]
-    done = subprocess.run([chromium, *flags, url], capture_output=True, text=True, timeout=120)
-    assert path.exists(), done.stderr[-2000:]
-    return np.asarray(Image.open(path).convert("RGB")).astype(int)
+             "--window-size=1000,700", "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0"]
+    log = open(path.with_suffix(".log"), "w")
+    browser = subprocess.Popen([chromium_binary(), *flags, url], stdout=log, stderr=log)
+    end = time.monotonic() + deadline
+    try:
+        port_file = profile / "DevToolsActivePort"
+        while not (port_file.exists() and port_file.read_text().strip()):
+            assert browser.poll() is None and time.monotonic() < end, f"Chromium did not start: {path.with_suffix('.log').read_text()[-2000:]}"
+            time.sleep(0.1)
+        port = int(port_file.read_text().split()[0])
+        page = None
+        while page is None:  # the page's target, once it shows our address
+            assert time.monotonic() < end, "Chromium never opened the page"
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as listing:
+                page = next((t for t in json.load(listing) if t["type"] == "page" and t["url"].startswith(url)), None)
+            time.sleep(0.1)
+        with connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=30) as ws:
+            calls = iter(range(1, 10**9))
+
+            def call(method, **params):
+                sent = next(calls)
+                ws.send(json.dumps({"id": sent, "method": method, "params": params}))
+                while True:  # events come in between; the answer carries our id
+                    message = json.loads(ws.recv(timeout=max(end - time.monotonic(), 1)))
+                    if message.get("id") == sent:
+                        assert "error" not in message, message
+                        return message["result"]
+
+            while True:
+                png = base64.b64decode(call("Page.captureScreenshot", format="png")["data"])
+                path.write_bytes(png)
+                pixels = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+                if drawn(pixels) or time.monotonic() > end:
+                    return pixels
+                time.sleep(0.5)
+    finally:
+        browser.kill()
+        browser.wait()
+        log.close()
+
+
+def point_pixels(pixels):
+    return int((np.abs(pixels - np.array(RED)) < 40).all(-1).sum())
+
+
+ENOUGH = 5000  # the page alone (panel, axes) has no such red; the stand-in's 3 x 70 x 98 points cover a good share of the canvas
 
 
 @pytest.fixture()
@@ -55,6 +111,7 @@ def result(tmp_path):
     return out
 
 
+@pytest.mark.slow
 def test_view_serves_the_points_to_a_browser(result, tmp_path):
     port = free_port()
     server = subprocess.Popen([sys.executable, "-m", "avggt", "view", str(result), "--port", str(port)],
@@ -67,16 +124,15 @@ def test_view_serves_the_points_to_a_browser(result, tmp_path):
         assert f"http://127.0.0.1:{port} (bound to 127.0.0.1: this machine only" in said, said
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as page:
             assert page.status == 200
-        pixels = screenshot(f"http://127.0.0.1:{port}/", tmp_path / "view.png", tmp_path / "profile")
+        pixels = wait_for_drawing(f"http://127.0.0.1:{port}/", tmp_path / "view.png", tmp_path / "profile",
+                                  lambda shot: point_pixels(shot) > ENOUGH)
     finally:
         server.send_signal(signal.SIGINT)
         try:
             server.wait(timeout=10)
         except subprocess.TimeoutExpired:
             server.kill()
-    red = (np.abs(pixels - np.array(RED)) < 40).all(-1)
-    # The page alone (panel, axes) has no such red; the stand-in's 3 x 70 x 98 points cover a good share of the canvas.
-    assert red.sum() > 5000, f"only {red.sum()} point-coloured pixels in {tmp_path / 'view.png'}"
+    assert point_pixels(pixels) > ENOUGH, f"only {point_pixels(pixels)} point-coloured pixels in {tmp_path / 'view.png'}"
 
 
 def test_view_refuses_what_it_cannot_show(tmp_path, capsys):
