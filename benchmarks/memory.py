@@ -1,0 +1,172 @@
+"""Memory modes on CPU: measured peak memory against frame count, MB per frame, time cost.
+
+For each family and memory mode (:data:`avggt.memory.MEMORY_MODES`) and each frame count,
+one forward of the stand-in model in a fresh process (``python benchmarks/memory.py
+--worker ...``), which reports its peak RSS (``avggt.bench.peak_rss_bytes``) and the peak
+bytes of tensors alive at once (``avggt.bench.PeakMemory``, activations only). The slope of
+each against frames is the memory a frame costs; beside it the floor: the bytes a frame
+must hold at the peak (its residual stream, what the heads read in the mode's dtype, its
+input image and its outputs, fp32). The time of each mode is measured in one process, the
+modes taking turns (``avggt.bench.measure_in_turns``), as a ratio to ``"all"`` with the
+same setting.
+
+    python benchmarks/memory.py                       # defaults below; table, CSV and PNG in benchmarks/results
+    python benchmarks/memory.py --smoke               # tiny sizes, for the tests
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+import avggt
+from avggt.bench import PeakMemory, format_table, measure_in_turns, peak_rss_bytes, write_rows
+from avggt.memory import MEMORY_MODES
+from avggt.testing import build, random_images
+
+SETTINGS = {"original": dict(sigma=1, t_early=0), "AVGGT(4)": dict(sigma=4)}
+COLUMNS = ["family", "setting", "memory", "exact", "frames", "peak RSS MB", "peak tensors MB", "RSS MB / frame",
+           "tensors MB / frame", "floor MB / frame", "slope / floor", "time vs all"]
+
+
+def _model(spec: dict) -> torch.nn.Module:
+    torch.manual_seed(0)
+    extra = dict(head_depth=2) if spec["family"] == "pi3" else {}
+    model = build(spec["family"], embed_dim=spec["width"], num_heads=spec["heads"], **extra).requires_grad_(False)
+    return avggt.patch_model(model, memory=spec["memory"], chunk_tokens=spec["chunk_tokens"], chunk_frames=spec["chunk_frames"],
+                             **SETTINGS[spec["setting"]])
+
+
+def worker(spec: dict) -> None:
+    """One forward in this (fresh) process; prints its peaks as JSON."""
+    torch.set_num_threads(spec["threads"])
+    model = _model(spec)
+    images = random_images(1, spec["frames"], spec["height"], spec["width_px"])
+    with torch.no_grad(), PeakMemory() as meter:
+        model(images)
+    print(json.dumps({"peak RSS MB": peak_rss_bytes() / 1e6, "peak tensors MB": meter.peak / 1e6}))
+
+
+def _run_worker(spec: dict) -> dict:
+    done = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], capture_output=True, text=True)
+    if done.returncode:
+        raise SystemExit(f"worker {spec} failed:\n{done.stderr}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def floor_bytes(family: str, memory: str, width: int, height: int, width_px: int) -> float:
+    """Bytes one frame must hold at the peak: residual stream, head inputs, image, outputs (fp32)."""
+    tokens = 5 + (height // 14) * (width_px // 14)
+    pixels = height * width_px
+    read = 4 if family == "vggt" else 1  # VGGT's DPT heads read 4 outputs 2C wide; pi3's heads the last two layers side by side
+    head_inputs = read * tokens * 2 * width * (2 if memory == "bf16" else 4)
+    if memory == "all" and family == "vggt":
+        head_inputs = 24 * tokens * 2 * width * 4  # every aggregator output kept
+    outputs = (6 if family == "vggt" else 7) * pixels * 4  # depth, its confidence, points, theirs / points, local points, conf
+    return tokens * width * 4 + head_inputs + 3 * pixels * 4 + outputs
+
+
+def _slope(xs: list[int], ys: list[float]) -> float:
+    mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+    return sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
+
+
+def time_ratios(args, family: str, setting: str) -> dict[str, float]:
+    """Seconds of each mode over those of ``"all"``, the modes taking turns in this process."""
+    torch.set_num_threads(args.threads)
+    spec = dict(family=family, setting=setting, memory="all", width=args.width, heads=args.heads,
+                chunk_tokens=args.chunk_tokens, chunk_frames=args.chunk_frames)
+    model = _model(spec)
+    images = random_images(1, args.time_frames, args.height, args.width_px)
+    settings = dict(chunk_tokens=args.chunk_tokens, chunk_frames=args.chunk_frames, **SETTINGS[setting])
+    setups = {m: (lambda m=m: avggt.patch_model(model, memory=m, **settings)) for m in args.modes}
+    found = measure_in_turns(setups, lambda: model(images), repeats=args.repeats)
+    return {m: found[m].seconds / found["all"].seconds for m in args.modes}
+
+
+def measure(args) -> list[dict]:
+    rows = []
+    for family in args.families:
+        for setting in args.settings:
+            ratios = time_ratios(args, family, setting)
+            for memory in args.modes:
+                found = []
+                for frames in args.frames:
+                    spec = dict(family=family, setting=setting, memory=memory, frames=frames, width=args.width, heads=args.heads,
+                                height=args.height, width_px=args.width_px, chunk_tokens=args.chunk_tokens,
+                                chunk_frames=args.chunk_frames, threads=args.threads)
+                    found.append({"frames": frames, **_run_worker(spec)})
+                rss = _slope(args.frames, [f["peak RSS MB"] for f in found])
+                tensors = _slope(args.frames, [f["peak tensors MB"] for f in found])
+                floor = floor_bytes(family, memory, args.width, args.height, args.width_px) / 1e6
+                for f in found:
+                    rows.append({"family": family, "setting": setting, "memory": memory, "exact": MEMORY_MODES[memory], **f,
+                                 "RSS MB / frame": rss, "tensors MB / frame": tensors, "floor MB / frame": floor,
+                                 "slope / floor": tensors / floor, "time vs all": ratios[memory]})
+                print(format_table(rows[-len(found):], COLUMNS), flush=True)
+    return rows
+
+
+def plot(rows: list[dict], path: Path) -> bool:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    keys = list(dict.fromkeys((r["family"], r["setting"]) for r in rows))
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 4), squeeze=False)
+    for ax, (family, setting) in zip(axes[0], keys):
+        for memory in dict.fromkeys(r["memory"] for r in rows):
+            sel = [r for r in rows if (r["family"], r["setting"], r["memory"]) == (family, setting, memory)]
+            ax.plot([r["frames"] for r in sel], [r["peak tensors MB"] for r in sel], marker="o",
+                    label=f"{memory} ({sel[0]['tensors MB / frame']:.2f} MB/frame)")
+        ax.set(title=f"{family} {setting}", xlabel="frames", ylabel="peak activations MB (CPU, measured)")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return True
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--families", nargs="+", default=["vggt", "pi3"], choices=["vggt", "pi3"])
+    p.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    p.add_argument("--modes", nargs="+", default=list(MEMORY_MODES), choices=list(MEMORY_MODES))
+    p.add_argument("--frames", type=int, nargs="+", default=[8, 16, 32])
+    p.add_argument("--time-frames", type=int, default=16, help="frames of the timed forwards (default 16)")
+    p.add_argument("--height", type=int, default=56)
+    p.add_argument("--width-px", type=int, default=84)
+    p.add_argument("--width", type=int, default=256, help="model width (default 256)")
+    p.add_argument("--heads", type=int, default=4)
+    p.add_argument("--chunk-tokens", type=int, default=8192)
+    p.add_argument("--chunk-frames", type=int, default=8)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--smoke", action="store_true", help="tiny sizes, two frame counts, one repeat")
+    p.add_argument("--out", default="benchmarks/results")
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.worker:
+        return worker(json.loads(args.worker))
+    if args.smoke:
+        args.frames, args.time_frames, args.height, args.width_px, args.width, args.heads, args.repeats = [2, 3], 2, 28, 42, 32, 2, 1
+        args.chunk_tokens, args.chunk_frames = 16, 2
+    rows = measure(args)
+    out = Path(args.out)
+    written = write_rows(rows, out / "memory", COLUMNS)
+    if plot(rows, out / "memory.png"):
+        written.append(out / "memory.png")
+    print(f"\n{args.height}x{args.width_px} images, width {args.width}, fp32, {args.threads} thread(s), chunks of "
+          f"{args.chunk_tokens} tokens / {args.chunk_frames} frames\n{format_table(rows, COLUMNS)}")
+    print("wrote " + ", ".join(map(str, written)))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""Memory modes: every mode equals the plain path (the exact ones to float rounding, bf16 to
+its stated bound), bad values are refused by name, and the chunked modes measurably hold less."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import avggt
+from avggt.bench import PeakMemory
+from avggt.memory import MEMORY_MODES
+from avggt.testing import build, make_sensitive, random_images
+
+EXACT = [m for m, exact in MEMORY_MODES.items() if exact]
+TOL = {torch.float64: 1e-10, torch.float32: 2e-6}
+SETTINGS = {"dense": dict(sigma=1, t_early=0), "avggt": dict(sigma=(1, 2), t_early=3)}
+CHUNKS = dict(chunk_tokens=80, chunk_frames=2)  # 4 frames or 40 tokens a row, 2 frames a head call: none divides the shapes below
+
+
+def model_of(family: str, dtype=torch.float64):
+    torch.manual_seed(0)
+    kwargs = dict(head_depth=2, dec_depth=8) if family in ("pi3", "pi3x") else {}
+    return make_sensitive(build(family, **kwargs)).requires_grad_(False).to(dtype)
+
+
+@torch.no_grad()
+def outputs(model, images) -> dict[str, torch.Tensor]:
+    out = model(images)
+    if isinstance(out, tuple):  # a bare aggregator: its kept outputs
+        return {f"layer{i}": t for i, t in enumerate(out[0]) if t is not None}
+    return {k: v for k, v in out.items() if isinstance(v, torch.Tensor) and k != "images"}
+
+
+def deviation(out: dict, ref: dict) -> float:
+    assert set(out) <= set(ref) and out
+    return max(((out[k] - ref[k]).abs().max() / ref[k].abs().max()).item() for k in out)
+
+
+def plain(model, images, settings):
+    avggt.patch_model(model, memory="all", **settings)
+    ref = outputs(model, images)
+    avggt.unpatch_model(model)
+    return ref
+
+
+@pytest.mark.parametrize("family", ["vggt", "pi3"])
+@pytest.mark.parametrize("setting", sorted(SETTINGS))
+@pytest.mark.parametrize("shape", [(2, 3, 3, 5), (1, 1, 5, 3)])  # batch, frames, grid rows, grid columns
+def test_exact_modes_equal_the_plain_path_in_float64(family, setting, shape):
+    B, S, h, w = shape
+    model = model_of(family)
+    images = random_images(B, S, 14 * h, 14 * w, seed=1, dtype=torch.float64)
+    ref = plain(model, images, SETTINGS[setting])
+    chunks = CHUNKS if S > 1 else dict(chunk_tokens=7)  # one frame: the global layout, 7 tokens at a time
+    for memory in EXACT[1:]:
+        avggt.patch_model(model, memory=memory, **SETTINGS[setting], **chunks)
+        assert deviation(outputs(model, images), ref) <= TOL[torch.float64], memory
+        avggt.unpatch_model(model)
+
+
+def test_dense_chunked_equals_the_unpatched_model():
+    for family in ("vggt", "pi3"):
+        model = model_of(family, torch.float32)
+        images = random_images(2, 3, 42, 70, seed=2)
+        ref = outputs(model, images)
+        keys = set(model.state_dict())
+        avggt.patch_model(model, sigma=1, t_early=0, memory="chunked", **CHUNKS)
+        assert set(model.state_dict()) == keys
+        assert deviation(outputs(model, images), ref) <= TOL[torch.float32]
+        avggt.unpatch_model(model)
+        assert all(not type(m).__name__.startswith("AVGGT") for m in model.modules())
+
+
+@pytest.mark.parametrize("family,memory", [("pi3x", "chunked"), ("vggt_aggregator", "chunked"), ("vggt_aggregator", "bf16")])
+def test_pi3x_and_a_bare_aggregator_equal_plain(family, memory):
+    model = model_of(family)
+    images = random_images(2, 3, 42, 70, seed=3, dtype=torch.float64)
+    ref = plain(model, images, SETTINGS["avggt"])
+    avggt.patch_model(model, memory=memory, **SETTINGS["avggt"], **CHUNKS)
+    moved = deviation(outputs(model, images), ref)
+    assert moved <= TOL[torch.float64] if MEMORY_MODES[memory] else 1e-5 < moved < 2e-2
+
+
+@pytest.mark.parametrize("family", ["vggt", "pi3"])
+def test_bf16_intermediates_move_outputs_by_a_bounded_measured_amount(family):
+    model = model_of(family)
+    images = random_images(2, 3, 42, 70, seed=4, dtype=torch.float64)
+    ref = plain(model, images, SETTINGS["avggt"])
+    avggt.patch_model(model, memory="bf16", **SETTINGS["avggt"], **CHUNKS)
+    moved = deviation(outputs(model, images), ref)
+    # bf16 keeps 8 mantissa bits (relative rounding 2**-9 = 2e-3): really rounded, and not more than a few roundings
+    assert 1e-5 < moved < 2e-2
+
+
+@torch.no_grad()
+def peak(call) -> int:
+    with PeakMemory() as meter:
+        call()
+    return meter.peak
+
+
+def test_chunked_modes_hold_less_than_the_plain_path():
+    """VGGT whole; pi3's trunk (``decode``), since at stand-in widths its per-pixel outputs
+    outweigh everything the trunk holds."""
+    torch.manual_seed(0)
+    vggt = build("vggt", embed_dim=96, num_heads=2).requires_grad_(False)
+    pi3 = build("pi3", embed_dim=96, num_heads=2, dec_depth=8, head_depth=1).requires_grad_(False)
+    images, hidden = random_images(1, 6, 56, 84), torch.randn(6, 24, 96)
+    calls = {"vggt": (vggt, lambda: vggt(images)), "pi3": (pi3, lambda: pi3.decode(hidden, 6, 56, 84))}
+    for family, (model, call) in calls.items():
+        peaks = {}
+        for memory in ("all", "heads", "chunked", "bf16"):
+            avggt.patch_model(model, sigma=1, t_early=0, memory=memory, chunk_tokens=256, chunk_frames=2)
+            peaks[memory] = peak(call)
+            avggt.unpatch_model(model)
+        assert peaks["chunked"] < peaks["heads"] <= peaks["all"], (family, peaks)
+        if family == "vggt":
+            assert peaks["bf16"] < peaks["chunked"], peaks
+
+
+def test_bad_values_are_refused_by_name():
+    model = build("vggt")
+    with pytest.raises(ValueError, match=r"memory must be one of 'all' \(exact\), 'heads' \(exact\), 'chunked'.*got 'some'"):
+        avggt.patch_model(model, memory="some")
+    for name in ("chunk_tokens", "chunk_frames"):
+        with pytest.raises(ValueError, match=f"{name} must be a positive int; got 0"):
+            avggt.patch_model(model, memory="chunked", **{name: 0})
+    with pytest.raises(ValueError, match="keep_intermediates is the older name of memory"):
+        avggt.patch_model(model, memory="chunked", keep_intermediates="heads")
+    assert not avggt.is_patched(model)
+    with pytest.raises(ValueError, match="memory='chunked' is not supported for family 'da3'.*supported: 'all', 'heads'"):
+        avggt.patch_model(build("da3"), memory="chunked")
+    with pytest.raises(ValueError, match="memory='bf16' is not supported for family 'pi3x'.*metric decoder"):
+        avggt.patch_model(build("pi3x", head_depth=1), memory="bf16")
+    with pytest.raises(ValueError, match="memory='offload' needs pi3's point / confidence / camera decoders"):
+        avggt.patch_model(build("pi3"), memory="offload")
+
+
+def test_chunked_blocks_fall_back_to_the_plain_forward_with_gradients():
+    model = model_of("vggt", torch.float32)
+    images = random_images(1, 2, 28, 42)
+    avggt.patch_model(model, memory="all", **SETTINGS["avggt"])
+    ref = model(images)["depth"]
+    avggt.patch_model(model, memory="chunked", **SETTINGS["avggt"], **CHUNKS)
+    model.requires_grad_(True)
+    out = model(images)["depth"]
+    out.sum().backward()
+    assert torch.allclose(out, ref, rtol=0, atol=1e-5 * ref.abs().max().item())
