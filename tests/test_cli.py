@@ -410,3 +410,14 @@ def test_python_dash_m_run_on_a_video(tmp_path):
     means = saved["images"].mean(axis=(1, 2, 3)) * 255
     np.testing.assert_allclose(means, [0, 60, 120], atol=6)  # frames 0, 2, 4
     assert done.stderr == ""
+
+
+def test_eval_images_on_a_family_without_cameras_or_depth(scene, capsys):
+    """MapAnything's stand-in predicts world points only: agreement on what there is, no KeyError."""
+    rc = run_cli("eval", "--dataset", scene / "images", "--format", "images", "--model", "mapanything", "--weights", "random",
+                 "--width", 70, "--out", scene / "ev", "--quiet")
+    printed = capsys.readouterr().out
+    assert rc == 0 and (scene / "ev.json").exists()
+    rows = json.loads((scene / "ev.json").read_text())
+    assert [r["config"] for r in rows] == ["original", "mapanything"] and 0 < rows[1]["points_rel"] < 1
+    assert "point error (relative to scale)" in printed and "time (s)" in printed

@@ -138,8 +138,10 @@ def test_mapanything_views_become_one_scene_with_cameras():
     gen = torch.Generator().manual_seed(1)
     quats = torch.nn.functional.normalize(torch.randn(3, 4, generator=gen), dim=-1)
     views = [{"pts3d": torch.randn(1, 4, 6, 3, generator=gen), "conf": torch.rand(1, 4, 6, generator=gen),
-              "cam_trans": torch.randn(1, 3, generator=gen), "cam_quats": quats[i : i + 1]} for i in range(3)]
+              "cam_trans": torch.randn(1, 3, generator=gen), "cam_quats": quats[i : i + 1],
+              "pts3d_cam": torch.randn(1, 4, 6, 3, generator=gen)} for i in range(3)]
     out = standardize("mapanything", views, 4, 6)
+    torch.testing.assert_close(out["local_points"][0], views[0]["pts3d_cam"][0])
     torch.testing.assert_close(out["points"][1], views[1]["pts3d"][0])
     torch.testing.assert_close(out["camera_to_world"][2, :3, 3], views[2]["cam_trans"][0])
     torch.testing.assert_close(out["camera_to_world"][2, :3, :3], quaternion_to_matrix(quats[2]))

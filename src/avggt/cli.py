@@ -65,6 +65,7 @@ class Feedback:
         from tqdm import tqdm
 
         self.quiet = args.quiet
+        self.started = False
         self.bar = tqdm(total=total, desc=desc, file=sys.stderr, disable=self.quiet or not sys.stderr.isatty(), leave=False)
 
     def step(self, what: str) -> None:
@@ -73,13 +74,13 @@ class Feedback:
             if not self.quiet:
                 print(f"... {what}", file=sys.stderr, flush=True)
         else:
-            if self.bar.n or getattr(self, "_started", False):
+            if self.started:
                 self.bar.update()
-            self._started = True
+            self.started = True
             self.bar.set_postfix_str(what)
 
     def close(self) -> None:
-        if not self.bar.disable and getattr(self, "_started", False):
+        if not self.bar.disable and self.started:
             self.bar.update()
         self.bar.close()
 

@@ -45,16 +45,17 @@ def agreement(output: dict[str, torch.Tensor], reference: dict[str, torch.Tensor
     trajectory's extent, relative depth error (VGGT depth, pi3 local z), point error over
     the reference scene's scale, and the rank correlation of the confidence maps."""
     out: dict[str, float] = {}
-    if len(reference["extrinsic"]) > 1:
+    if "extrinsic" in reference and len(reference["extrinsic"]) > 1:
         rot, trans = metrics.relative_pose_errors(output["extrinsic"], reference["extrinsic"])
         extent = _spread(reference["camera_to_world"][:, :3, 3])
         out.update(rot_err=rot.mean().item(), trans_err=trans.mean().item(), auc30=metrics.pose_auc(rot, trans, 30),
                    ate=metrics.ate(output["camera_to_world"], reference["camera_to_world"]) / extent)
-    depth_key = "depth" if "depth" in reference else "local_points"
-    depth, ref_depth = output[depth_key], reference[depth_key]
-    if depth_key == "local_points":
-        depth, ref_depth = depth[..., 2], ref_depth[..., 2]
-    out["depth_rel"] = ((depth - ref_depth).abs() / ref_depth.abs().clamp_min(1e-8)).mean().item()
+    depth_key = "depth" if "depth" in reference else "local_points" if "local_points" in reference else None
+    if depth_key is not None:  # MapAnything stand-ins predict world points only
+        depth, ref_depth = output[depth_key], reference[depth_key]
+        if depth_key == "local_points":
+            depth, ref_depth = depth[..., 2], ref_depth[..., 2]
+        out["depth_rel"] = ((depth - ref_depth).abs() / ref_depth.abs().clamp_min(1e-8)).mean().item()
     error = (output["points"].double() - reference["points"].double()).norm(dim=-1).mean().item()
     out["points_rel"] = error / _spread(reference["points"])
     out["conf_spearman"] = _spearman(output["conf"], reference["conf"])

@@ -15,19 +15,25 @@ DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 @torch.no_grad()
 def predict(
-    model: nn.Module, family: str, images: torch.Tensor, dtype: str = "fp32", frame_parallel: bool = False
+    model: nn.Module, family: str, images: torch.Tensor, dtype: str = "fp32", frame_parallel: bool = False,
+    memory: str | None = None,
 ) -> dict[str, torch.Tensor] | None:
     """Run ``model`` on ``images [S, 3, H, W]`` (one scene) under autocast for bf16 / fp16 and
     return one scene's outputs: ``extrinsic [S,3,4]`` (world-to-camera), ``camera_to_world
     [S,4,4]``, ``intrinsic [S,3,3]`` (VGGT only), ``depth [S,H,W]`` (VGGT only), ``points
     [S,H,W,3]`` (world), ``conf [S,H,W]`` and, for pi3, ``local_points``. With
     ``frame_parallel`` the frames are split over the ``torch.distributed`` processes
-    (:func:`avggt.distributed.run`) and the outputs come back on rank 0, ``None`` elsewhere."""
+    (:func:`avggt.distributed.run`) and the outputs come back on rank 0, ``None`` elsewhere.
+    ``memory`` runs this call in that memory mode (:data:`avggt.memory.MEMORY_MODES`; an
+    unpatched model with its original maths), the model's own patch put back after it."""
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {sorted(DTYPES)}; got {dtype!r}")
+    if memory is not None:
+        check_memory(memory)
     device_type = images.device.type
     amp = torch.autocast(device_type, dtype=DTYPES[dtype]) if dtype != "fp32" else contextlib.nullcontext()
-    with amp:
+    mode = contextlib.nullcontext() if memory is None else memory_mode(model, memory)
+    with amp, mode:
         if frame_parallel:
             from .distributed import run
 
@@ -84,7 +90,8 @@ def standardize(family: str, raw: Any, height: int, width: int) -> dict[str, tor
     confidence logits (sigmoid). Depth Anything 3: world-to-camera ``extrinsics`` and
     ``intrinsics`` (its stand-in: a VGGT-style ``pose_enc`` decoding to camera-to-world),
     depth unprojected to points. MapAnything: one dict a view with world ``pts3d``, ``conf``
-    and, upstream, the camera-to-world ``cam_trans`` / ``cam_quats`` (xyzw)."""
+    and, upstream, camera-frame ``pts3d_cam`` (as ``local_points``) and the camera-to-world
+    ``cam_trans`` / ``cam_quats`` (xyzw)."""
     if family in ("vggt", "vggt_omega"):
         pose = raw["pose_enc"][-1] if isinstance(raw["pose_enc"], (list, tuple)) else raw["pose_enc"]
         extrinsic, intrinsic = vggt_pose_to_cameras(pose[0].float(), height, width)
@@ -114,6 +121,8 @@ def standardize(family: str, raw: Any, height: int, width: int) -> dict[str, tor
                 "points": _depth_to_world(depth, extrinsic, intrinsic), "conf": raw["depth_conf"][0].float()}
     if family == "mapanything":
         out = {"points": torch.cat([v["pts3d"] for v in raw]).float(), "conf": torch.cat([v["conf"] for v in raw]).float()}
+        if all("pts3d_cam" in v for v in raw):
+            out["local_points"] = torch.cat([v["pts3d_cam"] for v in raw]).float()
         if all("cam_trans" in v and "cam_quats" in v for v in raw):
             c2w = torch.eye(4).repeat(len(raw), 1, 1)
             c2w[:, :3, :3] = quaternion_to_matrix(torch.cat([v["cam_quats"] for v in raw]).float())
