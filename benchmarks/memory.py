@@ -1,9 +1,11 @@
 """Memory modes on CPU: measured peak memory against frame count, MB per frame, time cost.
 
-For each family and memory mode (:data:`avggt.memory.MEMORY_MODES`) and each frame count,
-one forward of the stand-in model in a fresh process (``python benchmarks/memory.py
---worker ...``), which reports its peak RSS (``avggt.bench.peak_rss_bytes``) and the peak
-bytes of tensors alive at once (``avggt.bench.PeakMemory``, activations only). The slope of
+For each family, setting and memory mode (:data:`avggt.memory.MEMORY_MODES`), a fresh
+process (``python benchmarks/memory.py --worker ...``) runs one forward of the stand-in
+model per frame count, in ascending order, and reports after each the peak bytes of tensors
+alive at once (``avggt.bench.PeakMemory``: activations, inputs and outputs made in the
+forward) and the process's peak RSS so far (``avggt.bench.peak_rss_bytes``; memory grows
+with frames, so this is the peak at that count, allocator caching aside). The slope of
 each against frames is the memory a frame costs; beside it the floor: the bytes a frame
 must hold at the peak (its residual stream, what the heads read in the mode's dtype, its
 input image and its outputs, fp32). The time of each mode is measured in one process, the
@@ -43,16 +45,20 @@ def _model(spec: dict) -> torch.nn.Module:
 
 
 def worker(spec: dict) -> None:
-    """One forward in this (fresh) process; prints its peaks as JSON."""
+    """One forward per frame count (ascending) in this fresh process; prints the peaks as JSON."""
     torch.set_num_threads(spec["threads"])
     model = _model(spec)
-    images = random_images(1, spec["frames"], spec["height"], spec["width_px"])
-    with torch.no_grad(), PeakMemory() as meter:
-        model(images)
-    print(json.dumps({"peak RSS MB": peak_rss_bytes() / 1e6, "peak tensors MB": meter.peak / 1e6}))
+    found = []
+    for frames in sorted(spec["frames"]):
+        images = random_images(1, frames, spec["height"], spec["width_px"])
+        with torch.no_grad(), PeakMemory() as meter:
+            model(images)
+        found.append({"frames": frames, "peak RSS MB": peak_rss_bytes() / 1e6, "peak tensors MB": meter.peak / 1e6})
+        del images
+    print(json.dumps(found))
 
 
-def _run_worker(spec: dict) -> dict:
+def _run_worker(spec: dict) -> list[dict]:
     done = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], capture_output=True, text=True)
     if done.returncode:
         raise SystemExit(f"worker {spec} failed:\n{done.stderr}")
@@ -60,7 +66,8 @@ def _run_worker(spec: dict) -> dict:
 
 
 def floor_bytes(family: str, memory: str, width: int, height: int, width_px: int) -> float:
-    """Bytes one frame must hold at the peak: residual stream, head inputs, image, outputs (fp32)."""
+    """Bytes one frame must hold at the peak: its image and what the heads read throughout,
+    plus the residual stream during the trunk or the outputs during the heads (fp32)."""
     tokens = 5 + (height // 14) * (width_px // 14)
     pixels = height * width_px
     read = 4 if family == "vggt" else 1  # VGGT's DPT heads read 4 outputs 2C wide; pi3's heads the last two layers side by side
@@ -68,7 +75,7 @@ def floor_bytes(family: str, memory: str, width: int, height: int, width_px: int
     if memory == "all" and family == "vggt":
         head_inputs = 24 * tokens * 2 * width * 4  # every aggregator output kept
     outputs = (6 if family == "vggt" else 7) * pixels * 4  # depth, its confidence, points, theirs / points, local points, conf
-    return tokens * width * 4 + head_inputs + 3 * pixels * 4 + outputs
+    return 3 * pixels * 4 + head_inputs + max(tokens * width * 4, outputs)
 
 
 def _slope(xs: list[int], ys: list[float]) -> float:
@@ -95,14 +102,13 @@ def measure(args) -> list[dict]:
         for setting in args.settings:
             ratios = time_ratios(args, family, setting)
             for memory in args.modes:
-                found = []
-                for frames in args.frames:
-                    spec = dict(family=family, setting=setting, memory=memory, frames=frames, width=args.width, heads=args.heads,
-                                height=args.height, width_px=args.width_px, chunk_tokens=args.chunk_tokens,
-                                chunk_frames=args.chunk_frames, threads=args.threads)
-                    found.append({"frames": frames, **_run_worker(spec)})
-                rss = _slope(args.frames, [f["peak RSS MB"] for f in found])
-                tensors = _slope(args.frames, [f["peak tensors MB"] for f in found])
+                spec = dict(family=family, setting=setting, memory=memory, frames=args.frames, width=args.width, heads=args.heads,
+                            height=args.height, width_px=args.width_px, chunk_tokens=args.chunk_tokens,
+                            chunk_frames=args.chunk_frames, threads=args.threads)
+                found = _run_worker(spec)
+                frames = [f["frames"] for f in found]
+                rss = _slope(frames, [f["peak RSS MB"] for f in found])
+                tensors = _slope(frames, [f["peak tensors MB"] for f in found])
                 floor = floor_bytes(family, memory, args.width, args.height, args.width_px) / 1e6
                 for f in found:
                     rows.append({"family": family, "setting": setting, "memory": memory, "exact": MEMORY_MODES[memory], **f,
@@ -149,7 +155,7 @@ def main(argv=None) -> None:
     p.add_argument("--chunk-frames", type=int, default=8)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--smoke", action="store_true", help="tiny sizes, two frame counts, one repeat")
+    p.add_argument("--smoke", action="store_true", help="tiny sizes: VGGT, the original maths, 'all' and 'chunked', two frame counts, one repeat")
     p.add_argument("--out", default="benchmarks/results")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -158,6 +164,7 @@ def main(argv=None) -> None:
     if args.smoke:
         args.frames, args.time_frames, args.height, args.width_px, args.width, args.heads, args.repeats = [2, 3], 2, 28, 42, 32, 2, 1
         args.chunk_tokens, args.chunk_frames = 16, 2
+        args.families, args.settings, args.modes = ["vggt"], ["original"], ["all", "chunked"]
     rows = measure(args)
     out = Path(args.out)
     written = write_rows(rows, out / "memory", COLUMNS)

@@ -60,3 +60,11 @@ def test_pointcloud_benchmark(tmp_path):
     assert [r["points a side"] for r in rows] == ["300", "600"]
     assert float(rows[0]["max rel. diff"]) < 1e-9 and float(rows[0]["cdist s"]) > 0
     assert rows[1]["brute s"] == "" and float(rows[1]["kdtree s"]) > 0 and "wrote" in out
+
+
+def test_memory_benchmark_smoke(tmp_path):
+    out = run("memory.py", "--smoke", "--out", tmp_path)
+    rows = list(csv.DictReader(open(tmp_path / "memory.csv")))
+    assert [(r["memory"], r["frames"]) for r in rows] == [("all", "2"), ("all", "3"), ("chunked", "2"), ("chunked", "3")]
+    assert all(float(r["peak tensors MB"]) > 0 and float(r["time vs all"]) > 0 for r in rows)
+    assert (tmp_path / "memory.png").stat().st_size > 1000 and "wrote" in out

@@ -81,3 +81,18 @@ def test_round_trip_and_resolve(tmp_path):
 def test_bad_fields_are_named(field, value, message):
     with pytest.raises(ValueError, match=message):
         AVGGTConfig(**{field: value})
+
+
+def test_memory_mode_is_one_field_checked_by_name(tmp_path):
+    with pytest.raises(ValueError, match=r"memory must be one of 'all' \(exact\), 'heads' \(exact\), 'chunked' \(exact\), 'offload' \(exact\), 'bf16' \(lossy\); got 'fast'"):
+        AVGGTConfig(memory="fast")
+    for bad in (0, -1, 2.0, True):
+        with pytest.raises(ValueError, match="chunk_frames must be a positive int"):
+            AVGGTConfig(chunk_frames=bad)
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"memory": "chunked", "chunk_tokens": 100}))
+    cfg = AVGGTConfig.from_file(path)
+    assert (cfg.memory, cfg.chunk_tokens, cfg.chunk_frames) == ("chunked", 100, 8)
+    assert AVGGTConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="unknown config keys \\['keep_intermediates'\\]"):
+        AVGGTConfig.from_dict({"keep_intermediates": "heads"})

@@ -103,14 +103,14 @@ def test_chunked_modes_hold_less_than_the_plain_path():
     """VGGT whole; pi3's trunk (``decode``), since at stand-in widths its per-pixel outputs
     outweigh everything the trunk holds."""
     torch.manual_seed(0)
-    vggt = build("vggt", embed_dim=96, num_heads=2).requires_grad_(False)
+    vggt = build("vggt", embed_dim=64, num_heads=2).requires_grad_(False)
     pi3 = build("pi3", embed_dim=96, num_heads=2, dec_depth=8, head_depth=1).requires_grad_(False)
     images, hidden = random_images(1, 6, 56, 84), torch.randn(6, 24, 96)
     calls = {"vggt": (vggt, lambda: vggt(images)), "pi3": (pi3, lambda: pi3.decode(hidden, 6, 56, 84))}
     for family, (model, call) in calls.items():
         peaks = {}
         for memory in ("all", "heads", "chunked", "bf16"):
-            avggt.patch_model(model, sigma=1, t_early=0, memory=memory, chunk_tokens=256, chunk_frames=2)
+            avggt.patch_model(model, sigma=1, t_early=0, memory=memory, chunk_tokens=64, chunk_frames=2)
             peaks[memory] = peak(call)
             avggt.unpatch_model(model)
         assert peaks["chunked"] < peaks["heads"] <= peaks["all"], (family, peaks)

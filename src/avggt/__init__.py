@@ -8,6 +8,7 @@ from . import analysis, datasets, distributed, metrics
 from .config import AVGGTConfig, available_configs, get_preset, sigma_to_strides
 from .eval import compare
 from .kernels import BackendUnavailable, available_backends, subsampled_attention
+from .memory import MEMORY_MODES
 from .patch import is_patched, patch_config, patch_model, unpatch_model
 from .planning import plan
 from .selection import Layout, Selection, register_selection, select_tokens
@@ -17,6 +18,7 @@ __version__ = "0.1.0"
 __all__ = [
     "AVGGTConfig",
     "BackendUnavailable",
+    "MEMORY_MODES",
     "Layout",
     "Selection",
     "available_backends",
