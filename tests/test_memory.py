@@ -146,3 +146,19 @@ def test_chunked_blocks_fall_back_to_the_plain_forward_with_gradients():
     out = model(images)["depth"]
     out.sum().backward()
     assert torch.allclose(out, ref, rtol=0, atol=1e-5 * ref.abs().max().item())
+
+
+def test_predict_runs_one_call_in_a_memory_mode_and_puts_the_model_back():
+    from avggt.inference import predict
+
+    model = model_of("vggt", torch.float32)
+    images = random_images(1, 3, 42, 70, seed=5)[0]
+    ref = predict(model, "vggt", images)
+    out = predict(model, "vggt", images, memory="chunked")
+    assert not avggt.is_patched(model) and deviation(out, ref) <= TOL[torch.float32]
+    avggt.patch_model(model, sigma=2, t_early=3)
+    patched = predict(model, "vggt", images)
+    assert deviation(predict(model, "vggt", images, memory="bf16"), patched) < 2e-2
+    assert avggt.patch_config(model).memory == "all" and avggt.patch_config(model).sigma == 2
+    with pytest.raises(ValueError, match="memory must be one of"):
+        predict(model, "vggt", images, memory="heads-only")

@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from .geometry import extrinsic_to_c2w, quaternion_to_matrix, vggt_pose_to_cameras
+from .memory import check_memory, memory_mode
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
