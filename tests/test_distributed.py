@@ -4,6 +4,7 @@ and a failing rank."""
 
 import datetime
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -60,6 +61,75 @@ def test_one_layer_decomposes_into_shards(backend, sigma, sizes, whole):
         torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-10)
 
 
+# ---- refusals, in a group of one process (they come before any work, on every process alike) ----
+
+@pytest.fixture()
+def group_of_one(tmp_path):
+    torch.distributed.init_process_group("gloo", init_method=f"file://{tmp_path}/init", rank=0, world_size=1)
+    yield
+    torch.distributed.destroy_process_group()
+
+
+def nested_da3():
+    from avggt.testing.da3 import NestedDepthAnything3Net
+
+    torch.manual_seed(0)
+    return NestedDepthAnything3Net().eval()
+
+
+def pi3x_with_metric_decoder():
+    model = build("pi3x")
+    model.metric_decoder = torch.nn.Linear(2, 2)  # upstream Pi3X's one metric token attending to every view's tokens
+    return model
+
+
+# (model, call keywords, what the message says)
+CROSS_VIEW = {
+    "da3 nested": (nested_da3, dict(ref_view_strategy="first"),
+                   "da3 models cannot run frame-parallel: NestedDepthAnything3Net (the nested any-view + metric model) fits one metric scale"),
+    "da3 sky": (lambda: build("da3", use_sky_head=True), dict(ref_view_strategy="first"),
+                "its head predicts sky, and upstream's _process_mono_sky_estimation sets sky depth to the 0.99 quantile"),
+    "da3 gaussians": (lambda: build("da3"), dict(ref_view_strategy="first", infer_gs=True),
+                      "da3 models cannot run frame-parallel with infer_gs (given bool); run without it, or in one process"),
+    "vggt_omega alignment": (lambda: build("vggt_omega", enable_alignment=True), {},
+                             "vggt_omega models cannot run frame-parallel: its text-alignment head (enable_alignment=True) attends across"),
+    "pi3x metric": (pi3x_with_metric_decoder, {}, "pi3x models cannot run frame-parallel: Pi3X's metric decoder reads the tokens of every view"),
+}
+
+
+@pytest.mark.parametrize("case", CROSS_VIEW)
+def test_cross_view_steps_outside_the_trunk_are_refused_by_name_before_any_work(group_of_one, case):
+    make, kwargs, message = CROSS_VIEW[case]
+    model = make()
+    called = []
+    model.register_forward_pre_hook(lambda m, args: called.append(True))
+    images = images_for(case.split()[0], 4)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        avggt.distributed.run(model, images, **kwargs)
+    assert not called and not avggt.is_patched(model)
+
+
+def test_the_refused_steps_differ_between_shards_and_one_process():
+    """Why they are refused: on frames [0, 1] and [2, 3] apart, the sky depth and the nested
+    model's metric scale differ from those of the 4 frames together."""
+    images = images_for("da3", 4)
+    with torch.no_grad():
+        for model in (nested_da3(), make_sensitive(build("da3", use_sky_head=True))):
+            whole = model(images, ref_view_strategy="first")["depth"]
+            apart = torch.cat([model(images[:, s], ref_view_strategy="first")["depth"] for s in (slice(0, 2), slice(2, 4))], 1)
+            assert ((apart - whole).norm() / whole.norm()).item() > 100 * TOL
+
+
+def test_the_frame_parallel_mode_keeps_what_it_supports(group_of_one):
+    """The same families without those steps still run (here as one process: the model's own output)."""
+    for family, kwargs in (("da3", dict(ref_view_strategy="first", infer_gs=False)), ("vggt_omega", {})):
+        model = model_for(family, None)
+        images = images_for(family, 2)
+        with torch.no_grad():
+            assert all(torch.equal(a, b) for a, b in zip(flat(avggt.distributed.run(model, images, **kwargs)).values(),
+                                                        flat(model(images, **kwargs)).values()))
+
+
 # ---- real process groups ------------------------------------------------------------------
 
 FAMILIES = ["vggt", "pi3", "pi3x", "vggt_omega", "da3"]
@@ -108,7 +178,7 @@ def worker(rank, world, init, out_dir, shard_plan):
                 with torch.no_grad():
                     out = avggt.distributed.run(model, images_for(family), stats=stats, **CALL.get(family, {}))
                 if rank == 0:
-                    results[family, i] = (flat(out), stats.received, stats.total("kept keys and values"))
+                    results[family, i] = (flat(out), stats.total("kept keys and values"))
                 else:
                     assert out is None
                 assert avggt.is_patched(model) == (settings is not None)
@@ -122,6 +192,7 @@ def worker(rank, world, init, out_dir, shard_plan):
                 out = avggt.distributed.run(model_for("vggt", SETTINGS[1]), images_for("vggt")[:, start:start + shard_plan[rank]],
                                             sharded=True, gather="all")
             results["sharded", rank] = flat(out)
+        results["nested"] = nested_call(lambda model, images: avggt.distributed.run(model, images))
         aggregator_only = model_for("vggt", None)
         avggt.patch_model(aggregator_only.aggregator)
         for name, call in [("too few frames", lambda: avggt.distributed.run(model_for("pi3", SETTINGS[1]), images_for("pi3", world - 1))),
@@ -136,6 +207,21 @@ def worker(rank, world, init, out_dir, shard_plan):
             torch.save(results, Path(out_dir) / f"rank{rank}.pt")
     finally:
         torch.distributed.destroy_process_group()
+
+
+def nested_call(run):
+    """A patched VGGT run (by ``run``) while a hook on its patch_embed calls another patched
+    VGGT on a frame of its own: the outer model's outputs and the inner one's, or the error."""
+    outer, inner = model_for("vggt", SETTINGS[1]), model_for("vggt", SETTINGS[2])
+    inner_images = images_for("vggt", 1)
+    seen = []
+    outer.aggregator.patch_embed.register_forward_pre_hook(lambda m, args: seen.append(flat(inner(inner_images))))
+    try:
+        with torch.no_grad():
+            out = run(outer, images_for("vggt"))
+    except (ValueError, RuntimeError) as err:
+        return str(err)
+    return None if out is None else flat(out), seen[0]
 
 
 def spawn(world, tmp_path, shard_plan=None):
@@ -178,12 +264,20 @@ def test_the_tolerance_catches_a_shard_that_forgets_a_term(single):
             assert worst > 100 * TOL, (family, change, worst)
 
 
+def kept_bytes(layers, frames, tokens_per_frame, heads=2, head_dim=16, dtype_bytes=4):
+    """Bytes of the keys and values of ``frames`` frames received at ``layers`` layers by the
+    VGGT stand-in (width 32, 2 heads) in float32, counted from the model's shapes."""
+    return layers * 2 * heads * frames * tokens_per_frame * head_dim * dtype_bytes
+
+
+@pytest.mark.slow
 def test_two_processes_equal_one(tmp_path, single):
     saved = spawn(2, tmp_path)["rank0"]
     for key, want in single.items():
-        got, received, kept_bytes = saved[key]
-        assert_same(got, want, (key, "2 ranks, shards [3, 2]"))
-        assert kept_bytes == sum(n for w, n in received if w == "kept keys and values") > 0, key
+        assert_same(saved[key][0], want, (key, "2 ranks, shards [3, 2]"))
+    # rank 0 receives rank 1's kept keys and values (frames 3 and 4) at every layer that gathers them
+    assert saved["vggt", 0][1] == kept_bytes(layers=24, frames=2, tokens_per_frame=5 + 5 * 7)  # dense: every token
+    assert saved["vggt", 1][1] == kept_bytes(layers=24 - 9, frames=2, tokens_per_frame=5 + 3 * 4)  # SGA after t_early 9
     with torch.no_grad():
         norm = flat(model_for("pi3", NORM).double()(images_for("pi3").double()))
     assert max(((saved["norm_high"][n] - w).norm() / w.norm()).item() for n, w in norm.items()) < 1e-12
@@ -191,10 +285,14 @@ def test_two_processes_equal_one(tmp_path, single):
     assert "ref_view_strategy='saddle_balanced'" in saved["da3 reference"] and "rank 0 of 2 failed" in saved["da3 reference"]
     assert "mapanything models cannot run frame-parallel" in saved["mapanything"]
     assert "patched through one of its parts" in saved["aggregator only"]
-    # an SGA layer gathers the kept keys only: far fewer bytes than a dense layer's
-    assert 0 < saved["vggt", 1][2] < saved["vggt", 0][2] / 2
+    # a patched model run inside the frame-parallel one's forward runs as alone, not as a shard
+    assert not isinstance(saved["nested"], str), saved["nested"]
+    want_outer, want_inner = nested_call(lambda model, images: model(images))
+    assert_same(saved["nested"][0], want_outer, "outer model, 2 ranks")
+    assert_same(saved["nested"][1], want_inner, "inner model, 2 ranks")
 
 
+@pytest.mark.slow
 def test_three_processes_and_uneven_own_shards_equal_one(tmp_path, single):
     saved = spawn(3, tmp_path, shard_plan=[1, 1, 3])
     for key, want in single.items():
@@ -219,6 +317,7 @@ FAILING = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_a_failing_rank_makes_every_process_fail_in_time(tmp_path):
     init = f"file://{tmp_path}/init"
     start = time.monotonic()
@@ -237,6 +336,7 @@ def test_a_failing_rank_makes_every_process_fail_in_time(tmp_path):
     assert time.monotonic() - start < DEADLINE
 
 
+@pytest.mark.slow
 def test_cli_under_torchrun_writes_what_one_process_writes(tmp_path):
     from PIL import Image
     from safetensors.torch import save_file

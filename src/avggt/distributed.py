@@ -249,8 +249,10 @@ def run(
     if reason is not None:
         raise ValueError(f"avggt.distributed: {adapter.family_of()} models cannot run frame-parallel: {reason}")
     for name in adapter.frame_parallel_unsupported:
-        if model_kwargs.get(name) is not None:
-            raise ValueError(f"avggt.distributed: {name} is not supported in the frame-parallel mode")
+        value = model_kwargs.get(name)
+        if value is not None and value is not False:
+            raise ValueError(f"avggt.distributed: {adapter.family_of()} models cannot run frame-parallel with {name} "
+                             f"(given {type(value).__name__}); run without it, or in one process")
     root = patched_model(model)
     if root is not None and root is not model:
         raise ValueError(

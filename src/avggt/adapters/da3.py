@@ -57,6 +57,21 @@ class DA3Adapter(SearchedEntryAdapter):
         vit = self.entry()
         return [(vit.blocks[vit.alt_start], FirstFrameSpecials)]  # the camera tokens are written just before it
 
+    frame_parallel_unsupported = ("infer_gs",)  # the Gaussians of all views come as one set, with no frame axis
+
+    def frame_parallel_refusal(self) -> str | None:
+        """DA3's steps after the backbone that read every view at once, which a shard would
+        take over its own views only."""
+        if callable(getattr(self.model, "_apply_depth_alignment", None)):
+            return (f"{type(self.model).__name__} (the nested any-view + metric model) fits one metric scale and one "
+                    "sky depth over all views after its branches (_apply_depth_alignment, _handle_sky_regions); run "
+                    "its any-view branch (model.da3) frame-parallel and align in one process, or run it in one process")
+        if any(getattr(m, "use_sky_head", False) for m in self.model.modules()):
+            return ("its head predicts sky, and upstream's _process_mono_sky_estimation sets sky depth to the 0.99 "
+                    "quantile of the non-sky depth of all views; run it frame-parallel with a head without sky "
+                    "(DualDPT, as the released any-view models have), or in one process")
+        return None
+
     def check_frame_parallel(self, args: tuple, kwargs: dict[str, Any], frames: int) -> None:
         if kwargs.get("cam_token") is not None:
             raise ValueError("avggt.distributed: Depth Anything 3 with given camera tokens (cam_token, from extrinsics) "

@@ -56,6 +56,12 @@ class Pi3Adapter(FamilyAdapter):
         stored_done(hidden.device)
         return (stored, *rest)
 
+    def frame_parallel_refusal(self) -> str | None:
+        if isinstance(getattr(self.model, "metric_decoder", None), nn.Module):
+            return ("Pi3X's metric decoder reads the tokens of every view for one metric scale a scene, which scales "
+                    "all its points and poses; a shard would take its own; run it in one process")
+        return None
+
     def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
         B, N, C = x.shape
         qkv = attn.qkv(x).reshape(B, N, 3, attn.num_heads, C // attn.num_heads).transpose(1, 3)

@@ -62,5 +62,12 @@ class VGGTOmegaAdapter(VGGTAdapter):
     def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
         return super().extra_swaps(config) + [(b.attn, CrossFrameAttention) for b in self.register_blocks()]
 
+    def frame_parallel_refusal(self) -> str | None:
+        if isinstance(getattr(self.model, "text_alignment_head", None), nn.Module):
+            return ("its text-alignment head (enable_alignment=True) attends across the camera and register tokens of "
+                    "every frame and returns one embedding a scene, with no frame axis to split; run it frame-parallel "
+                    "without that head (enable_alignment=False, or model.text_alignment_head = None), or in one process")
+        return None
+
     def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
         return FamilyAdapter.run_entry(self, method, args, kwargs, config)

@@ -186,21 +186,66 @@ class DinoV2(nn.Module):
         return self.pretrained.get_intermediate_layers(x, self.out_layers, **kwargs)
 
 
+class Head(nn.Linear):
+    """Depth and confidence a pixel, and with ``use_sky_head`` (upstream's DPT option, which
+    the metric and mono models use) a sky score."""
+
+    def __init__(self, dim_in: int, use_sky_head: bool) -> None:
+        super().__init__(dim_in, (3 if use_sky_head else 2) * 14 * 14)
+        self.use_sky_head = use_sky_head
+
+
 class DepthAnything3Net(nn.Module):
-    """``forward(x [B, S, 3, H, W], ref_view_strategy=...)`` -> depth, depth_conf, pose_enc."""
+    """``forward(x [B, S, 3, H, W], ref_view_strategy=...)`` -> depth, depth_conf, pose_enc
+    (and sky); with a sky head, sky pixels get the 0.99 quantile of the non-sky depth of all
+    views, as upstream's ``_process_mono_sky_estimation``."""
 
     def __init__(self, embed_dim: int = 32, depth: int = 12, num_heads: int = 2, alt_start: int = 4,
-                 out_layers: tuple[int, ...] = (5, 7, 9, 11), init_values: float = 1.0) -> None:
+                 out_layers: tuple[int, ...] = (5, 7, 9, 11), init_values: float = 1.0, use_sky_head: bool = False) -> None:
         super().__init__()
         self.backbone = DinoV2(out_layers, embed_dim=embed_dim, depth=depth, num_heads=num_heads, alt_start=alt_start,
                                qknorm_start=alt_start, rope_start=alt_start, init_values=init_values)
-        self.head = nn.Linear(len(out_layers) * 2 * embed_dim, 2 * 14 * 14)
+        self.head = Head(len(out_layers) * 2 * embed_dim, use_sky_head)
         self.cam_dec = nn.Linear(2 * embed_dim, 9)
 
-    def forward(self, x: torch.Tensor, ref_view_strategy: str = "saddle_balanced") -> dict[str, torch.Tensor]:
+    def forward(self, x: torch.Tensor, ref_view_strategy: str = "saddle_balanced", infer_gs: bool = False) -> dict[str, torch.Tensor]:
+        if infer_gs:
+            raise NotImplementedError("the DA3 stand-in models no Gaussian-splatting head")
         B, S, _, H, W = x.shape
         feats, _ = self.backbone(x, ref_view_strategy=ref_view_strategy)
         h, w = H // 14, W // 14
         out = self.head(torch.cat([f for f, _ in feats], dim=-1))
-        out = out.reshape(B, S, h, w, 14, 14, 2).permute(0, 1, 2, 4, 3, 5, 6).reshape(B, S, H, W, 2)
-        return {"depth": out[..., 0].exp(), "depth_conf": 1 + out[..., 1].exp(), "pose_enc": self.cam_dec(feats[-1][1])}
+        n = out.shape[-1] // (14 * 14)
+        out = out.reshape(B, S, h, w, 14, 14, n).permute(0, 1, 2, 4, 3, 5, 6).reshape(B, S, H, W, n)
+        output = {"depth": out[..., 0].exp(), "depth_conf": 1 + out[..., 1].exp(), "pose_enc": self.cam_dec(feats[-1][1])}
+        if self.head.use_sky_head:
+            output["sky"] = out[..., 2].sigmoid()
+        return self._process_mono_sky_estimation(output)
+
+    def _process_mono_sky_estimation(self, output: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        if "sky" not in output:
+            return output
+        non_sky = output["sky"] < 0.3
+        if non_sky.sum() > 10 and (~non_sky).sum() > 10:
+            output["depth"] = torch.where(non_sky, output["depth"], torch.quantile(output["depth"][non_sky], 0.99))
+        return output
+
+
+class NestedDepthAnything3Net(nn.Module):
+    """The nested (giant + metric) model: an any-view branch, a metric branch with a mono
+    backbone (``alt_start=-1``) and a sky head, and one least-squares scale over all views
+    that aligns the first to the second (upstream's ``_apply_depth_alignment``)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__()
+        self.da3 = DepthAnything3Net(**kwargs)
+        self.da3_metric = DepthAnything3Net(**{**kwargs, "alt_start": -1, "use_sky_head": True})
+
+    def forward(self, x: torch.Tensor, ref_view_strategy: str = "saddle_balanced") -> dict[str, torch.Tensor]:
+        output = self.da3(x, ref_view_strategy=ref_view_strategy)
+        return self._apply_depth_alignment(output, self.da3_metric(x))
+
+    def _apply_depth_alignment(self, output: dict[str, torch.Tensor], metric: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        keep = metric["sky"] < 0.3
+        depth, target = output["depth"][keep], metric["depth"][keep]
+        return {**output, "depth": output["depth"] * (depth * target).sum() / (depth * depth).sum().clamp_min(1e-12)}

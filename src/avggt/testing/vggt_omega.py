@@ -218,14 +218,36 @@ class DenseHead(nn.Module):
         return out[..., :3], 1 + out[..., 3].exp(), out[..., 4:5].exp(), 1 + out[..., 5].exp()
 
 
-class VGGTOmega(nn.Module):
-    """``aggregator`` plus camera and dense heads; ``forward([S|B,S, 3, H, W])`` -> dict."""
+class TextAlignmentHead(nn.Module):
+    """One learned sequence token and the special tokens of every frame of the last output
+    attend to each other; the sequence token gives one language-aligned embedding a scene."""
 
-    def __init__(self, patch_size: int = 16, embed_dim: int = 32, **aggregator_kwargs) -> None:
+    def __init__(self, dim_in: int, num_heads: int = 2) -> None:
+        super().__init__()
+        self.token_norm = nn.LayerNorm(dim_in)
+        self.sequence_token = nn.Parameter(torch.randn(1, 1, dim_in) * 0.02)
+        self.trunk = nn.ModuleList([SelfAttentionBlock(dim_in, num_heads, init_values=1.0, use_qk_norm=False)])
+        self.projector = nn.Linear(dim_in, dim_in)
+
+    def forward(self, aggregated_tokens_list, patch_token_start: int) -> dict[str, torch.Tensor]:
+        tokens = self.token_norm(aggregated_tokens_list[-1][:, :, :patch_token_start])
+        B, S, n, C = tokens.shape
+        x = torch.cat([self.sequence_token.expand(B, -1, -1), tokens.reshape(B, S * n, C)], dim=1)
+        for blk in self.trunk:
+            x = blk(x, None)
+        return {"alignment_student_embedding": F.normalize(self.projector(x[:, 0]), dim=-1), "alignment_student_token": x[:, 0]}
+
+
+class VGGTOmega(nn.Module):
+    """``aggregator`` plus camera and dense heads (and with ``enable_alignment`` the text
+    alignment head); ``forward([S|B,S, 3, H, W])`` -> dict."""
+
+    def __init__(self, patch_size: int = 16, embed_dim: int = 32, enable_alignment: bool = False, **aggregator_kwargs) -> None:
         super().__init__()
         self.aggregator = Aggregator(patch_size=patch_size, embed_dim=embed_dim, **aggregator_kwargs)
         self.camera_head = CameraHead(2 * embed_dim)
         self.dense_head = DenseHead(2 * embed_dim, patch_size)
+        self.text_alignment_head = TextAlignmentHead(2 * embed_dim) if enable_alignment else None
 
     def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
         if images.ndim == 4:
@@ -233,5 +255,8 @@ class VGGTOmega(nn.Module):
         tokens_list, start = self.aggregator(images)
         pose_enc_list = self.camera_head(tokens_list, start)
         points, points_conf, depth, depth_conf = self.dense_head(tokens_list, images, start)
-        return {"pose_enc": pose_enc_list[-1], "pose_enc_list": pose_enc_list, "world_points": points,
-                "world_points_conf": points_conf, "depth": depth, "depth_conf": depth_conf, "images": images}
+        out = {"pose_enc": pose_enc_list[-1], "pose_enc_list": pose_enc_list, "world_points": points,
+               "world_points_conf": points_conf, "depth": depth, "depth_conf": depth_conf, "images": images}
+        if self.text_alignment_head is not None:
+            out.update(self.text_alignment_head(tokens_list, start))
+        return out
