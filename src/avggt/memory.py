@@ -200,6 +200,25 @@ class ChunkedBlock:
         return h
 
 
+def attention_qkv(state, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
+    """``state.adapter.attention_qkv`` of a patched attention; in the chunked modes computed a
+    chunk of ``chunk_tokens`` tokens at a time into the full ``q, k, v`` (the projection,
+    q/k norms and RoPE act on each token alone, so this is exact), which leaves out their
+    full-sequence transients (the ``3C``-wide projection, the norms' and RoPE's outputs)."""
+    cfg = state.config
+    B, N = x.shape[:2]
+    if cfg.memory not in CHUNKED_MODES or torch.is_grad_enabled() or B * N <= cfg.chunk_tokens:
+        return state.adapter.attention_qkv(attn, x, pos)
+    out = None
+    for rows in _row_chunks(N, max(1, cfg.chunk_tokens // B)):
+        parts = state.adapter.attention_qkv(attn, x[:, rows], None if pos is None else pos[:, rows])
+        if out is None:
+            out = [t.new_empty((*t.shape[:2], N, *t.shape[3:])) for t in parts]
+        for target, part in zip(out, parts):
+            target[:, :, rows].copy_(part)
+    return tuple(out)
+
+
 class FrameChunked:
     """A per-frame module (an image encoder, a per-frame head decoder) run on a chunk of
     ``chunk_frames`` frames (rows of its first argument) at a time."""

@@ -30,6 +30,7 @@ from .adapters import FamilyAdapter, detect
 from .config import AVGGTConfig, Sigma, get_preset
 from .context import STATE
 from .kernels import subsampled_attention
+from .memory import attention_qkv as memory_qkv
 from .memory import memory_plan
 from .selection import Layout, Selection, prepare_tokens, select_tokens
 
@@ -113,7 +114,7 @@ class _PatchedAttention:
         if self.training and getattr(getattr(self, "attn_drop", None), "p", 0.0) > 0:
             raise ValueError(f"avggt: {where} runs in training mode with attention dropout, which it does not implement; call model.eval()")
         _check_tokens(self, x, call.layout)
-        q, k, v = adapter.attention_qkv(self, x, pos)
+        q, k, v = memory_qkv(call.state, self, x, pos)  # the adapter's, in token chunks in the chunked memory modes
         out = self._avggt_attend(call, q, k, v)
         return self.proj_drop(self.proj(out.transpose(1, 2).reshape(x.shape[0], x.shape[1], -1)))
 
