@@ -142,8 +142,10 @@ def test_vggt_omega_register_layers_are_left_alone_and_bias_masks_matter():
     assert not torch.isfinite(VGGTOmega()(random_images(1, 2, 32, 32))["depth"]).all()  # upstream's NaN bias masks
     model = avggt.patch_model(make("vggt_omega"), t_early=2)
     agg = model.aggregator
-    kinds = {type(b.attn).__name__ for b, t in zip(agg.inter_frame_blocks, agg.inter_frame_attention_types) if t == "register"}
-    assert kinds == {"AVGGTSelfAttention"}  # only the frame-parallel gather, inert in one process
+    kinds = {t: {type(b.attn).__name__ for b, k in zip(agg.inter_frame_blocks, agg.inter_frame_attention_types) if k == t}
+             for t in ("register", "global")}
+    assert kinds["register"] == {"AVGGTCrossFrameAttention_SelfAttention"}  # only the frame-parallel gather, inert in one process
+    assert kinds["global"] == {"SelfAttention", "AVGGTSubsampledAttention_SelfAttention"}  # G2F swaps the block, not its attention
     assert len(avggt.adapters.detect(model).global_blocks()) == 19
 
 

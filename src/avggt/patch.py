@@ -162,7 +162,7 @@ def _entry_mixin(method: str) -> type:
             STATE.call = previous
 
     run.__name__ = method
-    mixin = type(f"_Entry_{method}", (), {method: run})
+    mixin = type(f"Entry_{method}", (), {method: run})
     return mixin
 
 
@@ -174,7 +174,8 @@ def _swap(module: nn.Module, mixin: type, state: PatchState, index: int | None =
     parent = type(module)
     key = (parent, mixin)
     if key not in _CLASSES:
-        _CLASSES[key] = type(f"AVGGT{parent.__name__}", (mixin, parent), {"_avggt_parent": parent})
+        # the name says what the swap made of the module: AVGGT<mixin>_<upstream class>
+        _CLASSES[key] = type(f"AVGGT{mixin.__name__.lstrip('_')}_{parent.__name__}", (mixin, parent), {"_avggt_parent": parent})
     state.swapped.append((module, parent))
     module.__class__ = _CLASSES[key]
     setattr(module, _STATE, state)
