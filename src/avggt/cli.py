@@ -611,6 +611,7 @@ def _model_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    os.environ.setdefault("DA3_LOG_LEVEL", "WARN")  # Depth Anything 3 logs every forward's reference view to stdout
     if args.command == "view" and (args.result is None) == (args.weights is None):
         print("avggt view: give a result .npz or --weights random (one of them)", file=sys.stderr)
         return 2
