@@ -368,9 +368,10 @@ def test_every_family_is_a_choice_of_run_eval_and_plan():
         assert set(model.choices) == families
 
 
-def test_analyze_random_says_how_many_images_and_adds_json(scene, capsys, monkeypatch):
+@pytest.mark.parametrize("family", ["vggt", "mapanything"])
+def test_analyze_random_says_how_many_images_and_adds_json(scene, capsys, monkeypatch, family):
     monkeypatch.chdir(scene)
-    rc = run_cli("analyze", "--model", "vggt", "--weights", "random", "--images", scene / "images", "--max-frames", 2,
+    rc = run_cli("analyze", "--model", family, "--weights", "random", "--images", scene / "images", "--max-frames", 2,
                  "--width", 70, "--out", "report", "--quiet")
     captured = capsys.readouterr()
     assert rc == 0 and (scene / "report.json").exists() and not (scene / "report").exists()

@@ -203,6 +203,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 def _analyze(args: argparse.Namespace) -> int:
     from . import analysis
+    from .inference import model_inputs
     from .io import load_inputs
 
     _check_device(args.device)
@@ -213,6 +214,9 @@ def _analyze(args: argparse.Namespace) -> int:
     if args.plots:
         _check_output("--plots", args.plots, folder=True)
     sweeps = [analysis.parse_sweep(spec) for spec in args.sweep]
+    if args.rotation and fam.name == "mapanything":
+        raise ValueError("--rotation rotates an image tensor, and MapAnything takes a list of views; "
+                         "run it on vggt, pi3, pi3x, vggt_omega or da3")
     images, names, available = load_inputs(args.images, args.width, fam.patch, args.every, args.max_frames)
     images = images.to(args.device)
     if len(names) < available:
@@ -223,7 +227,8 @@ def _analyze(args: argparse.Namespace) -> int:
 
     patches = len(names) * (images.shape[-2] // fam.patch) * (images.shape[-1] // fam.patch)
     feedback.step("per-layer attention statistics")
-    stats = analysis.capture(model, images, args.layers, args.topk, full=bool(args.plots) and patches <= analysis.MAX_FULL_TOKENS)
+    (inputs,) = model_inputs(fam.name, images)  # the family's own input convention (DA3 normalised, MapAnything's views)
+    stats = analysis.capture(model, inputs, args.layers, args.topk, full=bool(args.plots) and patches <= analysis.MAX_FULL_TOKENS)
     plan = analysis.suggest_schedule(stats)
     fields = ["layer", "peak", "entropy", "self_share", "same_position_share", "same_row_share", "other_share", "distinct_keys"]
     summary = [{f: getattr(s, f) for f in fields} for s in stats]
