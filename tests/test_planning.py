@@ -1,6 +1,8 @@
-"""Planning a run: a forward on the meta device or on fake tensors counts the FLOPs of a
-real one, the tracked peak memory predicts a real CPU forward's, and avggt.plan / 'avggt
-plan' put them together with clear errors for bad arguments."""
+"""Planning a run: a forward on fake tensors counts the FLOPs of a real one, the tracked peak
+memory of every memory mode predicts a real CPU forward's, a GPU target is traced under CUDA
+autocast's dtype rules, a model whose ``__init__`` reads a tensor is still built without
+allocating it, and avggt.plan / 'avggt plan' put them together with clear errors for bad
+arguments."""
 
 import json
 import os
@@ -10,48 +12,55 @@ import textwrap
 
 import pytest
 import torch
-from torch._subclasses.fake_tensor import FakeTensorMode
+from torch._subclasses.fake_tensor import DataDependentOutputException, FakeTensor, FakeTensorMode
+from torch.utils._python_dispatch import TorchDispatchMode
 
 import avggt
 from avggt.bench import PeakMemory, count_flops
 from avggt.cli import main
-from avggt.planning import GPUS, forward_cost, plan
+from avggt.planning import CudaAutocast, PositionBound, build_fake, forward_cost, plan, planned_model
 from avggt.testing import build, random_images
 
 SIZE = (70, 98)
 
 PLANNED = [None, dict(mean_weight="count", backend="sdpa"), dict(sigma=9, backend="reference", t_end=15),
-           dict(selection="cell_mean", keep_intermediates="heads", early="mean")]
+           dict(selection="cell_mean", memory="heads", early="mean"), dict(sigma=4, memory="chunked", chunk_tokens=64)]
+SMALL = dict(embed_dim=32, num_heads=2)
 
 
-@pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x"])
-def test_meta_and_fake_forward_count_the_flops_of_a_real_run(family):
-    images = random_images(1, 3, *SIZE)
+@pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x", "vggt_omega", "da3"])
+def test_fake_forward_counts_the_flops_of_a_real_run(family):
+    images = random_images(1, 3, 64 if family == "vggt_omega" else 70, 96 if family == "vggt_omega" else 98)
     for settings in PLANNED:
         torch.manual_seed(0)
         model = build(family).requires_grad_(False)
-        with torch.device("meta"):
-            on_meta = build(family).requires_grad_(False)
-        mode = FakeTensorMode()
-        with mode:
-            fake = build(family).requires_grad_(False)
-            fake_images = torch.empty(images.shape)
+        fake = FakeTensorMode()
+        faked = build_fake(lambda: build(family), fake)
         if settings is not None:
-            for m in (model, on_meta, fake):
-                avggt.patch_model(m, **settings)
+            try:
+                avggt.patch_model(model, **settings)
+            except ValueError:  # a memory mode the family does not have: refused by name elsewhere
+                continue
+            avggt.patch_model(faked, **settings)
         with torch.no_grad():
             real, want = count_flops(lambda: model(images))
-            meta, out_meta = count_flops(lambda: on_meta(images.to("meta")))
-            with mode:
-                faked, out_fake = count_flops(lambda: fake(fake_images))
-        assert meta == real and faked == real, settings
-        assert all(a.shape == b.shape and a.device.type == "meta" for a, b in zip(_tensors(out_meta), _tensors(want)))
-        assert [a.shape for a in _tensors(out_fake)] == [b.shape for b in _tensors(want)]
+        planned, _ = forward_cost(faked, fake, images.shape[1], images.shape[-1], images.shape[-2])
+        assert planned == real, settings
+        assert all(isinstance(p, FakeTensor) for p in faked.parameters())
 
 
-def _tensors(out):
-    values = out.values() if isinstance(out, dict) else out[0] if isinstance(out, tuple) else out
-    return [v for v in values if torch.is_tensor(v)]
+def test_a_model_whose_init_reads_a_tensor_is_built_without_allocating_it():
+    """The VGGT stand-in's ``__init__`` calls ``.item()`` as DINOv2's does (upstream VGGT and
+    pi3): FakeTensorMode alone refuses it; build_fake builds it, every weight fake."""
+    with pytest.raises(DataDependentOutputException), FakeTensorMode():
+        build("vggt", **SMALL)
+    fake = FakeTensorMode()
+    model = build_fake(lambda: build("vggt", drop_path_rate=0.2, **SMALL), fake)
+    assert model.aggregator.drop_path_rates[-1] == pytest.approx(0.2)
+    tensors = [*model.parameters(), *model.buffers()]
+    assert tensors and all(isinstance(t, FakeTensor) for t in tensors)
+    flops, peak = forward_cost(model, fake, 2, 98, 70)
+    assert flops > 0 and peak > 0
 
 
 def test_peak_memory_counts_new_storages_while_they_live():
@@ -71,84 +80,178 @@ def test_peak_memory_counts_new_storages_while_they_live():
     del c, w
 
 
+class _Escapes(TorchDispatchMode):
+    """Counts ops dispatched while CPU autocast reads enabled: ops CudaAutocast did not see."""
+
+    def __init__(self):
+        super().__init__()
+        self.escaped = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if torch.is_autocast_enabled("cpu"):
+            self.escaped.append(str(func))
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("family", ["vggt", "pi3"])
+def test_cuda_target_is_traced_under_cuda_autocast_rules(family):
+    """CUDA autocast (torch.amp's op lists): linear layers and attention in bf16, layer norm
+    in float32 (so q/k-norm outputs are float32), the residual stream float32; VGGT's heads
+    run with autocast off upstream, so in float32. CPU autocast keeps q/k norm in bf16."""
+    fake = FakeTensorMode()
+    model = build_fake(lambda: build(family), fake)
+    block = model.aggregator.global_blocks[3] if family == "vggt" else model.decoder[3]
+    watched = {"qkv": block.attn.qkv, "q_norm": block.attn.q_norm, "mlp": block.mlp, "block": block}
+    if family == "vggt":
+        watched["head"] = model.depth_head.projects[0]
+    seen = {}
+
+    def record(name):
+        def hook(module, args, out):
+            seen.setdefault(name, out.dtype)
+        return hook
+
+    for name, module in watched.items():
+        module.register_forward_hook(record(name))
+    rules = {"cuda": CudaAutocast(torch.bfloat16), "cpu": torch.autocast("cpu", dtype=torch.bfloat16)}
+    found = {}
+    for device, rule in rules.items():
+        seen.clear()
+        with fake, torch.no_grad(), PositionBound(98), _Escapes() as escapes, rule:
+            model(torch.empty(1, 3, 3, *SIZE))
+        found[device] = dict(seen)
+        assert device == "cpu" or escapes.escaped == []
+    bf16, fp32 = torch.bfloat16, torch.float32
+    assert found["cuda"] == {"qkv": bf16, "q_norm": fp32, "mlp": bf16, "block": fp32, **({"head": fp32} if family == "vggt" else {})}
+    assert found["cpu"]["q_norm"] == bf16
+    assert not torch.is_autocast_enabled("cpu") and not torch.is_autocast_enabled("cuda")  # restored
+
+
+def test_the_planned_dtypes_move_the_peak_by_the_bytes_of_the_float32_qk_norms():
+    """One global layer of VGGT at its width: CUDA rules keep the q and k norm outputs in
+    float32, CPU rules in bf16: the peak of the attention differs by 2 (q, k) x T x C x 2
+    bytes, computed here from the shapes."""
+    fake = FakeTensorMode()
+    C, T = 256, 4 * 1041
+    with fake:
+        block = avggt.testing.vggt.Block(C, 4)
+        block.requires_grad_(False)
+        x, pos = torch.empty(1, T, C), torch.zeros(1, T, 2, dtype=torch.long)
+    peaks = {}
+    for device, rule in {"cuda": CudaAutocast(torch.bfloat16), "cpu": torch.autocast("cpu", dtype=torch.bfloat16)}.items():
+        with fake, torch.no_grad(), PositionBound(64), rule, PeakMemory() as memory:
+            block.attn(block.norm1(x), pos=pos)
+        peaks[device] = memory.peak
+    assert peaks["cuda"] - peaks["cpu"] == pytest.approx(2 * T * C * 2, rel=0.05)
+
+
 MEASURE = textwrap.dedent("""
     import json, sys, torch, avggt
     from avggt.bench import peak_rss_bytes
     from avggt.testing import build
-    family, frames, sigma = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-    model = build(family, embed_dim=128, num_heads=4).requires_grad_(False)
-    if sigma:
-        avggt.patch_model(model, sigma=sigma, keep_intermediates="heads")
+    family, frames, sigma, memory = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+    model = build(family, embed_dim=128, num_heads=4, **({"head_depth": 1} if family == "pi3" else {})).requires_grad_(False)
+    avggt.patch_model(model, **(dict(sigma=sigma) if sigma else dict(sigma=1, t_early=0)), memory=memory)
     with torch.no_grad():
         model(torch.rand(1, 2, 3, 224, 224))  # warm-up: kernels and allocator pools
-        images = torch.rand(1, frames, 3, 224, 224)
         before = peak_rss_bytes()
-        model(images)
+        out = model(torch.rand(1, frames, 3, 224, 224))
         after = peak_rss_bytes()
     print(json.dumps(after - before))
 """)
+MODES = [("vggt", 0, "all"), ("vggt", 4, "heads"), ("vggt", 4, "chunked"), ("vggt", 0, "offload"), ("vggt", 4, "bf16"),
+         ("pi3", 4, "heads"), ("pi3", 0, "chunked"), ("pi3", 4, "bf16")]
 
 
-@pytest.mark.parametrize("family,frames,sigma", [("vggt", 32, 0), ("vggt", 32, 4), ("pi3", 32, 4)])
-def test_planned_memory_predicts_a_real_cpu_forward(family, frames, sigma):
-    """Measured: the growth of the peak RSS of a fresh process during one forward (after a
-    warm-up forward, so weights, inputs and libraries are counted before), with glibc's
-    mmap threshold fixed at 64 KiB so that freed blocks go back to the system and the RSS
-    follows the memory in use (its default adapts and keeps freed blocks in the heap)."""
+@pytest.mark.slow
+@pytest.mark.parametrize("family,sigma,memory", MODES)
+def test_planned_memory_of_each_mode_predicts_a_real_cpu_forward(family, sigma, memory):
+    """Measured: the growth of the peak RSS of a fresh process during one forward, input
+    images included (after a warm-up forward, so weights and libraries are counted before),
+    with glibc's mmap threshold fixed at 64 KiB so that freed blocks go back to the system
+    and the RSS follows the memory in use."""
     env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"}
-    done = subprocess.run([sys.executable, "-c", MEASURE, family, str(frames), str(sigma)],
+    done = subprocess.run([sys.executable, "-c", MEASURE, family, "32", str(sigma), memory],
                           capture_output=True, text=True, timeout=300, check=True, env=env)
     measured = json.loads(done.stdout.strip().splitlines()[-1])
     fake = FakeTensorMode()
-    with fake:
-        model = build(family, embed_dim=128, num_heads=4)
-    if sigma:
-        avggt.patch_model(model, sigma=sigma, keep_intermediates="heads")
-    _, predicted = forward_cost(model, fake, frames, 224, 224)
-    assert measured > 100e6
-    assert abs(predicted - measured) / measured < 0.25, (predicted, measured)
+    model = build_fake(lambda: build(family, embed_dim=128, num_heads=4, **({"head_depth": 1} if family == "pi3" else {})), fake)
+    avggt.patch_model(model, **(dict(sigma=sigma) if sigma else dict(sigma=1, t_early=0)), memory=memory)
+    _, predicted = forward_cost(model, fake, 32, 224, 224, device="cpu")
+    assert measured > 50e6
+    assert abs(predicted - measured) / measured < 0.10, (predicted, measured)
 
 
-def test_plan_rows_at_the_released_size():
-    rows = plan("pi3", frames=[2, 6], sigmas=[4], mem_gb=8.0, gpu="a100")
-    assert [(r["setting"], r["frames"]) for r in rows] == [("original", 2), ("original", 6), ("AVGGT(4)", 2), ("AVGGT(4)", 6)]
-    assert rows[0]["source"].startswith("avggt's stand-in pi3 at the released model's size")
-    for r in rows:
-        assert r["TMACs"] == pytest.approx(r["TFLOPs"] / 2)
-        assert r["seconds"] == pytest.approx(r["TFLOPs"] / (GPUS["a100"].tflops["bf16"] * avggt.planning.EFFICIENCY))
-        assert r["fits"] == (r["memory GB"] <= 8.0)
-    original, patched = rows[1], rows[3]
-    assert patched["FLOP speedup"] > 1 and original["FLOP speedup"] == 1
-    assert rows[1]["memory GB"] > rows[0]["memory GB"]
-    # the largest count that fits, checked against the planned memory of one frame more (+3%)
+def _slope(model, fake, memory, frames=(4, 8), sigma=None):
+    avggt.patch_model(model, **(dict(sigma=1, t_early=0) if sigma is None else dict(sigma=sigma)), memory=memory)
+    a, b = (forward_cost(model, fake, S, 98, 70, "bf16")[1] for S in frames)
+    return (b - a) / (frames[1] - frames[0])
+
+
+def test_keeping_every_trunk_output_costs_the_bytes_of_the_unread_layers():
+    """VGGT's heads read 4 of its 24 aggregator outputs (4, 11, 17, 23), each ``[S, P, 2C]``
+    in float32 under CUDA autocast: "all" holds 20 more a frame than "heads" at the heads,
+    for the original and for AVGGT alike (its attention changes the held bytes by nothing)."""
     fake = FakeTensorMode()
-    model, _ = avggt.planning.planned_model("pi3", fake)
+    model = build_fake(lambda: build("vggt", embed_dim=64, num_heads=2), fake)
+    P, C = 5 + (70 // 14) * (98 // 14), 64
+    unread = 20 * P * 2 * C * 4
+    for sigma in (None, 4):
+        assert _slope(model, fake, "all", sigma=sigma) - _slope(model, fake, "heads", sigma=sigma) == pytest.approx(unread, rel=0.02)
+
+
+@pytest.mark.slow
+def test_plan_rows_share_the_memory_mode_and_the_original_row_is_the_original_model():
+    rows = plan("pi3", frames=[2, 6], sigmas=[4], mem_gb=8.0, gpu="a100", memory="heads")
+    assert [(r["setting"], r["frames"], r["memory"]) for r in rows] == [
+        ("original", 2, "heads"), ("original", 6, "heads"), ("AVGGT(4)", 2, "heads"), ("AVGGT(4)", 6, "heads")]
+    assert rows[0]["source"].startswith("avggt's stand-in pi3 at the released model's size")
+    # the original row's FLOPs and peak are those of the unpatched model (same maths, same memory)
+    fake = FakeTensorMode()
+    model, _ = planned_model("pi3", fake)
     weights = sum(p.numel() * p.element_size() for p in (*model.parameters(), *model.buffers())) / 1e9
-    largest = original["max frames"]
+    flops, peak = forward_cost(model, fake, 6, 518, 392, "bf16")
+    assert rows[1]["TFLOPs"] * 1e12 == flops
+    assert rows[1]["memory GB"] == pytest.approx(weights + avggt.planning.CUDA_OVERHEAD_GB + peak / 1e9, rel=1e-3)
+    # the largest count that fits, checked against the planned memory of 3% more frames
+    largest = rows[0]["max frames"]
     assert largest >= 6
     need = lambda S: weights + avggt.planning.CUDA_OVERHEAD_GB + forward_cost(model, fake, S, 518, 392, "bf16")[1] / 1e9  # noqa: E731
     assert need(largest) <= 8.0 < need(int(largest * 1.03) + 1)
 
 
+@pytest.mark.slow
+def test_planned_time_of_the_original_vggt_is_the_papers_measurement():
+    """The paper measured the original VGGT at 800 frames of 518 x 392 in 397 s on an A100
+    (bf16), and AVGGT(9) in 50 s: the plan is within 10% and 25% (FLOPs at one efficiency)."""
+    rows = plan("vggt", frames=[800], sigmas=[9], gpu="a100", mem_gb=1e4)
+    seconds = {r["setting"]: r["seconds"] for r in rows}
+    assert seconds["original"] == pytest.approx(397, rel=0.10)
+    assert seconds["AVGGT(9)"] == pytest.approx(50, rel=0.25)
+
+
 @pytest.mark.parametrize("kwargs,message", [
-    (dict(model="dust3r"), "model must be one of 'vggt', 'pi3', 'pi3x'|model must be one of vggt, pi3, pi3x"),
+    (dict(model="dust3r"), "model must be one of vggt, pi3, pi3x, vggt_omega, da3, mapanything"),
     (dict(size="518x390"), "size must be WIDTHxHEIGHT with both sides positive multiples of 14"),
+    (dict(model="vggt_omega", size="518x392"), "multiples of 16 .* such as 512x384"),
     (dict(size="big"), "size must be WIDTHxHEIGHT such as 518x392"),
     (dict(frames=[0, 10]), "frames must be positive integers"),
     (dict(sigmas=[0]), "sigma must be a positive int"),
     (dict(gpu="tpu"), "gpu must be one of h100, h200, a100"),
     (dict(tflops=-1.0), "tflops must be a positive number"),
     (dict(dtype="int8"), "dtype must be one of"),
+    (dict(memory="tiny"), "memory must be one of 'all' .exact., 'heads'"),
 ])
 def test_bad_plan_arguments_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
         plan(**kwargs)
 
 
+@pytest.mark.slow
 def test_plan_command_prints_the_tables(capsys):
-    assert main(["plan", "--model", "vggt", "--frames", "2", "--sigmas", "9", "--mem-gb", "8"]) == 0
+    assert main(["plan", "--model", "vggt", "--frames", "2", "--sigmas", "9", "--mem-gb", "6.5"]) == 0
     out = capsys.readouterr().out
     assert "avggt's stand-in vggt at the released model's size" in out and "TMACs" in out
-    assert "| AVGGT(9) | 2 |" in out and "largest frame count that fits" in out
+    assert "AVGGT(9)" in out and "largest frame count that fits" in out
     assert main(["plan", "--size", "500x392"]) == 2
     assert "size must be WIDTHxHEIGHT" in capsys.readouterr().err

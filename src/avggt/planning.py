@@ -2,27 +2,38 @@
 
 The model runs one forward per setting on fake tensors (``FakeTensorMode``): every shape,
 FLOP and allocation is that of a real run, but no weight or activation is allocated, so
-VGGT-1B at 5,000 frames is planned in a second on a laptop. FLOPs come from
+VGGT-1B at 5,000 frames is planned in seconds on a laptop. FLOPs come from
 ``FlopCounterMode``; memory from :class:`avggt.bench.PeakMemory` (the weights, plus the
-most activation bytes alive at once, plus a fixed allowance for the CUDA context); time
-from the FLOPs at a fraction of the card's peak throughput.
+most bytes alive at once during the forward, input images and outputs included, plus a
+fixed allowance for the CUDA context); time from the FLOPs at a fraction of the card's
+peak throughput. Every row, the original model's included, is planned with the same
+memory mode (the original as ``patch_model(sigma=1, t_early=0)``, the same maths), and a
+GPU target is traced under CUDA autocast's dtype rules (:class:`CudaAutocast`), which this
+CPU-only build of torch can only emulate.
 """
 
 from __future__ import annotations
 
 import contextlib
+import warnings
+import weakref
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable
 
 import torch
 from torch import nn
 from torch._subclasses.fake_tensor import FakeTensorMode
+from torch.overrides import TorchFunctionMode
+from torch.utils._device import _device_constructors
+from torch.utils._pytree import tree_leaves, tree_map
 from torch.utils.flop_counter import FlopCounterMode
 
+from .adapters import detect
 from .bench import PeakMemory
 from .config import sigma_to_strides
-from .inference import DTYPES
-from .patch import patch_model
+from .inference import DTYPES, model_inputs
+from .memory import MEMORY_MODES, check_memory
+from .patch import patch_model, unpatch_model
 
 
 @dataclass(frozen=True)
@@ -46,43 +57,102 @@ GPUS = {
 EFFICIENCY = 0.56
 CUDA_OVERHEAD_GB = 1.0  # CUDA context, cuBLAS / cuDNN workspaces and allocator slack
 
-# The stand-ins at the released models' sizes: VGGT-1B (DINOv2 ViT-L encoder, 24 + 24 blocks
-# of 1024 wide, 16 heads) and pi3 / Pi3X (the same encoder, 36 decoder blocks of 1024, and
-# three head decoders of 5 blocks).
-STAND_IN_SIZES = {
-    "vggt": dict(embed_dim=1024, num_heads=16, encoder_depth=24),
+# The stand-ins at the released models' sizes. VGGT-1B: DINOv2 ViT-L encoder, 24 + 24
+# blocks of 1024 wide, 16 heads, DPT heads of 256 features, a 4-block camera trunk. pi3 /
+# Pi3X: the same encoder, 36 decoder blocks of 1024, three head decoders of 5 blocks.
+# VGGT-Omega: 24 + 24 blocks of 1024 (its encoder is a conv patch embedding here). DA3:
+# DA3-Large (its configs/da3-large.yaml: ViT-L, out_layers 11, 15, 19, 23, alt_start 8).
+# MapAnything V1.1: a 16-layer trunk of 1024 wide, heads read layers 7 and 11.
+STAND_IN_SIZES: dict[str, dict[str, Any]] = {
+    "vggt": dict(embed_dim=1024, num_heads=16, encoder_depth=24, head_features=256,
+                 head_channels=(256, 512, 1024, 1024), head_hidden=32, camera_depth=4, camera_heads=16),
     "pi3": dict(embed_dim=1024, num_heads=16, enc_depth=24, head_depth=5),
     "pi3x": dict(embed_dim=1024, num_heads=16, enc_depth=24, head_depth=5),
+    "vggt_omega": dict(embed_dim=1024, num_heads=16),
+    "da3": dict(embed_dim=1024, depth=24, num_heads=16, alt_start=8, out_layers=(11, 15, 19, 23)),
+    "mapanything": dict(dim=1024, depth=16, num_heads=16, indices=(7, 11)),
 }
+STAND_IN_HEADS = {
+    "vggt": "DPT heads and a camera head of upstream's structure and size",
+    "pi3": "pi3's point / confidence / camera decoders with linear heads",
+    "pi3x": "pi3's point / confidence / camera decoders with linear heads",
+    "vggt_omega": "a conv patch embedding and linear heads",
+    "da3": "a linear head in place of its DualDPT head",
+    "mapanything": "a conv patch encoder and a linear head in place of DINOv2 and its DPT head",
+}
+PATCH_SIZES = {"vggt_omega": 16}  # 14 for the others
 
 
-def parse_size(size: str | tuple[int, int]) -> tuple[int, int]:
-    """``"518x392"`` (width x height) or ``(width, height)`` -> ``(width, height)``, both multiples of 14."""
+def parse_size(size: str | tuple[int, int], patch: int = 14) -> tuple[int, int]:
+    """``"518x392"`` (width x height) or ``(width, height)`` -> ``(width, height)``, both multiples of ``patch``."""
     try:
         width, height = (int(v) for v in (size.lower().split("x") if isinstance(size, str) else size))
     except (ValueError, TypeError):
         raise ValueError(f"size must be WIDTHxHEIGHT such as 518x392; got {size!r}") from None
-    if width <= 0 or height <= 0 or width % 14 or height % 14:
-        raise ValueError(f"size must be WIDTHxHEIGHT with both sides positive multiples of 14 (the patch size), such as 518x392; got {size!r}")
+    if width <= 0 or height <= 0 or width % patch or height % patch:
+        raise ValueError(f"size must be WIDTHxHEIGHT with both sides positive multiples of {patch} (the patch size), "
+                         f"such as {518 // patch * patch}x{392 // patch * patch}; got {size!r}")
     return width, height
+
+
+class _SmallReal(TorchFunctionMode):
+    """While a model is built: tensor factories without a device make large tensors on the
+    meta device and small ones (at most ``SMALL`` elements) for real on the CPU, so an
+    ``__init__`` that reads a number from a tensor (DINOv2's ``torch.linspace(...).item()``,
+    which ``FakeTensorMode`` refuses as data-dependent) runs, and no weight is allocated."""
+
+    SMALL = 4096
+    _factories = _device_constructors()
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func in self._factories and kwargs.get("device") is None:
+            out = func(*args, **{**kwargs, "device": "meta"})
+            return func(*args, **kwargs) if out.numel() <= self.SMALL else out
+        return func(*args, **kwargs)
+
+
+def build_fake(make: Callable[[], nn.Module], fake: FakeTensorMode) -> nn.Module:
+    """``make()`` with every parameter, buffer and tensor attribute a fake CPU tensor of
+    ``fake`` (built under :class:`_SmallReal`, then converted), in eval mode, no grad."""
+    with _SmallReal():
+        model = make()
+
+    def convert(t: torch.Tensor) -> torch.Tensor:
+        if t.device.type == "meta":
+            with fake:
+                return torch.empty_strided(t.shape, t.stride(), dtype=t.dtype)
+        return fake.from_tensor(t)
+
+    for module in model.modules():
+        for name, value in list(vars(module).items()):
+            if isinstance(value, torch.Tensor) and not isinstance(value, nn.Parameter):
+                setattr(module, name, convert(value))
+        for name, param in list(module._parameters.items()):
+            if param is not None:
+                module._parameters[name] = nn.Parameter(convert(param.detach()), requires_grad=False)
+        for name, buf in list(module._buffers.items()):
+            if buf is not None:
+                module._buffers[name] = convert(buf)
+    return model.eval().requires_grad_(False)
 
 
 def planned_model(family: str, fake: FakeTensorMode) -> tuple[nn.Module, str]:
     """The installed upstream class of ``family`` built on fake tensors, else the stand-in at
     the released model's size; and a sentence saying which."""
     from . import testing
-    from .io import model_class
+    from .io import _construct, model_class
 
     try:
         cls = model_class(family)
-        with fake:
-            return cls().eval(), f"upstream {cls.__module__}.{cls.__name__}"
     except ImportError as err:
         why = str(err).split(";")[0]
-    with fake:
-        model = testing.build(family, **STAND_IN_SIZES[family])
-    heads = "pi3's head decoders with linear heads" if family != "vggt" else "linear heads in place of the DPT and camera heads"
-    return model, f"avggt's stand-in {family} at the released model's size ({why}): encoder and trunk as upstream's, {heads}"
+    else:
+        if family != "mapanything":  # built from its hub configuration only
+            return build_fake(lambda: _construct(family, cls, None), fake), f"upstream {cls.__module__}.{cls.__name__}, built on fake tensors"
+        why = "upstream MapAnything is built from its hub configuration"
+    model = build_fake(lambda: testing.build(family, **STAND_IN_SIZES[family]), fake)
+    return model, f"avggt's stand-in {family} at the released model's size ({why}): encoder and trunk as upstream's, {STAND_IN_HEADS[family]}"
 
 
 def _target(gpu: str | None, tflops: float | None, mem_gb: float | None, dtype: str) -> tuple[str, float, float]:
@@ -96,15 +166,141 @@ def _target(gpu: str | None, tflops: float | None, mem_gb: float | None, dtype: 
     return label, card.tflops[dtype] if tflops is None else tflops, card.memory_gb if mem_gb is None else mem_gb
 
 
-def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int, height: int, dtype: str = "fp32") -> tuple[int, int]:
-    """FLOPs and peak activation bytes of one forward of ``model`` (built under ``fake``) on
-    one scene of ``frames`` fake ``width x height`` images, under autocast for bf16 / fp16."""
-    autocast = torch.autocast("cpu", dtype=DTYPES[dtype]) if dtype != "fp32" else contextlib.nullcontext()
-    with fake:
-        images = torch.empty(1, frames, 3, height, width)
-        with torch.no_grad(), autocast, FlopCounterMode(display=False) as flops, PeakMemory() as memory:
-            model(images)
-    return flops.get_total_flops(), memory.peak
+# CUDA autocast's op lists (torch.amp's "CUDA Ops that can autocast to float16 / float32",
+# and the ops that promote to the widest input type), by function name.
+_CUDA_LOWER = frozenset(
+    "conv1d conv2d conv3d conv_transpose1d conv_transpose2d conv_transpose3d convolution _convolution conv_tbc prelu "
+    "addmm addmv addr matmul __matmul__ __rmatmul__ einsum mm mv linear addbmm baddbmm bmm chain_matmul multi_dot "
+    "linalg_multi_dot linalg_vecdot scaled_dot_product_attention".split())
+_CUDA_FP32 = frozenset(
+    "acos asin cosh erfinv exp expm1 log log10 log1p log2 reciprocal rsqrt sinh tan pow __pow__ __rpow__ __rdiv__ "
+    "__rtruediv__ softplus layer_norm group_norm rms_norm norm normalize frobenius_norm nuclear_norm cosine_similarity "
+    "poisson_nll_loss cosine_embedding_loss nll_loss hinge_embedding_loss kl_div l1_loss smooth_l1_loss huber_loss "
+    "mse_loss margin_ranking_loss multilabel_margin_loss soft_margin_loss triplet_margin_loss multi_margin_loss "
+    "binary_cross_entropy_with_logits cross_entropy dist pdist cdist renorm logsumexp softmax log_softmax softmin "
+    "cumprod cumsum prod sum".split())
+_CUDA_PROMOTE = frozenset("addcdiv addcmul atan2 bilinear cross dot vdot grid_sample tensordot index_put scatter_add cat stack index_copy".split())
+
+
+class CudaAutocast(TorchFunctionMode):
+    """``torch.autocast("cuda", dtype)``'s dtype rules on CPU tensors (fake ones included),
+    for a build of torch without CUDA, where ``torch.autocast("cuda")`` switches itself off:
+    matrix products, convolutions and attention in ``dtype``; layer / group norms, softmax,
+    sums, exp / log and the losses in float32; the residual stream stays what the model
+    makes it (float32 when a ``dtype`` branch is added to it). Each torch call is cast here
+    and then run with CPU autocast off (CPU autocast has other lists: it keeps layer_norm
+    and softmax in ``dtype``). Both devices' autocast flags read "enabled" between calls,
+    so code that checks them (avggt's kernels cast q/k/v) sees what it would see on CUDA,
+    and a region that disables either (upstream heads run in ``autocast("cuda",
+    enabled=False)``) turns the rules off, as on CUDA. Ops called with ``dtype=`` and
+    float64 tensors are left alone, as CUDA autocast leaves them."""
+
+    _DEVICES = ("cuda", "cpu")
+
+    def __init__(self, dtype: torch.dtype = torch.bfloat16) -> None:
+        super().__init__()
+        self.dtype = dtype
+
+    def __enter__(self):
+        self._saved = [(d, torch.is_autocast_enabled(d), torch.get_autocast_dtype(d)) for d in self._DEVICES]
+        for d in self._DEVICES:
+            torch.set_autocast_enabled(d, True)
+            torch.set_autocast_dtype(d, self.dtype)
+        return super().__enter__()
+
+    def __exit__(self, *exc):
+        super().__exit__(*exc)
+        for d, enabled, dtype in self._saved:
+            torch.set_autocast_enabled(d, enabled)
+            torch.set_autocast_dtype(d, dtype)
+
+    def _cast(self, name: str, args: tuple, kwargs: dict) -> tuple[tuple, dict]:
+        leaves = [t for t in tree_leaves((args, kwargs)) if isinstance(t, torch.Tensor) and t.is_floating_point() and t.dtype != torch.float64]
+        if name in _CUDA_LOWER:
+            target = self.dtype
+        elif name in _CUDA_FP32:
+            target = torch.float32
+        else:
+            if not leaves:
+                return args, kwargs
+            target = leaves[0].dtype
+            for t in leaves[1:]:
+                target = torch.promote_types(target, t.dtype)
+
+        def cast(x: Any) -> Any:
+            if isinstance(x, torch.Tensor) and x.is_floating_point() and x.dtype not in (torch.float64, target):
+                return x.to(target)
+            return x
+
+        return tree_map(cast, args), tree_map(cast, kwargs)
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        name = getattr(func, "__name__", "")
+        active = torch.is_autocast_enabled("cuda") and torch.is_autocast_enabled("cpu")
+        if active and kwargs.get("dtype") is None and name in _CUDA_LOWER | _CUDA_FP32 | _CUDA_PROMOTE:
+            args, kwargs = self._cast(name, args, kwargs)
+        cpu = torch.is_autocast_enabled("cpu")
+        torch.set_autocast_enabled("cpu", False)
+        try:
+            return func(*args, **kwargs)
+        finally:
+            torch.set_autocast_enabled("cpu", cpu)
+
+
+def autocast_rules(device: str, dtype: str) -> contextlib.AbstractContextManager:
+    """The autocast a run on ``device`` ("cuda" or "cpu") in ``dtype`` traces under."""
+    if dtype == "fp32":
+        return contextlib.nullcontext()
+    if device == "cuda":
+        return CudaAutocast(DTYPES[dtype])
+    if device == "cpu":
+        return torch.autocast("cpu", dtype=DTYPES[dtype])
+    raise ValueError(f"device must be 'cuda' or 'cpu'; got {device!r}")
+
+
+class PositionBound(TorchFunctionMode):
+    """Fake tensors hold no values, so ``int(positions.max())`` (how upstream's RoPE, and the
+    stand-ins' mirror of it, size their cos / sin table) cannot be read. Here the maximum
+    of an integer tensor reads as ``bound`` (the image's larger side in pixels, above any
+    patch position): a table at least as long as the real one, a few kilobytes. Any other
+    data-dependent read still raises."""
+
+    def __init__(self, bound: int) -> None:
+        super().__init__()
+        self.bound = bound
+        self._maxima: dict[int, weakref.ref] = {}  # by id: a WeakSet would compare tensors by value
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func in (torch.Tensor.__int__, torch.Tensor.__index__, torch.Tensor.item):
+            seen = self._maxima.get(id(args[0]))
+            if seen is not None and seen() is args[0]:
+                return self.bound
+        out = func(*args, **kwargs)
+        if func in (torch.Tensor.max, torch.max) and len(args) == 1 and not kwargs and not args[0].is_floating_point():
+            self._maxima[id(out)] = weakref.ref(out)
+        return out
+
+
+def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int, height: int, dtype: str = "fp32",
+                 device: str = "cuda", flops: bool = True) -> tuple[int, int]:
+    """FLOPs and peak bytes of one forward of ``model`` (built under ``fake``) on one scene of
+    ``frames`` fake ``width x height`` images, under the autocast rules of ``device`` for
+    bf16 / fp16. The peak counts what is alive at once from the input images on: images,
+    activations, what the heads read and the outputs (weights are not counted here).
+    ``flops=False`` skips the FLOP counter (0 FLOPs; about a third faster)."""
+    family = detect(model).family_of()
+    with fake, warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*CUDA is not available.*")
+        warnings.filterwarnings("ignore", message=".*torch.cuda.amp.autocast.*deprecated.*", category=FutureWarning)
+        counter = FlopCounterMode(display=False) if flops else contextlib.nullcontext()
+        with torch.no_grad(), PositionBound(max(width, height)), counter, PeakMemory() as memory:
+            args = model_inputs(family, torch.empty(frames, 3, height, width))
+            with autocast_rules(device, dtype):
+                out = model(*args)
+            del out, args
+    return counter.get_total_flops() if flops else 0, memory.peak
 
 
 def plan(
@@ -117,15 +313,16 @@ def plan(
     tflops: float | None = None,
     mem_gb: float | None = None,
     efficiency: float = EFFICIENCY,
-    keep_intermediates: str = "heads",
+    memory: str = "heads",
 ) -> list[dict[str, Any]]:
-    """One row per setting (the original model, then AVGGT(sigma) with the family's preset)
-    and frame count: FLOPs (``FlopCounterMode``'s count, and fvcore-style multiply-adds,
-    half of it), predicted peak memory, predicted time, whether it fits the card, and the
-    largest frame count that fits, to within 1% (a linear fit of the peak memory between
-    two planned frame counts, checked by planning around it). ``gpu`` names a card of :data:`GPUS`;
-    ``tflops`` / ``mem_gb`` override its throughput and memory. Weights stay in float32 and
-    ``dtype`` runs under autocast, as the upstream demos run."""
+    """One row per setting (the original model, then AVGGT(sigma) with the family's preset),
+    all with the memory mode ``memory`` (a name of :data:`MEMORY_MODES`), and frame count:
+    FLOPs (``FlopCounterMode``'s count, and fvcore-style multiply-adds, half of it),
+    predicted peak memory, predicted time, whether it fits the card, and the largest frame
+    count that fits, to within 1% (a linear fit of the peak memory between two planned frame
+    counts, checked by planning around it). ``gpu`` names a card of :data:`GPUS`; ``tflops``
+    / ``mem_gb`` override its throughput and memory. Weights stay in float32 and ``dtype``
+    runs under CUDA autocast's rules, as the upstream demos and ``avggt run`` run."""
     if model not in STAND_IN_SIZES:
         raise ValueError(f"model must be one of {', '.join(STAND_IN_SIZES)}; got {model!r}")
     frames = sorted(set(frames))
@@ -135,10 +332,11 @@ def plan(
         raise ValueError(f"dtype must be one of {', '.join(DTYPES)}; got {dtype!r}")
     if not 0 < efficiency <= 1:
         raise ValueError(f"efficiency must be in (0, 1]; got {efficiency!r}")
+    check_memory(memory)
     sigmas = list(sigmas)
     for sigma in sigmas:
         sigma_to_strides(sigma)
-    width, height = parse_size(size)
+    width, height = parse_size(size, PATCH_SIZES.get(model, 14))
     card, peak_tflops, memory_gb = _target(gpu, tflops, mem_gb, dtype)
 
     fake = FakeTensorMode()
@@ -146,25 +344,47 @@ def plan(
     weight_bytes = sum(t.numel() * t.element_size() for t in (*net.parameters(), *net.buffers()))
     fixed_gb = weight_bytes / 1e9 + CUDA_OVERHEAD_GB
 
-    settings: list[tuple[str, dict[str, Any] | None]] = [("original", None)]
-    settings += [(f"AVGGT({s})", dict(sigma=s, keep_intermediates=keep_intermediates)) for s in sigmas]
+    settings = [("original", dict(sigma=1, t_early=0))] + [(f"AVGGT({s})", dict(sigma=s)) for s in sigmas]
     rows = []
     for label, patch in settings:
-        if patch is not None:
-            patch_model(net, **patch)
+        patch_model(net, **patch, memory=memory)
         found = {S: forward_cost(net, fake, S, width, height, dtype) for S in frames}
-        memory = {S: fixed_gb + peak / 1e9 for S, (_, peak) in found.items()}
-        largest = _largest_fitting(lambda S: fixed_gb + forward_cost(net, fake, S, width, height, dtype)[1] / 1e9, memory, memory_gb)
+        planned = {S: fixed_gb + peak / 1e9 for S, (_, peak) in found.items()}
+        largest = _largest_fitting(lambda S: fixed_gb + forward_cost(net, fake, S, width, height, dtype, flops=False)[1] / 1e9,
+                                   planned, memory_gb)
         for S, (flops, _) in found.items():
             rows.append({
-                "model": model, "setting": label, "frames": S, "TFLOPs": flops / 1e12, "TMACs": flops / 2e12,
-                "memory GB": memory[S], "seconds": flops / (peak_tflops * 1e12 * efficiency),
-                "fits": memory[S] <= memory_gb, "max frames": largest, "gpu": card, "source": source,
+                "model": model, "setting": label, "memory": memory, "exact": MEMORY_MODES[memory], "frames": S,
+                "TFLOPs": flops / 1e12, "TMACs": flops / 2e12, "memory GB": planned[S],
+                "seconds": flops / (peak_tflops * 1e12 * efficiency), "fits": planned[S] <= memory_gb,
+                "max frames": largest, "gpu": card, "source": source,
             })
+    unpatch_model(net)
     originals = {r["frames"]: r["TFLOPs"] for r in rows if r["setting"] == "original"}
     for r in rows:
         r["FLOP speedup"] = originals[r["frames"]] / r["TFLOPs"]
     return rows
+
+
+def frames_that_fit(
+    model: str, budgets_gb: Iterable[float], sigma: Any = None, memory: str = "heads", size: str | tuple[int, int] = "518x392",
+    dtype: str = "bf16", probe: tuple[int, int] = (32, 96),
+) -> tuple[dict[float, int], float, str]:
+    """For a table of many cards: the frame count of ``model`` (the original with
+    ``sigma=None``, else AVGGT(sigma)) under ``memory`` whose planned memory reaches each of
+    ``budgets_gb``, from the straight line through the planned memory at the two ``probe``
+    counts (memory is linear in frames: attention is, and the chunked pieces are a fixed
+    number of frames or tokens; :func:`plan` checks its largest count by planning it); the
+    slope in MB a frame; the model's source sentence."""
+    check_memory(memory)
+    width, height = parse_size(size, PATCH_SIZES.get(model, 14))
+    fake = FakeTensorMode()
+    net, source = planned_model(model, fake)
+    fixed_gb = sum(t.numel() * t.element_size() for t in (*net.parameters(), *net.buffers())) / 1e9 + CUDA_OVERHEAD_GB
+    patch_model(net, **(dict(sigma=1, t_early=0) if sigma is None else dict(sigma=sigma)), memory=memory)
+    a, b = (fixed_gb + forward_cost(net, fake, S, width, height, dtype, flops=False)[1] / 1e9 for S in probe)
+    slope = (b - a) / (probe[1] - probe[0])
+    return {g: max(0, int(probe[1] + (g - b) / slope)) for g in budgets_gb}, slope * 1e3, source
 
 
 def _largest_fitting(memory_at: Callable[[int], float], planned: dict[int, float], budget_gb: float) -> int:

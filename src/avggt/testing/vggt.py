@@ -1,9 +1,10 @@
 """A small VGGT written from scratch: the module tree and forward semantics of upstream's
-``Aggregator`` / ``Block`` / ``Attention`` / ``VGGT``, with light stand-in heads."""
+``Aggregator`` / ``Block`` / ``Attention`` / ``VGGT``, with a camera head and DPT heads of upstream's structure and cost."""
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from .layers import EncoderBlock, PatchEmbed, PatchEncoder, PositionGetter, RoPE2D, RopeAttention, RopeBlock, special_positions
@@ -38,7 +39,12 @@ def _per_frame(token: torch.Tensor, B: int, S: int) -> torch.Tensor:
 
 
 class Aggregator(nn.Module):
-    """Alternating frame / global attention over ``[B, S, 3, H, W]`` images."""
+    """Alternating frame / global attention over ``[B, S, 3, H, W]`` images.
+
+    ``__init__`` takes one Python number per block from a tensor (``drop_path_rates``, via
+    ``.item()``) as DINOv2's does in upstream's encoder: a data-dependent step that
+    ``FakeTensorMode`` cannot run, so the planner's way of building a model without
+    allocating it is tested on this stand-in (the rates are unused in eval)."""
 
     def __init__(
         self,
@@ -53,8 +59,10 @@ class Aggregator(nn.Module):
         rope_freq: float = 100.0,
         init_values: float = 0.01,
         encoder_depth: int = 0,
+        drop_path_rate: float = 0.0,
     ) -> None:
         super().__init__()
+        self.drop_path_rates = [x.item() for x in torch.linspace(0, drop_path_rate, depth)]
         # Upstream embeds with DINOv2 ViT-L; a conv alone by default, ``encoder_depth`` blocks for planning.
         self.patch_embed = PatchEncoder(patch_size, embed_dim, num_heads, encoder_depth) if encoder_depth else PatchEmbed(patch_size, embed_dim)
         self.rope = RoPE2D(rope_freq)
@@ -104,48 +112,134 @@ class Aggregator(nn.Module):
 
 class CameraHead(nn.Module):
     """Pose encoding (9 numbers a frame) from the camera tokens of the last layer, which
-    attend to each other across frames first, as in upstream's camera head trunk."""
+    attend to each other across frames first, as in upstream's camera head trunk (4 blocks
+    of the trunk's output width in the released model)."""
 
-    def __init__(self, dim_in: int, num_heads: int = 2) -> None:
+    def __init__(self, dim_in: int, num_heads: int = 2, depth: int = 1) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(dim_in)
-        self.trunk = EncoderBlock(dim_in, num_heads)
+        self.trunk = nn.Sequential(*[EncoderBlock(dim_in, num_heads) for _ in range(depth)])
         self.fc = nn.Linear(dim_in, 9)
 
     def forward(self, tokens_list: list[torch.Tensor]) -> list[torch.Tensor]:
         return [self.fc(self.trunk(self.norm(tokens_list[-1][:, :, 0])))]
 
 
-class DenseHead(nn.Module):
-    """Per-pixel maps from the patch tokens of layers 4, 11, 17, 23: values and a confidence."""
+def _uv_embedding(channels: int, h: int, w: int, like: torch.Tensor) -> torch.Tensor:
+    """``[channels, h, w]``: sines and cosines of the pixel grid (x then y) at a few
+    frequencies, added to the head's feature maps as upstream's DPT does (``0.1`` of them)."""
+    ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=like.device), torch.linspace(-1, 1, w, device=like.device), indexing="ij")
+    freq = torch.arange(1, channels // 4 + 1, device=like.device, dtype=xs.dtype)
+    angles = torch.cat([xs[..., None] * freq, ys[..., None] * freq], dim=-1)
+    emb = torch.cat([angles.sin(), angles.cos()], dim=-1)
+    return 0.1 * F.pad(emb, (0, channels - emb.shape[-1])).permute(2, 0, 1).to(like.dtype)
 
-    def __init__(self, dim_in: int, output_dim: int, patch_size: int, activation: str) -> None:
+
+class ResidualConvUnit(nn.Module):
+    """``x + conv(relu(conv(relu(x))))`` with 3x3 convolutions."""
+
+    def __init__(self, features: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(features, features, 3, padding=1)
+        self.conv2 = nn.Conv2d(features, features, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv2(F.relu(self.conv1(F.relu(x))))
+
+
+class FusionBlock(nn.Module):
+    """DPT's feature fusion: add the refined skip map (if any), refine, upsample bilinearly
+    (to ``size``, or 2x), then a 1x1 convolution."""
+
+    def __init__(self, features: int, skip: bool = True) -> None:
+        super().__init__()
+        self.skip_unit = ResidualConvUnit(features) if skip else None
+        self.unit = ResidualConvUnit(features)
+        self.out_conv = nn.Conv2d(features, features, 1)
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor | None = None, size: tuple[int, int] | None = None) -> torch.Tensor:
+        if skip is not None:
+            x = x + self.skip_unit(skip)
+        x = self.unit(x)
+        x = F.interpolate(x, size=size, scale_factor=None if size else 2, mode="bilinear", align_corners=True)
+        return self.out_conv(x)
+
+
+class DenseHead(nn.Module):
+    """A DPT head with the structure and cost of upstream's: per read layer (the patch tokens
+    of aggregator outputs 4, 11, 17, 23) a layer norm and a 1x1 projection to
+    ``out_channels[i]``, resized to 4x, 2x, 1x and 1/2x the patch grid, a 3x3 convolution to
+    ``features``; four fusion blocks from the coarsest map up; a 3x3 convolution to
+    ``features // 2``, bilinear to the image size, 3x3 to ``hidden``, ReLU, 1x1 to
+    ``output_dim`` (values, then a confidence). Runs ``frames_chunk_size`` frames at a time,
+    as upstream's. The released model: ``features=256, out_channels=(256, 512, 1024, 1024),
+    hidden=32``; the defaults are small, for fast tests."""
+
+    def __init__(self, dim_in: int, output_dim: int, patch_size: int, activation: str, features: int = 8,
+                 out_channels: tuple[int, ...] = (4, 8, 8, 8), hidden: int = 4) -> None:
         super().__init__()
         self.patch_size = patch_size
         self.output_dim = output_dim
         self.activation = activation
         self.intermediate_layer_idx = list(HEAD_LAYERS)
-        self.fc = nn.Linear(len(HEAD_LAYERS) * dim_in, output_dim * patch_size * patch_size)
+        self.norm = nn.LayerNorm(dim_in)
+        self.projects = nn.ModuleList([nn.Conv2d(dim_in, c, 1) for c in out_channels])
+        c = out_channels
+        self.resize_layers = nn.ModuleList([
+            nn.ConvTranspose2d(c[0], c[0], 4, stride=4), nn.ConvTranspose2d(c[1], c[1], 2, stride=2),
+            nn.Identity(), nn.Conv2d(c[3], c[3], 3, stride=2, padding=1),
+        ])
+        self.layers_rn = nn.ModuleList([nn.Conv2d(ci, features, 3, padding=1, bias=False) for ci in out_channels])
+        self.refinenets = nn.ModuleList([FusionBlock(features) for _ in range(3)] + [FusionBlock(features, skip=False)])
+        self.output_conv1 = nn.Conv2d(features, features // 2, 3, padding=1)
+        self.output_conv2 = nn.Sequential(nn.Conv2d(features // 2, hidden, 3, padding=1), nn.ReLU(), nn.Conv2d(hidden, output_dim, 1))
 
-    def forward(self, tokens_list, images: torch.Tensor, patch_start_idx: int):
-        B, S, _, H, W = images.shape
-        feats = torch.cat([tokens_list[i][:, :, patch_start_idx:] for i in HEAD_LAYERS], dim=-1)
-        p, h, w = self.patch_size, H // self.patch_size, W // self.patch_size
-        out = self.fc(feats).reshape(B, S, h, w, p, p, self.output_dim).permute(0, 1, 2, 4, 3, 5, 6)
-        out = out.reshape(B, S, H, W, self.output_dim)
+    def forward(self, tokens_list, images: torch.Tensor, patch_start_idx: int, frames_chunk_size: int | None = 8):
+        S = images.shape[1]
+        if frames_chunk_size is None or frames_chunk_size >= S:
+            return self._forward_frames(tokens_list, images, patch_start_idx, slice(0, S))
+        pieces = [self._forward_frames(tokens_list, images, patch_start_idx, slice(s, min(s + frames_chunk_size, S)))
+                  for s in range(0, S, frames_chunk_size)]
+        return tuple(torch.cat(parts, dim=1) for parts in zip(*pieces))
+
+    def _forward_frames(self, tokens_list, images: torch.Tensor, patch_start_idx: int, frames: slice):
+        B, _, _, H, W = images.shape
+        h, w = H // self.patch_size, W // self.patch_size
+        maps = []
+        for i, layer in enumerate(self.intermediate_layer_idx):
+            x = self.norm(tokens_list[layer][:, frames, patch_start_idx:])
+            S = x.shape[1]
+            x = x.reshape(B * S, h, w, -1).permute(0, 3, 1, 2)
+            x = self.projects[i](x)
+            x = self.resize_layers[i](x + _uv_embedding(x.shape[1], h, w, x))
+            maps.append(self.layers_rn[i](x))
+        out = self.refinenets[3](maps[3], size=maps[2].shape[2:])
+        out = self.refinenets[2](out, maps[2], size=maps[1].shape[2:])
+        out = self.refinenets[1](out, maps[1], size=maps[0].shape[2:])
+        out = self.output_conv1(self.refinenets[0](out, maps[0]))
+        out = F.interpolate(out, size=(H, W), mode="bilinear", align_corners=True)
+        out = self.output_conv2(out + _uv_embedding(out.shape[1], H, W, out))
+        out = out.permute(0, 2, 3, 1).reshape(B, S, H, W, self.output_dim)
         values, conf = out[..., :-1], 1 + out[..., -1].exp()
         return (values.exp() if self.activation == "exp" else values), conf
 
 
 class VGGT(nn.Module):
-    """``aggregator`` plus camera, depth and point heads; ``forward([S|B,S, 3, H, W])`` -> dict."""
+    """``aggregator`` plus camera, depth and point heads; ``forward([S|B,S, 3, H, W])`` -> dict.
+    The heads run outside autocast (float32), as upstream's. ``head_features`` /
+    ``head_channels`` size the DPT heads, ``camera_depth`` / ``camera_heads`` the camera
+    head's trunk (released: 256, (256, 512, 1024, 1024), 4, 16; the DPT's last hidden width
+    is 32 there, ``head_hidden``)."""
 
-    def __init__(self, patch_size: int = 14, embed_dim: int = 32, **aggregator_kwargs) -> None:
+    def __init__(self, patch_size: int = 14, embed_dim: int = 32, head_features: int = 8,
+                 head_channels: tuple[int, ...] = (4, 8, 8, 8), head_hidden: int = 4, camera_depth: int = 1,
+                 camera_heads: int = 2, **aggregator_kwargs) -> None:
         super().__init__()
         self.aggregator = Aggregator(patch_size=patch_size, embed_dim=embed_dim, **aggregator_kwargs)
-        self.camera_head = CameraHead(2 * embed_dim)
-        self.point_head = DenseHead(2 * embed_dim, 4, patch_size, activation="linear")
-        self.depth_head = DenseHead(2 * embed_dim, 2, patch_size, activation="exp")
+        self.camera_head = CameraHead(2 * embed_dim, camera_heads, camera_depth)
+        dense = dict(patch_size=patch_size, features=head_features, out_channels=tuple(head_channels), hidden=head_hidden)
+        self.point_head = DenseHead(2 * embed_dim, 4, activation="linear", **dense)
+        self.depth_head = DenseHead(2 * embed_dim, 2, activation="exp", **dense)
         self.track_head = None
 
     def forward(self, images: torch.Tensor, query_points: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
@@ -154,9 +248,10 @@ class VGGT(nn.Module):
         if images.ndim == 4:
             images = images.unsqueeze(0)
         tokens_list, patch_start_idx = self.aggregator(images)
-        pose_enc_list = self.camera_head(tokens_list)
-        depth, depth_conf = self.depth_head(tokens_list, images=images, patch_start_idx=patch_start_idx)
-        points, points_conf = self.point_head(tokens_list, images=images, patch_start_idx=patch_start_idx)
+        with torch.autocast(images.device.type, enabled=False):
+            pose_enc_list = self.camera_head(tokens_list)
+            depth, depth_conf = self.depth_head(tokens_list, images=images, patch_start_idx=patch_start_idx)
+            points, points_conf = self.point_head(tokens_list, images=images, patch_start_idx=patch_start_idx)
         return {
             "pose_enc": pose_enc_list[-1],
             "pose_enc_list": pose_enc_list,
