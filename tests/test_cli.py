@@ -422,3 +422,12 @@ def test_eval_images_on_a_family_without_cameras_or_depth(scene, capsys):
     rows = json.loads((scene / "ev.json").read_text())
     assert [r["config"] for r in rows] == ["original", "mapanything"] and 0 < rows[1]["points_rel"] < 1
     assert "point error (relative to scale)" in printed and "time (s)" in printed
+
+
+def test_colmap_with_two_images_of_one_name_is_refused_before_the_weights(scene, capsys):
+    (scene / "other").mkdir()
+    Image.open(scene / "images" / "frame_0.png").save(scene / "other" / "frame_0.png")
+    rc = run_cli("run", "--model", "vggt", "--weights", scene / "nothing.pt", "--images", scene / "images" / "frame_0.png",
+                 scene / "other" / "frame_0.png", "--width", 70, "--colmap", scene / "colmap", "--out", scene / "r.npz")
+    err = capsys.readouterr().err
+    assert rc == 2 and "some of these images share one" in err and "nothing.pt" not in err

@@ -335,8 +335,6 @@ def _write_outputs(arrays: dict[str, np.ndarray], outputs: dict[str, Path], name
     def colmap() -> str:
         from .colmap import write_colmap
 
-        if len(set(names)) != len(names):
-            raise ValueError("COLMAP names images by file name, and some of these images share one")
         counts = write_colmap(arrays, outputs["colmap"], image_names=names)
         return (f"wrote a COLMAP model to {outputs['colmap']}: sparse/0 ({counts['cameras']} cameras, {counts['points']:,} points) "
                 "and images/ (the images as the model saw them)")
@@ -375,6 +373,8 @@ def _run_model(args: argparse.Namespace, parallel: bool, fam: Family, config: AV
 
     lead = not parallel or torch.distributed.get_rank() == 0
     images, names, available = load_inputs(args.images, args.width, fam.patch, args.every, args.max_frames)
+    if "colmap" in outputs and len(set(names)) != len(names):
+        raise ValueError("--colmap names images by file name, and some of these images share one")
     feedback = Feedback(args if lead else argparse.Namespace(quiet=True), 3 + bool(args.compare), "avggt run")
     if lead and not args.quiet:
         processes = f", frames split over {torch.distributed.get_world_size()} processes" if parallel else ""
