@@ -110,10 +110,13 @@ def _check_device(device: str) -> None:
         raise ValueError("--device cuda was asked for but CUDA is not available")
 
 
-def _check_output(flag: str, path: str | Path, folder: bool = False) -> Path:
-    """``path`` can be written: its parent folder exists and is writable (and a file output is not a folder)."""
+def _check_output(flag: str, path: str | Path, folder: bool = False, create: bool = False) -> Path:
+    """``path`` can be written: its parent folder exists (or, with ``create``, will be made
+    inside a writable one) and is writable, and a file output is not a folder."""
     path = Path(path)
     parent = path.parent if str(path.parent) else Path(".")
+    while create and not parent.exists() and parent != parent.parent:
+        parent = parent.parent
     if not parent.is_dir():
         raise FileNotFoundError(f"{flag} {path}: the folder {parent} does not exist (create it first)")
     if not os.access(parent, os.W_OK):
@@ -174,7 +177,7 @@ def _eval(args: argparse.Namespace) -> int:
 
     _check_device(args.device)
     fam = _family(args)
-    out = _check_output("--out", args.out)
+    out = _check_output("--out", args.out, create=True)  # OUT.csv, OUT.md, OUT.json; their folder is made
     configs = args.configs or [fam.name]
     for config in configs:
         _check_config(config, fam.name)
@@ -421,7 +424,7 @@ def _plan(args: argparse.Namespace) -> int:
     from .planning import plan
 
     if args.out:
-        _check_output("--out", args.out)
+        _check_output("--out", args.out, create=True)
     feedback = Feedback(args, 1, "avggt plan")
     feedback.step(f"tracing {args.model} on fake tensors for {len(args.frames)} frame counts")
     rows = plan(args.model, args.frames, args.size, args.sigmas, args.dtype, args.gpu, args.tflops, args.mem_gb, args.efficiency,
