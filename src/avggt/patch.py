@@ -90,7 +90,7 @@ class _FrameBlock:
     def forward(self, x, *args, **kwargs):
         call = _current_call(self)
         adapter = call.state.adapter
-        pos = adapter.bind(f"{_where(self)}, patched as frame attention (G2F),", "block", args, kwargs)
+        pos = adapter.bind(lambda: f"{_where(self)}, patched as frame attention (G2F),", "block", args, kwargs)
         layout = call.layout
         _check_tokens(self, x, layout)
         frames, per_frame = layout.batch * layout.frames, layout.tokens_per_frame
@@ -109,10 +109,10 @@ class _PatchedAttention:
     def forward(self, x, *args, **kwargs):
         call = _current_call(self)
         adapter = call.state.adapter
-        where = f"{_where(self)}, patched as {self._avggt_label},"
+        where = lambda: f"{_where(self)}, patched as {self._avggt_label},"  # noqa: E731
         pos = adapter.bind(where, "attention", args, kwargs)
         if self.training and getattr(getattr(self, "attn_drop", None), "p", 0.0) > 0:
-            raise ValueError(f"avggt: {where} runs in training mode with attention dropout, which it does not implement; call model.eval()")
+            raise ValueError(f"avggt: {where()} runs in training mode with attention dropout, which it does not implement; call model.eval()")
         _check_tokens(self, x, call.layout)
         q, k, v = memory_qkv(call.state, self, x, pos)  # the adapter's, in token chunks in the chunked memory modes
         out = self._avggt_attend(call, q, k, v)

@@ -11,6 +11,7 @@ from ..config import AVGGTConfig
 from ..context import STATE
 from ..memory import STORING_MODES, store_into, stored_done, stored_like
 from .base import FamilyAdapter, FirstFrameSpecials
+from .rope import VGGT_ROPE, rope_swaps
 
 DPT_LAYERS = (4, 11, 17, 23)
 
@@ -114,7 +115,7 @@ class VGGTAdapter(FamilyAdapter):
         return {"frame": agg.frame_blocks[0], "global": agg.global_blocks[0]}[agg.aa_order[0]]
 
     def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
-        swaps = [(self.first_block(), _TrunkStart)]
+        swaps = [(self.first_block(), _TrunkStart), *rope_swaps(getattr(self.entry(), "rope", None), VGGT_ROPE)]
         if isinstance(getattr(self.model, "camera_head", None), nn.Module):
             swaps.append((self.model.camera_head, _GatheredCameraHead))
         return swaps
