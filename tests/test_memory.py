@@ -162,3 +162,15 @@ def test_predict_runs_one_call_in_a_memory_mode_and_puts_the_model_back():
     assert avggt.patch_config(model).memory == "all" and avggt.patch_config(model).sigma == 2
     with pytest.raises(ValueError, match="memory must be one of"):
         predict(model, "vggt", images, memory="heads-only")
+
+
+@pytest.mark.slow  # about 30 s: fake tensors dispatch slowly
+@pytest.mark.parametrize("memory", ["bf16"])
+def test_chunked_modes_trace_on_fake_tensors(memory):
+    """The planner traces the modes under FakeTensorMode: no data-dependent branch, no pinning."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    model = avggt.patch_model(build("vggt").requires_grad_(False), memory=memory, **CHUNKS)
+    with FakeTensorMode(allow_non_fake_inputs=True), torch.no_grad():
+        out = model(torch.rand(2, 3, 3, 42, 70))
+    assert out["depth"].shape == (2, 3, 42, 70, 1) and out["world_points"].shape == (2, 3, 42, 70, 3)

@@ -9,18 +9,18 @@ One name per mode, the same in :func:`avggt.patch_model` (``memory=``), the conf
   anyway) (exact);
 - ``"chunked"``: ``"heads"``, plus the per-token work of every trunk block (frame layout:
   the whole block a chunk of frames at a time; global layout: the MLP half a chunk of
-  tokens at a time, added in place) and the per-frame modules (VGGT's patch embedding and
+  tokens at a time, added in place, and a patched attention's q / k / v) and the per-frame modules (VGGT's patch embedding and
   DPT heads, pi3's encoder and point / confidence / camera decoders) a chunk of frames at
   a time. Exact: the same operations on the same rows; matrix products over fewer rows may
-  sum in another order, so outputs agree to float rounding (measured 0 to 1e-15 relative in
-  float64, ~1e-7 in float32);
+  sum in another order, so outputs agree to float rounding (measured: 0 on the float64
+  stand-ins; 8e-7 / 1.2e-6 of the output scale on upstream VGGT / pi3 in float32);
 - ``"offload"``: ``"chunked"``, with what the heads read moved to (pinned) host memory as it
   is produced, on a side stream on CUDA, and streamed back a chunk of frames at a time
   (exact: copies only; on a CPU model it is ``"chunked"``);
 - ``"bf16"``: ``"chunked"``, with what the heads read stored in bfloat16 and widened back a
-  chunk at a time. Lossy: on the stand-ins with raised layer scales the heads' outputs move
-  by about 3e-3 of their scale (relative max), on upstream VGGT / pi3 with random weights
-  by about 1e-2 (``tests/test_memory.py`` and the README give the measured values).
+  chunk at a time. Lossy: the heads' outputs move by about 2e-3 of their scale (relative
+  max; stand-ins with raised layer scales, float64; upstream VGGT 1.9e-3 and pi3 2.3e-3
+  with random weights, float32: README, "Memory: how many frames fit").
 
 The chunked modes are pieces swapped into the model by class (as the AVGGT layers are), so
 parameters and ``state_dict`` keys never change and unpatching restores the model. What a
