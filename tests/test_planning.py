@@ -55,7 +55,15 @@ def test_a_model_whose_init_reads_a_tensor_is_built_without_allocating_it():
     with pytest.raises(DataDependentOutputException), FakeTensorMode():
         build("vggt", **SMALL)
     fake = FakeTensorMode()
-    model = build_fake(lambda: build("vggt", drop_path_rate=0.2, **SMALL), fake)
+    built = {}
+
+    def make():
+        model = build("vggt", drop_path_rate=0.2, **SMALL)
+        built.update({name: p.device.type for name, p in model.named_parameters() if p.numel() > 4096})
+        return model
+
+    model = build_fake(make, fake)
+    assert built and set(built.values()) == {"meta"}  # no weight was allocated while building
     assert model.aggregator.drop_path_rates[-1] == pytest.approx(0.2)
     tensors = [*model.parameters(), *model.buffers()]
     assert tensors and all(isinstance(t, FakeTensor) for t in tensors)
@@ -198,6 +206,18 @@ def test_keeping_every_trunk_output_costs_the_bytes_of_the_unread_layers():
     unread = 20 * P * 2 * C * 4
     for sigma in (None, 4):
         assert _slope(model, fake, "all", sigma=sigma) - _slope(model, fake, "heads", sigma=sigma) == pytest.approx(unread, rel=0.02)
+
+
+def test_storing_modes_take_what_the_heads_read_off_the_device_or_halve_it():
+    """On the CUDA target "offload" keeps VGGT's 4 head-read outputs (``[S, P, 2C]``, float32)
+    in host memory and "bf16" stores them in 2 bytes: a frame holds 4 x P x 2C x 4, resp.
+    x 2, bytes less than under "heads"."""
+    fake = FakeTensorMode()
+    model = build_fake(lambda: build("vggt", embed_dim=64, num_heads=2), fake)
+    P, C = 5 + (70 // 14) * (98 // 14), 64
+    heads = _slope(model, fake, "heads", frames=(16, 48))
+    assert heads - _slope(model, fake, "offload", frames=(16, 48)) == pytest.approx(4 * P * 2 * C * 4, rel=0.03)
+    assert heads - _slope(model, fake, "bf16", frames=(16, 48)) == pytest.approx(4 * P * 2 * C * 2, rel=0.03)
 
 
 @pytest.mark.slow

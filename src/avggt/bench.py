@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import statistics
 import time
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import torch
 from torch.utils import flop_counter
@@ -44,12 +45,24 @@ class PeakMemory(TorchDispatchMode):
         super().__init__()
         self.current = self.peak = 0
         self._live: dict[int, int] = {}
+        self._counting = True
+
+    @contextlib.contextmanager
+    def excluding(self) -> Iterator[None]:
+        """Storages created inside are not counted (the planner's stand-in for host memory)."""
+        self._counting, before = False, self._counting
+        try:
+            yield
+        finally:
+            self._counting = before
 
     def _free(self, key: int) -> None:
         self.current -= self._live.pop(key)
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         out = func(*args, **(kwargs or {}))
+        if not self._counting:
+            return out
         # A view (of a weight, say) or an in-place result shares an input's storage: nothing new.
         shared = {id(t.untyped_storage()) for t in tree_leaves((args, kwargs)) if isinstance(t, torch.Tensor)}
         for t in tree_leaves(out):

@@ -15,10 +15,11 @@ CPU-only build of torch can only emulate.
 from __future__ import annotations
 
 import contextlib
+import sys
 import warnings
 import weakref
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Iterator
 
 import torch
 from torch import nn
@@ -283,6 +284,40 @@ class PositionBound(TorchFunctionMode):
         return out
 
 
+@contextlib.contextmanager
+def _offloaded_to_host(model: nn.Module, memory: PeakMemory) -> Iterator[None]:
+    """With ``memory="offload"`` a CUDA run keeps what the heads read in host memory and
+    brings each chunk back to the device. A trace on CPU tensors cannot tell host from
+    device, so here the stored copies are made outside the count and each chunk brought
+    back is a new, counted copy, as it is on the device."""
+    from . import memory as modes
+    from .patch import patch_config
+
+    config = patch_config(model)
+    if config is None or config.memory != "offload":
+        yield
+        return
+    stored_like, restore = modes.stored_like, modes.restore
+
+    def on_host(*args, **kwargs):
+        with memory.excluding():
+            return stored_like(*args, **kwargs)
+
+    def to_device(t, like):
+        return None if t is None else restore(t, like).clone()
+
+    # every avggt module that imported them by name
+    swapped = [(m, name, fn) for m in list(sys.modules.values()) if getattr(m, "__name__", "").startswith("avggt")
+               for name, fn in (("stored_like", stored_like), ("restore", restore)) if getattr(m, name, None) is fn]
+    for m, name, fn in swapped:
+        setattr(m, name, on_host if fn is stored_like else to_device)
+    try:
+        yield
+    finally:
+        for m, name, fn in swapped:
+            setattr(m, name, fn)
+
+
 def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int, height: int, dtype: str = "fp32",
                  device: str = "cuda", flops: bool = True) -> tuple[int, int]:
     """FLOPs and peak bytes of one forward of ``model`` (built under ``fake``) on one scene of
@@ -297,7 +332,7 @@ def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int
         counter = FlopCounterMode(display=False) if flops else contextlib.nullcontext()
         with torch.no_grad(), PositionBound(max(width, height)), counter, PeakMemory() as memory:
             args = model_inputs(family, torch.empty(frames, 3, height, width))
-            with autocast_rules(device, dtype):
+            with autocast_rules(device, dtype), _offloaded_to_host(model, memory) if device == "cuda" else contextlib.nullcontext():
                 out = model(*args)
             del out, args
     return counter.get_total_flops() if flops else 0, memory.peak
