@@ -18,6 +18,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 import avggt
 from avggt.bench import PeakMemory, count_flops
 from avggt.cli import main
+from avggt.inference import model_inputs
 from avggt.planning import CudaAutocast, PositionBound, build_fake, forward_cost, plan, planned_model
 from avggt.testing import build, random_images
 
@@ -28,7 +29,7 @@ PLANNED = [None, dict(mean_weight="count", backend="sdpa"), dict(sigma=9, backen
 SMALL = dict(embed_dim=32, num_heads=2)
 
 
-@pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x", "vggt_omega", "da3"])
+@pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything"])
 def test_fake_forward_counts_the_flops_of_a_real_run(family):
     images = random_images(1, 3, 64 if family == "vggt_omega" else 70, 96 if family == "vggt_omega" else 98)
     for settings in PLANNED:
@@ -43,7 +44,7 @@ def test_fake_forward_counts_the_flops_of_a_real_run(family):
                 continue
             avggt.patch_model(faked, **settings)
         with torch.no_grad():
-            real, want = count_flops(lambda: model(images))
+            real, _ = count_flops(lambda: model(*model_inputs(family, images[0])))
         planned, _ = forward_cost(faked, fake, images.shape[1], images.shape[-1], images.shape[-2])
         assert planned == real, settings
         assert all(isinstance(p, FakeTensor) for p in faked.parameters())
@@ -244,7 +245,7 @@ def test_plan_rows_share_the_memory_mode_and_the_original_row_is_the_original_mo
 def test_planned_time_of_the_original_vggt_is_the_papers_measurement():
     """The paper measured the original VGGT at 800 frames of 518 x 392 in 397 s on an A100
     (bf16), and AVGGT(9) in 50 s: the plan is within 10% and 25% (FLOPs at one efficiency)."""
-    rows = plan("vggt", frames=[800], sigmas=[9], gpu="a100", mem_gb=1e4)
+    rows = plan("vggt", frames=[800], sigmas=[9], gpu="a100", mem_gb=8.0)
     seconds = {r["setting"]: r["seconds"] for r in rows}
     assert seconds["original"] == pytest.approx(397, rel=0.10)
     assert seconds["AVGGT(9)"] == pytest.approx(50, rel=0.25)
