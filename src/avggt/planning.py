@@ -73,12 +73,12 @@ STAND_IN_SIZES: dict[str, dict[str, Any]] = {
     "da3": dict(embed_dim=1024, depth=24, num_heads=16, alt_start=8, out_layers=(11, 15, 19, 23)),
     "mapanything": dict(dim=1024, depth=16, num_heads=16, indices=(7, 11)),
 }
-STAND_IN_HEADS = {
-    "vggt": "DPT heads and a camera head of upstream's structure and size",
-    "pi3": "pi3's point / confidence / camera decoders with linear heads",
-    "pi3x": "pi3's point / confidence / camera decoders with linear heads",
+STAND_IN_PARTS = {  # what the stand-in at the released size has besides the trunk
+    "vggt": "a DINOv2-L-sized encoder, DPT heads and a camera head of upstream's structure and size",
+    "pi3": "a DINOv2-L-sized encoder and pi3's point / confidence / camera decoders, with linear heads",
+    "pi3x": "a DINOv2-L-sized encoder and pi3's point / confidence / camera decoders, with linear heads",
     "vggt_omega": "a conv patch embedding and linear heads",
-    "da3": "a linear head in place of its DualDPT head",
+    "da3": "its DINOv2-L backbone and a linear head in place of its DualDPT head",
     "mapanything": "a conv patch encoder and a linear head in place of DINOv2 and its DPT head",
 }
 PATCH_SIZES = {"vggt_omega": 16}  # 14 for the others
@@ -153,7 +153,7 @@ def planned_model(family: str, fake: FakeTensorMode) -> tuple[nn.Module, str]:
             return build_fake(lambda: _construct(family, cls, None), fake), f"upstream {cls.__module__}.{cls.__name__}, built on fake tensors"
         why = "upstream MapAnything is built from its hub configuration"
     model = build_fake(lambda: testing.build(family, **STAND_IN_SIZES[family]), fake)
-    return model, f"avggt's stand-in {family} at the released model's size ({why}): encoder and trunk as upstream's, {STAND_IN_HEADS[family]}"
+    return model, f"avggt's stand-in {family} at the released model's size ({why}): the trunk as upstream's, {STAND_IN_PARTS[family]}"
 
 
 def _target(gpu: str | None, tflops: float | None, mem_gb: float | None, dtype: str) -> tuple[str, float, float]:
