@@ -302,8 +302,8 @@ def test_blocks_in_depth_order_are_the_global_ones():
     avggt.patch_model(model, t_early=4)
     frame_block_types = {type(b).__name__ for b in list(model.decoder)[0::2]}
     assert frame_block_types == {"BlockRope"}
-    assert [type(b).__name__ for b in list(model.decoder)[1:9:2]] == ["AVGGTBlockRope"] * 4
-    assert type(model.decoder[9].attn).__name__ == "AVGGTFlashAttentionRope"
+    assert [type(b).__name__ for b in list(model.decoder)[1:9:2]] == ["AVGGTFrameBlock_BlockRope"] * 4
+    assert type(model.decoder[9].attn).__name__ == "AVGGTSubsampledAttention_FlashAttentionRope"
 
 
 def test_g2m_early_layers_give_every_token_the_mean_value():
