@@ -18,10 +18,11 @@ VARIANTS = [
 ]
 
 
-def small(family, seed=0):
+def small(family, seed=0, depth="small"):
+    """A sensitive stand-in of ``family``: shallow, or at the released depth (``depth="full"``)."""
     torch.manual_seed(seed)
     name = "vggt_aggregator" if family == "vggt" else family
-    return make_sensitive(build(name, **SMALL[family])).requires_grad_(False)
+    return make_sensitive(build(name, **(SMALL[family] if depth == "small" else {}))).requires_grad_(False)
 
 
 def trunk(out):
@@ -33,22 +34,48 @@ def trunk(out):
     return out.reshape(-1)
 
 
-def graphs_and_breaks(model, images):
+def explain(model, inputs):
     torch._dynamo.reset()
     with torch.no_grad():
-        explained = torch._dynamo.explain(model)(images)
+        return torch._dynamo.explain(model)(inputs)
+
+
+def graphs_and_breaks(model, inputs):
+    explained = explain(model, inputs)
     return explained.graph_count, explained.graph_break_count
 
 
+def rope_breaks(explained) -> int:
+    """Graph breaks at the stand-in RoPE's ``int(positions.max())``, as upstream's RoPE has."""
+    return sum(b.user_stack[-1].name == "forward" and "int(positions.max())" in (b.user_stack[-1].line or "")
+               for b in explained.break_reasons)
+
+
 @pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x"])
-def test_patched_model_compiles_to_as_few_graphs_as_the_original(family):
+def test_patched_model_compiles_to_one_graph_where_the_original_breaks_at_rope(family):
+    """The stand-ins' RoPE sizes its table with ``int(positions.max())`` as upstream's does,
+    so the unpatched model breaks there; inside a patched forward the table is sized from
+    the call's layout, so every variant is one graph."""
     model = small(family)
     images = random_images(1, 3, *SIZE)
-    original = graphs_and_breaks(model, images)
-    assert original == (1, 0)
+    original = explain(model, images)
+    assert original.graph_break_count > 0 and 0 < rope_breaks(original) == len(original.break_reasons)
     for variant in VARIANTS:
         avggt.patch_model(model, **{"t_early": 1, **variant})
-        assert graphs_and_breaks(model, images) == original, variant
+        assert graphs_and_breaks(model, images) == (1, 0), variant
+
+
+def test_patched_pi3_breaks_no_more_than_the_original_in_its_head_decoders():
+    """pi3's point / confidence / camera decoders call the same RoPE outside ``decode``, where
+    it runs as upstream's: there the patched model breaks as often as the original, not more."""
+    torch.manual_seed(0)
+    model = build("pi3", dec_depth=6, head_depth=2).requires_grad_(False)
+    images = random_images(1, 3, *SIZE)
+    original = explain(model, images)
+    avggt.patch_model(model, t_early=1)
+    patched = explain(model, images)
+    assert 0 < rope_breaks(patched) <= rope_breaks(original)
+    assert patched.graph_break_count <= original.graph_break_count
 
 
 @pytest.mark.parametrize("family", ["vggt_omega", "da3", "mapanything"])
@@ -57,10 +84,60 @@ def test_the_newer_families_compile_to_one_graph(family):
 
     model = make(family)
     inputs, _ = scene(family)
-    assert graphs_and_breaks(model, inputs) == (1, 0)
+    if family == "da3":  # DA3's DINOv2 has VGGT's RoPE, with its int(positions.max())
+        assert rope_breaks(explain(model, inputs)) > 0
     for variant in (dict(), dict(early="mean", selection="norm_high"), dict(sigma=1, t_early=0, backend="reference")):
         avggt.patch_model(model, **variant)
         assert graphs_and_breaks(model, inputs) == (1, 0), variant
+
+
+def full_depth(family):
+    """A patched stand-in at the released model's depth, and one call's inputs."""
+    from test_families import make, scene
+
+    if family in ("vggt", "pi3", "pi3x"):
+        model, inputs = small(family, depth="full"), random_images(1, 3, *SIZE)
+    elif family == "da3":  # DA3-Large: 24 blocks, global from block 8 on
+        model, inputs = make_sensitive(build("da3", depth=24, alt_start=8)).requires_grad_(False), scene(family)[0]
+    else:  # VGGT-Omega and MapAnything's stand-ins are at their released depths
+        model, inputs = make(family), scene(family)[0]
+    return avggt.patch_model(model), inputs
+
+
+@pytest.mark.parametrize("family", ["vggt", "pi3"])
+def test_layers_share_their_compiled_frames_where_upstreams_rope_still_breaks(family, monkeypatch):
+    """With a RoPE avggt cannot size (the swap turned off), upstream's break splits every
+    layer into frames of its own; those frames must not guard on the layer (its name for
+    error messages, say), or the 24 / 18 global layers recompile them past the limit."""
+    monkeypatch.setattr(f"avggt.adapters.{family}.rope_swaps", lambda *args: [])
+    model, inputs = full_depth(family)
+    counter = CompileCounter()
+    torch._dynamo.reset()
+    with torch.no_grad(), torch._dynamo.config.patch(recompile_limit=8, fail_on_recompile_limit_hit=True):
+        compiled = torch.compile(model, backend=counter, dynamic=False)
+        got = trunk(compiled(inputs))
+        compiled_frames = counter.frame_count
+        compiled(inputs)
+    assert counter.frame_count == compiled_frames > 1  # the breaks are there, and a second call compiles nothing
+    torch.testing.assert_close(got, trunk(model(inputs)), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything"])
+def test_full_depth_compiles_once_and_a_second_call_compiles_nothing(family):
+    """Every global layer shares one compiled forward: with a recompile limit of 1 (raising
+    when hit), a per-layer guard (a layer's name in an error message, say) fails here."""
+    model, inputs = full_depth(family)
+    counter = CompileCounter()
+    torch._dynamo.reset()
+    with torch.no_grad(), torch._dynamo.config.patch(recompile_limit=1, fail_on_recompile_limit_hit=True):
+        compiled = torch.compile(model, backend=counter, dynamic=False)
+        got = trunk(compiled(inputs))
+        compiled_frames = counter.frame_count
+        again = trunk(compiled(inputs))
+    assert counter.frame_count == compiled_frames == 1
+    want = trunk(model(inputs))
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    torch.testing.assert_close(again, want, rtol=0, atol=0)
 
 
 def test_the_full_vggt_with_heads_compiles_to_one_graph():

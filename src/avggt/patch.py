@@ -208,11 +208,11 @@ def patch_model(
     backend: str | None = None,
     selection: str | None = None,
     early: str | None = None,
-) -> nn.Module:
     memory: str | None = None,
     chunk_tokens: int | None = None,
     chunk_frames: int | None = None,
     keep_intermediates: str | None = None,
+) -> nn.Module:
     """Make ``model`` (VGGT or its Aggregator, Pi3, Pi3X) an AVGGT model in place and return it.
 
     Settings come from ``config`` (an :class:`AVGGTConfig`, a JSON path or a name in
@@ -223,13 +223,13 @@ def patch_model(
     ``memory`` ("all" / "heads"). A model patched before is unpatched first; bad settings
     raise before anything changes.
     """
-    adapter = detect(model)
     if keep_intermediates is not None:
         if memory is not None and memory != keep_intermediates:
             raise ValueError(f"keep_intermediates is the older name of memory; got both ({keep_intermediates!r}, {memory!r})")
         if keep_intermediates not in ("all", "heads"):
             raise ValueError(f"keep_intermediates must be one of 'all', 'heads' (or pass memory=); got {keep_intermediates!r}")
         memory = keep_intermediates
+    adapter = detect(model)
     family = adapter.family_of()
     blocks = adapter.global_blocks()
     overrides = dict(
@@ -239,14 +239,14 @@ def patch_model(
     )
     cfg = _base_config(config, family).replace(**{k: v for k, v in overrides.items() if v is not None})
     cfg = cfg.resolve(family, len(blocks))
-
     memory_swaps = memory_plan(adapter).swaps(cfg.memory)
+
     unpatch_model(model)
     names = {id(m): name for name, m in model.named_modules()}
     state = PatchState(cfg, adapter)
-    entry = adapter.entry()
     for module, mixin in memory_swaps:  # first, so the AVGGT layers wrap the chunked blocks
         _swap(module, mixin, state)
+    entry = adapter.entry()
     method = adapter.entry_method
     _swap(entry, _ENTRY_MIXINS.setdefault(method, _entry_mixin(method)), state)
     for g, block in enumerate(blocks):

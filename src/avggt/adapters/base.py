@@ -83,19 +83,22 @@ class FamilyAdapter:
                     )
         return None
 
-    def bind(self, where: str, kind: str, args: tuple, kwargs: dict[str, Any]) -> torch.Tensor | None:
+    def bind(self, where: Callable[[], str], kind: str, args: tuple, kwargs: dict[str, Any]) -> torch.Tensor | None:
         """The positions among the arguments a patched ``kind`` ("block" or "attention")
-        received after ``x``; any argument it does not implement is refused by name."""
+        received after ``x``; any argument it does not implement is refused by name.
+
+        ``where`` names the layer for those messages; it is called only on an error, so a
+        compiled forward never builds (nor guards on) a per-layer name."""
         params = self.block_params if kind == "block" else self.attention_params
         if len(args) > len(params):
-            raise TypeError(f"avggt: {where} received {len(args)} positional arguments after x; it takes (x, {', '.join(params)})")
+            raise TypeError(f"avggt: {where()} received {len(args)} positional arguments after x; it takes (x, {', '.join(params)})")
         bound = dict(zip(params, args))
         for name, value in kwargs.items():
             if name in bound:
-                raise TypeError(f"avggt: {where} received {name!r} both by position and by keyword")
+                raise TypeError(f"avggt: {where()} received {name!r} both by position and by keyword")
             if name not in params:
                 raise ValueError(
-                    f"avggt: {where} received the argument {name!r}, which it does not implement "
+                    f"avggt: {where()} received the argument {name!r}, which it does not implement "
                     f"(it takes x and {', '.join(params)}); refusing rather than ignoring it. "
                     f"Run the unpatched model (avggt.unpatch_model) for calls that need {name!r}"
                 )
@@ -103,7 +106,7 @@ class FamilyAdapter:
         for name in self.none_params:
             if bound.get(name) is not None:
                 raise ValueError(
-                    f"avggt: {where} received {name}={type(bound[name]).__name__}, which it does not implement "
+                    f"avggt: {where()} received {name}={type(bound[name]).__name__}, which it does not implement "
                     f"(only {name}=None); refusing rather than ignoring it"
                 )
         return bound.get(self.pos_name)
@@ -231,7 +234,7 @@ class CrossFrameAttention:
         if call is None or call.shard is None or call.state is not self._avggt_state:
             return super().forward(x, *args, **kwargs)
         adapter = call.state.adapter
-        pos = adapter.bind(f"cross-frame layer ({type(self).__name__})", "attention", args, kwargs)
+        pos = adapter.bind(lambda: f"cross-frame layer ({type(self).__name__})", "attention", args, kwargs)
         q, k, v = adapter.attention_qkv(self, x, pos)
         keys = call.shard.combine_keys(KeySet(k, v, 0))
         out = F.scaled_dot_product_attention(q, keys.keys, keys.values, scale=self.scale)

@@ -10,6 +10,7 @@ from torch import nn
 
 from ..config import AVGGTConfig
 from .base import FirstFrameSpecials, SearchedEntryAdapter, first_module_with
+from .rope import VGGT_ROPE, rope_swaps
 
 class DA3Adapter(SearchedEntryAdapter):
     """One camera token per view in the class-token slot (specials 1, before the patches),
@@ -55,7 +56,8 @@ class DA3Adapter(SearchedEntryAdapter):
 
     def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
         vit = self.entry()
-        return [(vit.blocks[vit.alt_start], FirstFrameSpecials)]  # the camera tokens are written just before it
+        # the camera tokens are written just before the first global block
+        return [(vit.blocks[vit.alt_start], FirstFrameSpecials), *rope_swaps(vit.rope, VGGT_ROPE)]
 
     frame_parallel_unsupported = ("infer_gs",)  # the Gaussians of all views come as one set, with no frame axis
 

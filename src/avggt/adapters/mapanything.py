@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import nn
@@ -47,12 +47,12 @@ class MapAnythingAdapter(SearchedEntryAdapter):
                     return f"its global layer {g} uses {flag}, which avggt's patched layers do not implement"
         return super().refusal()
 
-    def bind(self, where: str, kind: str, args: tuple, kwargs: dict[str, Any]) -> None:
+    def bind(self, where: Callable[[], str], kind: str, args: tuple, kwargs: dict[str, Any]) -> None:
         positions = super().bind(where, kind, args, kwargs)
         if isinstance(positions, (list, tuple)) and all(p is None for p in positions):
             return None
         if positions is not None:
-            raise ValueError(f"avggt: {where} received positions, which MapAnything's trunk never passes and it does not implement")
+            raise ValueError(f"avggt: {where()} received positions, which MapAnything's trunk never passes and it does not implement")
         return None
 
     def call_layout(self, args: tuple, kwargs: dict[str, Any]) -> tuple[Layout, torch.device]:

@@ -11,6 +11,7 @@ from ..config import AVGGTConfig
 from ..memory import STORING_MODES, store, stored_done
 from ..selection import Layout
 from .base import FamilyAdapter
+from .rope import PI3_ROPE, rope_swaps
 
 
 class Pi3Adapter(FamilyAdapter):
@@ -70,3 +71,6 @@ class Pi3Adapter(FamilyAdapter):
         if attn.rope is not None:
             q, k = attn.rope(q, pos), attn.rope(k, pos)
         return q, k, v
+
+    def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
+        return rope_swaps(getattr(self.model, "rope", None), PI3_ROPE)

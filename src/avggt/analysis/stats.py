@@ -152,7 +152,7 @@ def capture(model: nn.Module, images: torch.Tensor, layers: Iterable[int] | None
             layout = seen[-1]
             if layout.batch != 1:
                 raise ValueError(f"capture analyses one scene; the model ran {layout.batch}")
-            pos = adapter.bind(f"global layer {g}, analysed,", "attention", args[1:], kwargs)
+            pos = adapter.bind(lambda: f"global layer {g}, analysed,", "attention", args[1:], kwargs)
             q, k, _ = adapter.attention_qkv(attn, args[0], pos)
             stats.append(attention_stats(_global_layout(q, layout), _global_layout(k, layout), layout, g, topk, attn.scale, full))
 

@@ -29,28 +29,72 @@ class Mlp(nn.Module):
         return self.fc2(self.act(self.fc1(x)))
 
 
+def _rope_table(frequency: float, dim: int, length: int, device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """``cos, sin [length, dim]`` of ``p * frequency ** (-2i / dim)``, cast to ``dtype`` before the cos / sin."""
+    inv_freq = frequency ** (-torch.arange(0, dim, 2, device=device).float() / dim)
+    angles = torch.outer(torch.arange(length, device=device, dtype=inv_freq.dtype), inv_freq).to(dtype)
+    angles = torch.cat([angles, angles], dim=-1)
+    return angles.cos(), angles.sin()
+
+
+def _rope_rotate(tokens: torch.Tensor, positions: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Rotate-half RoPE of ``tokens [B, heads, N, D]`` at ``positions [B, N]`` (rows of the table)."""
+    cos, sin = F.embedding(positions, cos)[:, None], F.embedding(positions, sin)[:, None]
+    first, second = tokens.chunk(2, dim=-1)
+    return tokens * cos + torch.cat([-second, first], dim=-1) * sin
+
+
 class RoPE2D(nn.Module):
-    """2D rotary embedding: the first half of each head is rotated by the row index, the
-    second half by the column index (rotate-half convention), as VGGT and pi3 do."""
+    """2D rotary embedding as VGGT's (and DA3's) ``RotaryPositionEmbedding2D``: the first half
+    of each head rotated by the row index, the second by the column index, from a cos/sin
+    table cached per length. Like upstream, ``forward`` sizes the table with
+    ``int(positions.max()) + 1``: a host read of a device tensor, so ``torch.compile``
+    breaks the graph there, as it does on the real class; its parts carry upstream's names
+    (``_compute_frequency_components``, ``_apply_1d_rope``), which avggt calls instead."""
 
     def __init__(self, frequency: float = 100.0) -> None:
         super().__init__()
         self.frequency = frequency
+        self.frequency_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
-    def _rotate(self, x: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        dim = x.shape[-1]
-        work = torch.promote_types(x.dtype, torch.float32)
-        inv_freq = self.frequency ** (-torch.arange(0, dim, 2, device=x.device, dtype=work) / dim)
-        angle = position.to(work)[..., None] * inv_freq
-        angle = torch.cat([angle, angle], dim=-1)[:, None]
-        first, second = x.chunk(2, dim=-1)
-        turned = torch.cat([-second, first], dim=-1)
-        return x * angle.cos().to(x.dtype) + turned * angle.sin().to(x.dtype)
+    def _compute_frequency_components(self, dim: int, seq_len: int, device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        key = (dim, seq_len, device, dtype)
+        if key not in self.frequency_cache:
+            self.frequency_cache[key] = _rope_table(self.frequency, dim, seq_len, device, dtype)
+        return self.frequency_cache[key]
+
+    def _apply_1d_rope(self, tokens: torch.Tensor, positions: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+        return _rope_rotate(tokens, positions, cos, sin)
 
     def forward(self, tokens: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
         """``tokens [B, heads, N, D]``, ``positions [B, N, 2]`` as (row, column)."""
+        cos, sin = self._compute_frequency_components(tokens.size(-1) // 2, int(positions.max()) + 1, tokens.device, tokens.dtype)
         rows, cols = tokens.chunk(2, dim=-1)
-        return torch.cat([self._rotate(rows, positions[..., 0]), self._rotate(cols, positions[..., 1])], dim=-1)
+        return torch.cat([self._apply_1d_rope(rows, positions[..., 0], cos, sin), self._apply_1d_rope(cols, positions[..., 1], cos, sin)], dim=-1)
+
+
+class Pi3RoPE2D(nn.Module):
+    """pi3's PyTorch ``RoPE2D`` (``pos_embed.py``): the same rotation as :class:`RoPE2D`
+    under pi3's names (``get_cos_sin``, ``apply_rope1d``), and the same
+    ``int(positions.max()) + 1`` in ``forward``."""
+
+    def __init__(self, freq: float = 100.0) -> None:
+        super().__init__()
+        self.base = freq
+        self.cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def get_cos_sin(self, D: int, seq_len: int, device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        if (D, seq_len, device, dtype) not in self.cache:
+            self.cache[D, seq_len, device, dtype] = _rope_table(self.base, D, seq_len, device, dtype)
+        return self.cache[D, seq_len, device, dtype]
+
+    def apply_rope1d(self, tokens: torch.Tensor, pos1d: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+        return _rope_rotate(tokens, pos1d, cos, sin)
+
+    def forward(self, tokens: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+        cos, sin = self.get_cos_sin(tokens.size(3) // 2, int(positions.max()) + 1, tokens.device, tokens.dtype)
+        rows, cols = tokens.chunk(2, dim=-1)
+        return torch.cat([self.apply_rope1d(rows, positions[:, :, 0], cos, sin), self.apply_rope1d(cols, positions[:, :, 1], cos, sin)], dim=-1)
 
 
 class PositionGetter:
@@ -85,7 +129,7 @@ class PatchEmbed(nn.Module):
 class RopeAttention(nn.Module):
     """Multi-head self-attention with q/k LayerNorm and 2D RoPE, fed to fused SDPA."""
 
-    def __init__(self, dim: int, num_heads: int, rope: RoPE2D | None) -> None:
+    def __init__(self, dim: int, num_heads: int, rope: nn.Module | None) -> None:
         super().__init__()
         self.num_heads = num_heads
         self.head_dim = dim // num_heads

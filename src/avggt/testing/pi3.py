@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import PatchEncoder, PositionGetter, RoPE2D, RopeAttention, RopeBlock, special_positions
+from .layers import PatchEncoder, Pi3RoPE2D, PositionGetter, RopeAttention, RopeBlock, special_positions
 
 
 class FlashAttentionRope(RopeAttention):
@@ -33,7 +33,7 @@ class BlockRope(RopeBlock):
 class TransformerDecoder(nn.Module):
     """A per-frame head decoder as pi3's: project, ``depth`` RoPE blocks, project out."""
 
-    def __init__(self, in_dim: int, dim: int, num_heads: int, depth: int, out_dim: int, rope: RoPE2D) -> None:
+    def __init__(self, in_dim: int, dim: int, num_heads: int, depth: int, out_dim: int, rope: Pi3RoPE2D) -> None:
         super().__init__()
         self.projects = nn.Linear(in_dim, dim)
         self.blocks = nn.ModuleList([BlockRope(dim, num_heads, init_values=1.0, rope=rope) for _ in range(depth)])
@@ -71,7 +71,7 @@ class Pi3(nn.Module):
         self.encoder = PatchEncoder(14, embed_dim, num_heads, enc_depth)
         self.patch_size = 14
         self.pos_type = "rope100"
-        self.rope = RoPE2D(100.0)
+        self.rope = Pi3RoPE2D(100.0)
         self.position_getter = PositionGetter()
         self.decoder = nn.ModuleList(
             [BlockRope(embed_dim, num_heads, init_values=init_values, rope=self.rope) for _ in range(dec_depth)]
