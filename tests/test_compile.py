@@ -78,6 +78,7 @@ def test_patched_pi3_breaks_no_more_than_the_original_in_its_head_decoders():
     assert patched.graph_break_count <= original.graph_break_count
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", ["vggt_omega", "da3", "mapanything"])
 def test_the_newer_families_compile_to_one_graph(family):
     from test_families import make, scene
@@ -104,6 +105,7 @@ def full_depth(family):
     return avggt.patch_model(model), inputs
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", ["vggt", "pi3"])
 def test_layers_share_their_compiled_frames_where_upstreams_rope_still_breaks(family, monkeypatch):
     """With a RoPE avggt cannot size (the swap turned off), upstream's break splits every
@@ -122,6 +124,7 @@ def test_layers_share_their_compiled_frames_where_upstreams_rope_still_breaks(fa
     torch.testing.assert_close(got, trunk(model(inputs)), rtol=0, atol=0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything"])
 def test_full_depth_compiles_once_and_a_second_call_compiles_nothing(family):
     """Every global layer shares one compiled forward: with a recompile limit of 1 (raising
