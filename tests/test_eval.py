@@ -86,3 +86,14 @@ def test_eval_cli_with_icp_reports_its_fitness(tmp_path):
     pred = gt * 2 + 0.3 * torch.rand(gt.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     plain, none_close = point_metrics(pred, gt, valid, 1), point_metrics(pred, gt, valid, 1, icp_threshold=1e-9)
     assert none_close.pop("ICP_fitness") == 0.0 and none_close == plain
+
+
+def test_eval_cli_on_a_7scenes_folder_with_16_pixel_patches(tmp_path):
+    """VGGT-Omega's images and ground-truth points are sized in 16-pixel patches, not 14."""
+    write_7scenes(tmp_path / "chess", frames=3)
+    rc = main(["eval", "--dataset", str(tmp_path / "chess"), "--format", "7scenes", "--model", "vggt_omega",
+               "--weights", "random", "--configs", "vggt_omega", "--width", "64", "--quiet", "--out", str(tmp_path / "eval")])
+    assert rc == 0
+    rows = json.loads((tmp_path / "eval.json").read_text())
+    assert [r["config"] for r in rows] == ["original", "vggt_omega"]
+    assert all(r["Acc"] == r["Acc"] and r["Acc"] >= 0 for r in rows)  # point metrics computed, not NaN

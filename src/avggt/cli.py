@@ -193,7 +193,7 @@ def _eval(args: argparse.Namespace) -> int:
             rows += [{"scene": scene.name, **r} for r in compare(model, images, configs, dtype=args.dtype, repeats=args.repeats)]
         else:
             rows += evaluate(model, [scene], configs, width=args.width, dtype=args.dtype, device=args.device,
-                             repeats=args.repeats, point_stride=args.point_stride, icp_threshold=args.icp)
+                             repeats=args.repeats, point_stride=args.point_stride, icp_threshold=args.icp, patch=fam.patch)
     feedback.close()
     print(table(rows))
     written = write_rows(rows, out)

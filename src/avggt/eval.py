@@ -102,14 +102,15 @@ def pose_metrics(pred_c2w: torch.Tensor, gt_c2w: torch.Tensor, thresholds: Itera
     return out
 
 
-def ground_truth_points(scene: Scene, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+def ground_truth_points(scene: Scene, width: int, patch: int = 14) -> tuple[torch.Tensor, torch.Tensor]:
     """World points ``[S, H, W, 3]`` and validity ``[S, H, W]`` from the scene's depth maps,
-    mapped to the model's input pixels as :func:`avggt.io.load_images` maps the images."""
+    mapped to the model's input pixels as :func:`avggt.io.load_images` maps the images
+    (sides multiples of ``patch``: 16 for VGGT-Omega)."""
     points, valid = [], []
     for depth_file, K, c2w in zip(scene.depths, scene.intrinsics, scene.c2w):
         depth = load_depth(depth_file, scene.depth_scale)
         h0, w0 = depth.shape
-        height, top, rows = resize_plan(w0, h0, width)
+        height, top, rows = resize_plan(w0, h0, width, patch)
         depth = torch.nn.functional.interpolate(depth[None, None], size=(height, width), mode="nearest")[0, 0]
         depth = depth[top : top + rows]
         fx, fy = K[0, 0] * width / w0, K[1, 1] * height / h0
@@ -157,18 +158,20 @@ def evaluate(
     repeats: int = 1,
     point_stride: int = 4,
     icp_threshold: float | None = None,
+    patch: int = 14,
 ) -> list[dict[str, Any]]:
     """For each scene, the original model and each configuration: pose metrics against
     the ground-truth poses, point-map metrics where depth is given (:func:`point_metrics`
-    with ``point_stride`` and ``icp_threshold``), time and FLOPs."""
+    with ``point_stride`` and ``icp_threshold``), time and FLOPs. Images are resized to
+    ``width`` with sides multiples of ``patch`` (the model's patch size: 16 for VGGT-Omega)."""
     family = detect(model).family_of()
     configs = list(configs)
     if any(scene.depths for scene in scenes):
         metrics.NeighbourIndex(torch.zeros(1, 3))  # a missing scipy fails here, before any model runs
     rows = []
     for scene in scenes:
-        images = load_images(scene.images, width=width).to(device)
-        truth = ground_truth_points(scene, width) if scene.depths and scene.intrinsics is not None else None
+        images = load_images(scene.images, width=width, patch=patch).to(device)
+        truth = ground_truth_points(scene, width, patch) if scene.depths and scene.intrinsics is not None else None
         for config in [None, *configs]:
             unpatch_model(model)
             if config is not None:
