@@ -427,6 +427,8 @@ def _plan(args: argparse.Namespace) -> int:
         _check_output("--out", args.out, create=True)
     feedback = Feedback(args, 1, "avggt plan")
     feedback.step(f"tracing {args.model} on fake tensors for {len(args.frames)} frame counts")
+    patch = FAMILIES[args.model].patch
+    args.size = args.size or f"{518 // patch * patch}x{392 // patch * patch}"
     rows = plan(args.model, args.frames, args.size, args.sigmas, args.dtype, args.gpu, args.tflops, args.mem_gb, args.efficiency,
                 memory=args.memory)
     feedback.close()
@@ -551,7 +553,8 @@ def parser() -> argparse.ArgumentParser:
     pl = _sub(sub, "plan", "FLOPs, peak memory, time and the largest frame count that fits, before a run (no weights, no GPU)")
     pl.add_argument("--model", default="vggt", choices=FAMILY_NAMES, help="model family")
     pl.add_argument("--frames", type=int, nargs="+", default=[300, 800, 2000], help="frame counts")
-    pl.add_argument("--size", default="518x392", help="image WIDTHxHEIGHT, multiples of the patch size")
+    pl.add_argument("--size", default=None,
+                    help="image WIDTHxHEIGHT, multiples of the patch size (default: 518x392; VGGT-Omega, 16-pixel patches: 512x384)")
     pl.add_argument("--sigmas", type=int, nargs="+", default=[2, 4, 9], help="AVGGT sigmas to plan beside the original")
     pl.add_argument("--dtype", default="bf16", choices=["bf16", "fp16", "fp32"], help="autocast dtype")
     pl.add_argument("--gpu", default="h100", choices=sorted(GPUS), help="the card; --tflops / --mem-gb override it")
