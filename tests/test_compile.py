@@ -105,6 +105,20 @@ def full_depth(family):
     return avggt.patch_model(model), inputs
 
 
+def compile_twice(model, inputs, recompile_limit):
+    """Two calls of ``model`` compiled with ``recompile_limit`` (raising when hit): their
+    outputs, and the frames compiled after each."""
+    counter = CompileCounter()
+    torch._dynamo.reset()
+    outputs, frames = [], []
+    with torch.no_grad(), torch._dynamo.config.patch(recompile_limit=recompile_limit, fail_on_recompile_limit_hit=True):
+        compiled = torch.compile(model, backend=counter, dynamic=False)
+        for _ in range(2):
+            outputs.append(trunk(compiled(inputs)))
+            frames.append(counter.frame_count)
+    return outputs, frames
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("family", ["vggt", "pi3"])
 def test_layers_share_their_compiled_frames_where_upstreams_rope_still_breaks(family, monkeypatch):
@@ -113,15 +127,11 @@ def test_layers_share_their_compiled_frames_where_upstreams_rope_still_breaks(fa
     error messages, say), or the 24 / 18 global layers recompile them past the limit."""
     monkeypatch.setattr(f"avggt.adapters.{family}.rope_swaps", lambda *args: [])
     model, inputs = full_depth(family)
-    counter = CompileCounter()
-    torch._dynamo.reset()
-    with torch.no_grad(), torch._dynamo.config.patch(recompile_limit=8, fail_on_recompile_limit_hit=True):
-        compiled = torch.compile(model, backend=counter, dynamic=False)
-        got = trunk(compiled(inputs))
-        compiled_frames = counter.frame_count
-        compiled(inputs)
-    assert counter.frame_count == compiled_frames > 1  # the breaks are there, and a second call compiles nothing
-    torch.testing.assert_close(got, trunk(model(inputs)), rtol=0, atol=0)
+    outputs, frames = compile_twice(model, inputs, recompile_limit=8)
+    assert frames[1] == frames[0] > 1  # the breaks are there, and a second call compiles nothing
+    want = trunk(model(inputs))
+    for got in outputs:
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
 
 
 @pytest.mark.slow
@@ -130,17 +140,11 @@ def test_full_depth_compiles_once_and_a_second_call_compiles_nothing(family):
     """Every global layer shares one compiled forward: with a recompile limit of 1 (raising
     when hit), a per-layer guard (a layer's name in an error message, say) fails here."""
     model, inputs = full_depth(family)
-    counter = CompileCounter()
-    torch._dynamo.reset()
-    with torch.no_grad(), torch._dynamo.config.patch(recompile_limit=1, fail_on_recompile_limit_hit=True):
-        compiled = torch.compile(model, backend=counter, dynamic=False)
-        got = trunk(compiled(inputs))
-        compiled_frames = counter.frame_count
-        again = trunk(compiled(inputs))
-    assert counter.frame_count == compiled_frames == 1
+    outputs, frames = compile_twice(model, inputs, recompile_limit=1)
+    assert frames == [1, 1]
     want = trunk(model(inputs))
-    torch.testing.assert_close(got, want, rtol=0, atol=0)
-    torch.testing.assert_close(again, want, rtol=0, atol=0)
+    for got in outputs:
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
 
 
 def test_the_full_vggt_with_heads_compiles_to_one_graph():
