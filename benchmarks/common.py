@@ -76,3 +76,18 @@ def trunk_call(model: torch.nn.Module, family: str, frames: int, height: int, wi
     hidden = torch.randn(frames, (height // 14) * (width // 14), model.dec_embed_dim, generator=gen)
     hidden = hidden.to(param.device, param.dtype)
     return lambda: model.decode(hidden, frames, height, width)[0]
+
+
+def setting_panels(rows: list[dict]):
+    """matplotlib (Agg) and a figure of one panel per (family, setting) of ``rows``:
+    ``(plt, fig, [(axes, (family, setting)), ...])``; ``None`` without matplotlib (the plot extra)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    keys = list(dict.fromkeys((r["family"], r["setting"]) for r in rows))
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 4), squeeze=False)
+    return plt, fig, list(zip(axes[0], keys))

@@ -31,6 +31,10 @@ from avggt.bench import PeakMemory, format_table, measure_in_turns, peak_rss_byt
 from avggt.memory import MEMORY_MODES
 from avggt.testing import build, random_images
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import setting_panels  # noqa: E402
+
 SETTINGS = {"original": dict(sigma=1, t_early=0), "AVGGT(4)": dict(sigma=4)}
 COLUMNS = ["family", "setting", "memory", "exact", "frames", "peak RSS MB", "peak tensors MB", "RSS MB / frame",
            "tensors MB / frame", "floor MB / frame", "slope / floor", "time vs all"]
@@ -119,16 +123,11 @@ def measure(args) -> list[dict]:
 
 
 def plot(rows: list[dict], path: Path) -> bool:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    figure = setting_panels(rows)
+    if figure is None:
         return False
-    keys = list(dict.fromkeys((r["family"], r["setting"]) for r in rows))
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 4), squeeze=False)
-    for ax, (family, setting) in zip(axes[0], keys):
+    plt, fig, panels = figure
+    for ax, (family, setting) in panels:
         for memory in dict.fromkeys(r["memory"] for r in rows):
             sel = [r for r in rows if (r["family"], r["setting"], r["memory"]) == (family, setting, memory)]
             ax.plot([r["frames"] for r in sel], [r["peak tensors MB"] for r in sel], marker="o",

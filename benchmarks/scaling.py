@@ -36,6 +36,10 @@ import avggt
 from avggt.bench import PeakMemory, format_table, peak_rss_bytes, write_rows
 from avggt.testing import build, random_images
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import setting_panels  # noqa: E402
+
 INTERCONNECT_GBPS = {"nvlink": 450.0, "pcie": 50.0}  # per GPU and direction: H100 NVLink 4, PCIe 5 x16 in practice
 LATENCY_S = 30e-6  # per collective
 MEASURE_COLUMNS = ["family", "ranks", "rank", "frames", "seconds", "speedup", "SGA layer MB received", "needed MB",
@@ -176,16 +180,11 @@ def model_rows(args) -> list[dict]:
 
 
 def plot(rows: list[dict], path: Path) -> bool:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    figure = setting_panels(rows)
+    if figure is None:
         return False
-    keys = list(dict.fromkeys((r["family"], r["setting"]) for r in rows))
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 4), squeeze=False)
-    for ax, (family, setting) in zip(axes[0], keys):
+    plt, fig, panels = figure
+    for ax, (family, setting) in panels:
         for frames in dict.fromkeys(r["frames"] for r in rows):
             sel = [r for r in rows if (r["family"], r["setting"], r["frames"]) == (family, setting, frames)]
             ax.plot([r["GPUs"] for r in sel], [r["total s"] for r in sel], marker="o", label=f"{frames} frames")
