@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from avggt import BackendUnavailable, select_tokens, sigma_to_strides, subsampled_attention
+from avggt.kernels import attention_dtype, subsampled_attention_chunks
 from avggt.kernels.reference import reference_attention
 from avggt.kernels.terms import local_keys
 from avggt.selection import Layout
@@ -53,6 +54,30 @@ def test_every_flag_combination_matches_dense_formula(sigma, diagonal, mean, mea
 def test_shapes_batches_and_frame_counts(grid, batch, frames, sigma, whole):
     q, k, v, sel, keep = make_case(batch, frames, grid, sigma, whole, seed=frames)
     check_all_backends(q, k, v, sel, keep, diagonal=True, mean=True, mean_weight="count")
+
+
+@pytest.mark.parametrize("backend", ["reference", "sdpa"])
+@pytest.mark.parametrize("flags", [dict(diagonal=True, mean=True, mean_weight="single"), dict(diagonal=True, mean=True, mean_weight="count"),
+                                   dict(diagonal=False, mean=False, mean_weight="single")])
+@pytest.mark.parametrize("chunk", [1, 13, 10_000])
+def test_query_chunks_are_the_rows_of_the_whole_output(backend, flags, chunk):
+    """The pieces, in order, cover every query once and equal the dense formula (a 5 x 7
+    grid over 3 frames and 2 scenes: 13 queries a piece divides nothing)."""
+    q, k, v, sel, keep = make_case(2, 3, (5, 7), 4)
+    expected = dense_sga(q, k, v, keep, diagonal=flags["diagonal"], mean=flags["mean"], count=flags["mean_weight"] == "count")
+    pieces = list(subsampled_attention_chunks(q, k, v, sel.kept, sel.dropped, chunk=chunk, backend=backend, **flags))
+    starts = [rows.start for rows, _ in pieces]
+    assert starts == list(range(0, q.shape[2], chunk))
+    torch.testing.assert_close(torch.cat([out for _, out in pieces], dim=2), expected, atol=1e-12, rtol=1e-10)
+
+
+def test_query_chunks_refuse_a_bad_chunk_and_autocast_names_its_dtype():
+    q, k, v, sel, _ = make_case(1, 2, (4, 4), 4)
+    with pytest.raises(ValueError, match="chunk must be a positive"):
+        next(subsampled_attention_chunks(q, k, v, sel.kept, sel.dropped, chunk=0))
+    assert attention_dtype("cpu") is None
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert attention_dtype("cpu") == torch.bfloat16
 
 
 def test_vggt_resolution_grid():

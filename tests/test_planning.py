@@ -178,8 +178,11 @@ def test_planned_memory_of_each_mode_predicts_a_real_cpu_forward(family, sigma, 
     """Measured: the growth of the peak RSS of a fresh process during one forward, input
     images included (after a warm-up forward, so weights and libraries are counted before),
     with glibc's mmap threshold fixed at 64 KiB so that freed blocks go back to the system
-    and the RSS follows the memory in use."""
-    env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"}
+    and the RSS follows the memory in use, and every allocated block filled at once
+    (``MALLOC_PERTURB_``): a CUDA allocator holds a whole block whether or not it is
+    written, and outputs preallocated whole and filled a chunk at a time are otherwise
+    only partly resident at the peak."""
+    env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_PERTURB_": "1"}
     done = subprocess.run([sys.executable, "-c", MEASURE, family, "32", str(sigma), memory],
                           capture_output=True, text=True, timeout=300, check=True, env=env)
     measured = json.loads(done.stdout.strip().splitlines()[-1])

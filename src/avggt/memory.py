@@ -134,52 +134,92 @@ def _row_chunks(rows: int, size: int) -> Iterator[slice]:
         yield slice(start, min(start + size, rows))
 
 
-def _assemble(pieces: list[Any], dim: int) -> Any:
-    """Concatenate the tensors of same-structured outputs along ``dim`` (other leaves from the first)."""
-    leaves, spec = tree_flatten(pieces[0])
-    columns = [tree_flatten(p)[0] for p in pieces]
-    out = []
-    for i, leaf in enumerate(leaves):
-        if isinstance(leaf, torch.Tensor) and leaf.ndim > dim:
-            out.append(torch.cat([c[i] for c in columns], dim=dim) if len(columns) > 1 else leaf)
-        else:
-            out.append(leaf)
-    return tree_unflatten(out, spec)
+class _Pieces:
+    """The outputs of a module run on pieces of its rows along ``dim``, written into one
+    preallocated result as they come (tensor leaves with as many rows as the piece), so
+    the pieces and the whole are never alive together; other leaves come from the first.
+    ``into``, where given, is the result when the output is one tensor of its shape and dtype."""
+
+    def __init__(self, rows: int, dim: int, into: torch.Tensor | None = None) -> None:
+        self.rows, self.dim, self.into = rows, dim, into
+        self.leaves: list[Any] | None = None
+
+    def _spans(self, leaf: Any, size: int) -> bool:
+        return isinstance(leaf, torch.Tensor) and leaf.ndim > self.dim and leaf.shape[self.dim] == size
+
+    def _whole(self, leaf: torch.Tensor) -> tuple[int, ...]:
+        return (*leaf.shape[: self.dim], self.rows, *leaf.shape[self.dim + 1 :])
+
+    def _allocate(self, leaves: list[Any], size: int) -> list[Any]:
+        into = self.into
+        if into is not None and len(leaves) == 1 and self._spans(leaves[0], size):
+            if leaves[0].dtype == into.dtype and self._whole(leaves[0]) == tuple(into.shape):
+                return [into]
+        if size == self.rows:
+            return leaves
+        return [leaf.new_empty(self._whole(leaf)) if self._spans(leaf, size) else leaf for leaf in leaves]
+
+    def add(self, rows: slice, piece: Any) -> None:
+        leaves, self.spec = tree_flatten(piece)
+        size = rows.stop - rows.start
+        if self.leaves is None:
+            self.leaves = self._allocate(leaves, size)
+        for target, leaf in zip(self.leaves, leaves):
+            if target is not leaf and self._spans(target, self.rows):
+                target.narrow(self.dim, rows.start, size).copy_(leaf)
+
+    def result(self) -> Any:
+        return tree_unflatten(self.leaves, self.spec)
 
 
-def run_in_row_chunks(fn, x: torch.Tensor, size: int, args: tuple = (), kwargs: dict | None = None) -> Any:
+def run_in_row_chunks(fn, x: torch.Tensor, size: int, args: tuple = (), kwargs: dict | None = None, into: torch.Tensor | None = None) -> Any:
     """``fn(x, *args, **kwargs)`` a chunk of ``size`` rows (dim 0) at a time, every tensor
     argument with as many rows sliced alike; outputs written into one preallocated result
-    (so only one chunk's transients are alive at once)."""
+    (so only one chunk's transients are alive at once): ``into`` where given and a single
+    output tensor of its shape and dtype comes back."""
     kwargs = kwargs or {}
     rows = x.shape[0]
-    if rows <= size:
+    if rows <= size and into is None:
         return fn(x, *args, **kwargs)
 
     def part(value: Any, rows_: slice) -> Any:
         return value[rows_] if isinstance(value, torch.Tensor) and value.ndim and value.shape[0] == rows else value
 
-    result = None
+    out = _Pieces(rows, 0, into)
     for rows_ in _row_chunks(rows, size):
-        piece = fn(x[rows_], *(part(a, rows_) for a in args), **{k: part(v, rows_) for k, v in kwargs.items()})
-        leaves, spec = tree_flatten(piece)
-        if result is None:
-            result = [
-                leaf.new_empty((rows, *leaf.shape[1:])) if isinstance(leaf, torch.Tensor) and leaf.ndim and leaf.shape[0] == rows_.stop - rows_.start else leaf
-                for leaf in leaves
-            ]
-            result_spec = spec
-        for target, leaf in zip(result, leaves):
-            if isinstance(target, torch.Tensor) and target is not leaf and target.shape[0] == rows:
-                target[rows_].copy_(leaf)
-    return tree_unflatten(result, result_spec)
+        out.add(rows_, fn(x[rows_], *(part(a, rows_) for a in args), **{k: part(v, rows_) for k, v in kwargs.items()}))
+    return out.result()
+
+
+@contextlib.contextmanager
+def output_into(block: nn.Module, into: torch.Tensor | None) -> Iterator[None]:
+    """While the block runs, offer it ``into`` for its output (a :class:`ChunkedBlock`
+    writes there when the shape and dtype match, and returns ``into`` itself; any other
+    block ignores it). ``None`` offers nothing."""
+    if into is None:
+        yield
+        return
+    previous, STATE.block_output = STATE.block_output, (block, into)
+    try:
+        yield
+    finally:
+        STATE.block_output = previous
+
+
+def _offered(block: nn.Module, like: torch.Tensor) -> torch.Tensor | None:
+    offer = STATE.block_output
+    if offer is None or offer[0] is not block or offer[1].shape != like.shape:
+        return None
+    return offer[1]
 
 
 class ChunkedBlock:
     """A trunk block computed in pieces, exactly. On the frame layout (``[B*S, P, C]``) the
     block's own forward runs on a chunk of frames at a time; on the global layout
-    (``[B, S*P, C]``) the attention half runs whole (it mixes tokens) and the MLP half,
-    ``x + ls2(mlp(norm2(x)))``, a chunk of tokens at a time, added in place."""
+    (``[B, S*P, C]``) the attention half, ``x + ls1(attn(norm1(x)))``, mixes tokens: a
+    patched attention computes it with its q / k / v a chunk of tokens at a time and its
+    output path a chunk of queries at a time (any other attention runs whole); then the MLP
+    half, ``x + ls2(mlp(norm2(x)))``, a chunk of tokens at a time, added in place."""
 
     def forward(self, x, *args, **kwargs):
         call = STATE.call
@@ -189,10 +229,16 @@ class ChunkedBlock:
         cfg = call.state.config
         pos = adapter.bind(lambda: f"trunk block ({type(self).__name__}), chunked for memory,", "block", args, kwargs)
         layout = call.layout
+        into = _offered(self, x)
         if x.shape[0] == layout.batch * layout.frames and x.shape[0] > layout.batch:
             frames = max(1, cfg.chunk_tokens // x.shape[1])
-            return run_in_row_chunks(lambda t, p: super(ChunkedBlock, self).forward(t, **{adapter.pos_name: p}), x, frames, (pos,))
-        h = x + self.ls1(self.attn(self.norm1(x), **{adapter.pos_name: pos}))
+            run = lambda t, p: super(ChunkedBlock, self).forward(t, **{adapter.pos_name: p})  # noqa: E731
+            return run_in_row_chunks(run, x, frames, (pos,), into=into)
+        residual = getattr(self.attn, "_avggt_residual", None)  # a patched attention computes it in pieces
+        if residual is not None:
+            h = residual(x, self.norm1, self.ls1, out=into, **{adapter.pos_name: pos})
+        else:
+            h = x + self.ls1(self.attn(self.norm1(x), **{adapter.pos_name: pos}))
         step = max(1, cfg.chunk_tokens // h.shape[0])
         for start in range(0, h.shape[1], step):
             part = h[:, start : start + step]
@@ -200,23 +246,37 @@ class ChunkedBlock:
         return h
 
 
-def attention_qkv(state, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
-    """``state.adapter.attention_qkv`` of a patched attention; in the chunked modes computed a
-    chunk of ``chunk_tokens`` tokens at a time into the full ``q, k, v`` (the projection,
-    q/k norms and RoPE act on each token alone, so this is exact), which leaves out their
-    full-sequence transients (the ``3C``-wide projection, the norms' and RoPE's outputs)."""
+def attention_qkv(
+    state, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None, norm: nn.Module | None = None, dtype: torch.dtype | None = None
+) -> tuple[torch.Tensor, ...]:
+    """``state.adapter.attention_qkv`` of a patched attention on ``norm(x)`` (``x`` when
+    ``norm`` is ``None``); in the chunked modes computed a chunk of ``chunk_tokens`` tokens
+    at a time into the full ``q, k, v``, stored in ``dtype`` (the dtype the attention casts
+    them to; their own by default). The norm, the projection, q/k norms and RoPE act on each
+    token alone, so this is exact, and it leaves out their full-sequence transients (the
+    norm's output, the ``3C``-wide projection, the q/k norms' and RoPE's outputs)."""
     cfg = state.config
     B, N = x.shape[:2]
     if cfg.memory not in CHUNKED_MODES or torch.is_grad_enabled() or B * N <= cfg.chunk_tokens:
-        return state.adapter.attention_qkv(attn, x, pos)
+        parts = state.adapter.attention_qkv(attn, x if norm is None else norm(x), pos)
+        return parts if dtype is None else tuple(t.to(dtype) for t in parts)
     out = None
     for rows in _row_chunks(N, max(1, cfg.chunk_tokens // B)):
-        parts = state.adapter.attention_qkv(attn, x[:, rows], None if pos is None else pos[:, rows])
+        part_x = x[:, rows] if norm is None else norm(x[:, rows])
+        parts = state.adapter.attention_qkv(attn, part_x, None if pos is None else pos[:, rows])
         if out is None:
-            out = [t.new_empty((*t.shape[:2], N, *t.shape[3:])) for t in parts]
+            out = [t.new_empty((*t.shape[:2], N, *t.shape[3:]), dtype=dtype or t.dtype) for t in parts]
         for target, part in zip(out, parts):
             target[:, :, rows].copy_(part)
     return tuple(out)
+
+
+def query_rows(state, tokens: int, batch: int) -> int:
+    """How many queries a patched attention's output path (softmax, projection, residual
+    add) handles at once: all of them outside the chunked modes, else ``chunk_tokens``."""
+    if state.config.memory not in CHUNKED_MODES or torch.is_grad_enabled():
+        return tokens
+    return max(1, state.config.chunk_tokens // batch)
 
 
 class FrameChunked:
@@ -255,11 +315,11 @@ class FrameChunkedDenseHead:
             return super().forward(tokens_list, images, patch_start_idx, *args, **kwargs)
         size = kwargs.get("frames_chunk_size") or _config(self).chunk_frames
         frames = images.shape[1]
-        pieces = []
+        out = _Pieces(frames, 1)
         for rows in _row_chunks(frames, size):
             part = [None if t is None else restore(t[:, rows], self) for t in tokens_list]
-            pieces.append(super().forward(part, images[:, rows], patch_start_idx, *args, **kwargs))
-        return _assemble(pieces, 1)
+            out.add(rows, super().forward(part, images[:, rows], patch_start_idx, *args, **kwargs))
+        return out.result()
 
 
 class StoredCameraHead:

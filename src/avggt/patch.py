@@ -29,10 +29,11 @@ from torch import nn
 from .adapters import FamilyAdapter, detect
 from .config import AVGGTConfig, Sigma, get_preset
 from .context import STATE
-from .kernels import subsampled_attention
+from .kernels import attention_dtype, subsampled_attention, subsampled_attention_chunks
 from .memory import attention_qkv as memory_qkv
 from .memory import memory_plan
-from .selection import Layout, Selection, prepare_tokens, select_tokens
+from .memory import query_rows as memory_query_rows
+from .selection import Layout, Selection, is_data_rule, prepare_tokens, select_tokens
 
 _STATE = "_avggt_state"
 _INDEX = "_avggt_global_index"
@@ -106,17 +107,45 @@ class _PatchedAttention:
 
     _avggt_label = ""
 
-    def forward(self, x, *args, **kwargs):
+    def _avggt_begin(self, x, args: tuple, kwargs: dict) -> tuple[_Call, Any]:
         call = _current_call(self)
-        adapter = call.state.adapter
         where = lambda: f"{_where(self)}, patched as {self._avggt_label},"  # noqa: E731
-        pos = adapter.bind(where, "attention", args, kwargs)
+        pos = call.state.adapter.bind(where, "attention", args, kwargs)
         if self.training and getattr(getattr(self, "attn_drop", None), "p", 0.0) > 0:
             raise ValueError(f"avggt: {where()} runs in training mode with attention dropout, which it does not implement; call model.eval()")
         _check_tokens(self, x, call.layout)
-        q, k, v = memory_qkv(call.state, self, x, pos)  # the adapter's, in token chunks in the chunked memory modes
-        out = self._avggt_attend(call, q, k, v)
-        return self.proj_drop(self.proj(out.transpose(1, 2).reshape(x.shape[0], x.shape[1], -1)))
+        return call, pos
+
+    def _avggt_project(self, out: torch.Tensor) -> torch.Tensor:
+        B, H, rows, D = out.shape
+        return self.proj_drop(self.proj(out.transpose(1, 2).reshape(B, rows, H * D)))
+
+    def forward(self, x, *args, **kwargs):
+        call, pos = self._avggt_begin(x, args, kwargs)
+        q, k, v = memory_qkv(call.state, self, x, pos, dtype=self._avggt_dtype(x))  # in token chunks in the chunked memory modes
+        ((_, out),) = self._avggt_pieces(call, q, k, v, x.shape[1])
+        return self._avggt_project(out)
+
+    def _avggt_residual(self, x, norm: nn.Module, layer_scale: nn.Module, *args, out: torch.Tensor | None = None, **kwargs):
+        """``x + layer_scale(self(norm(x)))``, a block's attention half, in pieces (the chunked
+        memory modes): the norm and q / k / v a chunk of tokens at a time, the softmax,
+        projection and residual add a chunk of queries at a time, written into ``out``
+        where it is given and of the result's dtype (and returned)."""
+        call, pos = self._avggt_begin(x, args, kwargs)
+        q, k, v = memory_qkv(call.state, self, x, pos, norm=norm, dtype=self._avggt_dtype(x))
+        h = None
+        for rows, piece in self._avggt_pieces(call, q, k, v, memory_query_rows(call.state, x.shape[1], x.shape[0])):
+            piece = x[:, rows] + layer_scale(self._avggt_project(piece))
+            if h is None:
+                whole = rows.stop is None or rows.stop - rows.start == x.shape[1]
+                if out is not None and out.dtype == piece.dtype and out.shape == (*x.shape[:2], *piece.shape[2:]):
+                    h = out
+                elif whole:
+                    return piece
+                else:
+                    h = piece.new_empty((*x.shape[:2], *piece.shape[2:]))
+            h[:, rows] = piece
+        return h
 
 
 class _SubsampledAttention(_PatchedAttention):
@@ -124,14 +153,20 @@ class _SubsampledAttention(_PatchedAttention):
 
     _avggt_label = "subsampled global attention (SGA)"
 
-    def _avggt_attend(self, call: _Call, q, k, v):
+    def _avggt_dtype(self, x: torch.Tensor) -> torch.dtype | None:
+        return attention_dtype(x.device)  # the kernel casts to it: storing q / k / v in it saves the copies
+
+    def _avggt_pieces(self, call: _Call, q, k, v, chunk: int):
         cfg = call.state.config
-        q, k, v, restore = prepare_tokens(cfg.selection, q, k, v, call.layout, cfg.strides, call.state.whole_frames)
-        combine = None if call.shard is None else call.shard.combine_keys
-        return restore(subsampled_attention(
-            q, k, v, call.selection.kept, call.selection.dropped, diagonal=cfg.diagonal, mean=cfg.mean,
-            mean_weight=cfg.mean_weight, scale=self.scale, backend=cfg.backend, combine=combine,
-        ))
+        options = dict(
+            diagonal=cfg.diagonal, mean=cfg.mean, mean_weight=cfg.mean_weight, scale=self.scale, backend=cfg.backend,
+            combine=None if call.shard is None else call.shard.combine_keys,
+        )
+        if is_data_rule(cfg.selection):  # tokens rearranged: the output is put back in order whole
+            q, k, v, restore = prepare_tokens(cfg.selection, q, k, v, call.layout, cfg.strides, call.state.whole_frames)
+            yield slice(None), restore(subsampled_attention(q, k, v, call.selection.kept, call.selection.dropped, **options))
+            return
+        yield from subsampled_attention_chunks(q, k, v, call.selection.kept, call.selection.dropped, chunk=chunk, **options)
 
 
 class _MeanAttention(_PatchedAttention):
@@ -139,9 +174,14 @@ class _MeanAttention(_PatchedAttention):
 
     _avggt_label = "mean attention (G2M)"
 
-    def _avggt_attend(self, call: _Call, q, k, v):
+    def _avggt_dtype(self, x: torch.Tensor) -> None:
+        return None
+
+    def _avggt_pieces(self, call: _Call, q, k, v, chunk: int):
         mean = v.mean(dim=2, keepdim=True) if call.shard is None else call.shard.sequence_mean(v)
-        return mean.expand_as(v)
+        for start in range(0, v.shape[2], chunk):
+            rows = slice(start, min(v.shape[2], start + chunk))
+            yield rows, mean.expand(-1, -1, rows.stop - start, -1)
 
 
 def _entry_mixin(method: str) -> type:

@@ -318,23 +318,64 @@ def _offloaded_to_host(model: nn.Module, memory: PeakMemory) -> Iterator[None]:
             setattr(m, name, fn)
 
 
+class PhasePeaks(PeakMemory):
+    """:class:`PeakMemory`, and in ``phases`` the most bytes alive while each module of
+    ``model`` (by name; "" outside them) is the innermost one running. A phase's peak is
+    linear in the frame count (whole-sequence tensors plus a fixed chunk's transients), but
+    which phase holds the overall peak can change with it (VGGT's heads at 100 frames, its
+    last trunk layer at 1,000), so a larger count's peak is the largest of the phases' lines."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self._names = {id(m): name for name, m in model.named_modules()}
+        self._running: list[str] = []
+        self.phases: dict[str, int] = {}
+
+    def __enter__(self):
+        from torch.nn.modules.module import register_module_forward_hook, register_module_forward_pre_hook
+
+        def enter(module: nn.Module, args: tuple) -> None:
+            self._running.append(self._names.get(id(module), type(module).__name__))
+
+        def leave(module: nn.Module, args: tuple, out: Any) -> None:
+            self._running.pop()
+
+        self._hooks = [register_module_forward_pre_hook(enter), register_module_forward_hook(leave, always_call=True)]
+        return super().__enter__()
+
+    def __exit__(self, *exc):
+        for hook in self._hooks:
+            hook.remove()
+        return super().__exit__(*exc)
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = super().__torch_dispatch__(func, types, args, kwargs)
+        phase = self._running[-1] if self._running else ""
+        self.phases[phase] = max(self.phases.get(phase, 0), self.current)
+        return out
+
+
 def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int, height: int, dtype: str = "fp32",
-                 device: str = "cuda", flops: bool = True) -> tuple[int, int]:
+                 device: str = "cuda", flops: bool = True, phases: dict[str, int] | None = None) -> tuple[int, int]:
     """FLOPs and peak bytes of one forward of ``model`` (built under ``fake``) on one scene of
     ``frames`` fake ``width x height`` images, under the autocast rules of ``device`` for
     bf16 / fp16. The peak counts what is alive at once from the input images on: images,
     activations, what the heads read and the outputs (weights are not counted here).
-    ``flops=False`` skips the FLOP counter (0 FLOPs; about a third faster)."""
+    ``flops=False`` skips the FLOP counter (0 FLOPs; about a third faster). A ``phases``
+    dict is filled with :class:`PhasePeaks`' peak of each module."""
     family = detect(model).family_of()
     with fake, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*CUDA is not available.*")
         warnings.filterwarnings("ignore", message=".*torch.cuda.amp.autocast.*deprecated.*", category=FutureWarning)
         counter = FlopCounterMode(display=False) if flops else contextlib.nullcontext()
-        with torch.no_grad(), PositionBound(max(width, height)), counter, PeakMemory() as memory:
+        meter = PeakMemory() if phases is None else PhasePeaks(model)
+        with torch.no_grad(), PositionBound(max(width, height)), counter, meter as memory:
             args = model_inputs(family, torch.empty(frames, 3, height, width))
             with autocast_rules(device, dtype), _offloaded_to_host(model, memory) if device == "cuda" else contextlib.nullcontext():
                 out = model(*args)
             del out, args
+    if phases is not None:
+        phases.update(memory.phases)
     return counter.get_total_flops() if flops else 0, memory.peak
 
 
@@ -407,19 +448,27 @@ def frames_that_fit(
 ) -> tuple[dict[float, int], float, str]:
     """For a table of many cards: the frame count of ``model`` (the original with
     ``sigma=None``, else AVGGT(sigma)) under ``memory`` whose planned memory reaches each of
-    ``budgets_gb``, from the straight line through the planned memory at the two ``probe``
-    counts (memory is linear in frames: attention is, and the chunked pieces are a fixed
-    number of frames or tokens; :func:`plan` checks its largest count by planning it); the
-    slope in MB a frame; the model's source sentence."""
+    ``budgets_gb``; the planned MB a frame at large counts; the model's source sentence.
+    Each phase's peak (:class:`PhasePeaks`) is a straight line through the two ``probe``
+    counts, and the memory at a count the largest of them (:func:`plan` checks its largest
+    count by planning it)."""
     check_memory(memory)
     width, height = parse_size(size, PATCH_SIZES.get(model, 14))
     fake = FakeTensorMode()
     net, source = planned_model(model, fake)
-    fixed_gb = sum(t.numel() * t.element_size() for t in (*net.parameters(), *net.buffers())) / 1e9 + CUDA_OVERHEAD_GB
+    fixed = sum(t.numel() * t.element_size() for t in (*net.parameters(), *net.buffers())) + CUDA_OVERHEAD_GB * 1e9
     patch_model(net, **(dict(sigma=1, t_early=0) if sigma is None else dict(sigma=sigma)), memory=memory)
-    a, b = (fixed_gb + forward_cost(net, fake, S, width, height, dtype, flops=False)[1] / 1e9 for S in probe)
-    slope = (b - a) / (probe[1] - probe[0])
-    return {g: max(0, int(probe[1] + (g - b) / slope)) for g in budgets_gb}, slope * 1e3, source
+    found: list[dict[str, int]] = [{}, {}]
+    for S, phases in zip(probe, found):
+        forward_cost(net, fake, S, width, height, dtype, flops=False, phases=phases)
+    span = probe[1] - probe[0]
+    lines = [(fixed + found[0][p], (found[1][p] - found[0][p]) / span) for p in found[0].keys() & found[1].keys()]
+
+    def fits(budget: float) -> int:
+        reach = [probe[0] + (budget - start) / slope if slope > 0 else (float("inf") if start <= budget else 0) for start, slope in lines]
+        return max(0, int(min(reach)))
+
+    return {g: fits(g * 1e9) for g in budgets_gb}, max(slope for _, slope in lines) / 1e6, source
 
 
 def _largest_fitting(memory_at: Callable[[int], float], planned: dict[int, float], budget_gb: float) -> int:

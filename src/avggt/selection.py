@@ -274,6 +274,12 @@ def _cell_mean(q, k, v, layout, strides, whole_frames):
 _DATA_RULES = {"norm_high": _norm_rule(True), "norm_low": _norm_rule(False), "cell_mean": _cell_mean}
 
 
+def is_data_rule(rule: str) -> bool:
+    """Whether the selection ``rule`` depends on the tokens' values (then
+    :func:`prepare_tokens` rearranges them and the output must be put back whole)."""
+    return rule in _DATA_RULES
+
+
 def prepare_tokens(
     rule: str, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, layout: Layout, strides: tuple[int, int], whole_frames: tuple[int, ...]
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, Callable[[torch.Tensor], torch.Tensor]]:

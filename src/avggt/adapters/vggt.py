@@ -9,7 +9,7 @@ from torch import nn
 
 from ..config import AVGGTConfig
 from ..context import STATE
-from ..memory import STORING_MODES, store_into, stored_done, stored_like
+from ..memory import STORING_MODES, output_into, store_into, stored_done, stored_like
 from .base import FamilyAdapter, FirstFrameSpecials
 from .rope import VGGT_ROPE, rope_swaps
 
@@ -142,7 +142,7 @@ class VGGTAdapter(FamilyAdapter):
             pass
         finally:
             STATE.trunk_input = previous
-        tokens, pos = captured["tokens"], captured["pos"]
+        tokens, pos = captured.pop("tokens"), captured.pop("pos")
         images = args[0] if args else kwargs["images"]
         B, S = images.shape[:2]
         P, C = tokens.shape[-2:]
@@ -150,26 +150,43 @@ class VGGTAdapter(FamilyAdapter):
         blocks = {"frame": iter(agg.frame_blocks), "global": iter(agg.global_blocks)}
         outputs: list[torch.Tensor | None] = []
         for _ in range(len(agg.global_blocks) // agg.aa_block_size):
-            stage: dict[str, list[torch.Tensor]] = {}
+            # this stage's kept outputs, [frame | global] on the last dim: True until the first half is made
+            # (then allocated in its dtype where the memory mode keeps it), halves joined at the end under autograd
+            stage: list[Any] = [({} if torch.is_grad_enabled() else True) if len(outputs) + j in keep else None for j in range(agg.aa_block_size)]
             for kind in agg.aa_order:
                 tokens = tokens.reshape(*shapes[kind], C)
                 kind_pos = None if pos is None else pos.reshape(*shapes[kind], 2)
-                stage[kind] = []
-                for _ in range(agg.aa_block_size):
-                    tokens = next(blocks[kind])(tokens, pos=kind_pos)
-                    stage[kind].append(tokens.reshape(B, S, P, C))
-            for frame_out, global_out in zip(stage["frame"], stage["global"]):
-                outputs.append(_kept(frame_out, global_out, memory) if len(outputs) in keep else None)
+                for j in range(agg.aa_block_size):
+                    tokens, stage[j] = _run_kept(next(blocks[kind]), tokens, kind_pos, stage[j], kind, (B, S, P, C), memory)
+            outputs += [torch.cat([s["frame"], s["global"]], dim=-1) if isinstance(s, dict) else s for s in stage]
         stored_done(tokens.device)
         return outputs, agg.patch_start_idx
 
 
-def _kept(frame_out: torch.Tensor, global_out: torch.Tensor, memory: str) -> torch.Tensor:
-    """One kept aggregator output, ``[frame | global]`` on the last dim, where ``memory`` keeps it."""
-    if memory not in STORING_MODES:
-        return torch.cat([frame_out, global_out], dim=-1)
-    C = frame_out.shape[-1]
-    out = stored_like(frame_out, (*frame_out.shape[:-1], 2 * C), memory)
-    store_into(out[..., :C], frame_out)
-    store_into(out[..., C:], global_out)
-    return out
+def _run_kept(
+    block: nn.Module, tokens: torch.Tensor, pos: torch.Tensor | None, kept: Any, kind: str, shape: tuple[int, ...], memory: str
+) -> tuple[torch.Tensor, Any]:
+    """Run one trunk block and put its output (as ``shape``, ``[B, S, P, C]``) into its half
+    of the kept aggregator output ``kept`` as soon as it is made; return the tokens the next
+    block reads and ``kept``. ``kept`` is ``None`` for a layer that is not kept, ``True``
+    before its first half exists, a dict of halves under autograd. Where ``memory`` keeps
+    the output on the device, the block is offered its half to write into
+    (:func:`avggt.memory.output_into`) and the next block reads it there, so no block
+    output is held twice; the storing modes copy it out (to the host, or narrower)."""
+    C = shape[-1]
+    half_of = (lambda t: t[..., :C]) if kind == "frame" else (lambda t: t[..., C:])  # noqa: E731
+    into = half_of(kept).view(tokens.shape) if isinstance(kept, torch.Tensor) and memory not in STORING_MODES else None
+    with output_into(block, into):
+        out = block(tokens, pos=pos)
+    if kept is None:
+        return out, None
+    if isinstance(kept, dict):
+        kept[kind] = out.reshape(shape)
+        return out, kept
+    if kept is True:
+        kept = stored_like(out, (*shape[:-1], 2 * C), memory)
+    if into is not None and out is into:
+        return out, kept
+    half = half_of(kept)
+    store_into(half, out.reshape(shape))
+    return (out if memory in STORING_MODES else half.view(out.shape)), kept

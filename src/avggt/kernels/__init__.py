@@ -8,7 +8,7 @@ mean columns in closed form; ``auto`` picks the fastest that can run on the tens
 from __future__ import annotations
 
 import warnings
-from typing import Callable
+from typing import Callable, Iterator
 
 import torch
 import torch.nn.functional as F
@@ -19,7 +19,10 @@ from .merged import merged_attention
 from .reference import reference_attention
 from .terms import KeySet, local_keys
 
-__all__ = ["BackendUnavailable", "KeySet", "available_backends", "resolve_backend", "subsampled_attention"]
+__all__ = [
+    "BackendUnavailable", "KeySet", "attention_dtype", "available_backends", "resolve_backend",
+    "subsampled_attention", "subsampled_attention_chunks",
+]
 
 _SUPPORT = {"sdpa": sdpa_support, "flash_attn": flash_attn_support}
 _ATTEND = {"sdpa": sdpa_with_lse, "flash_attn": flash_attn_with_lse}
@@ -74,6 +77,43 @@ def _check_inputs(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, kept: torch
         raise ValueError(f"kept holds {kept.numel()} indices but there are only {q.shape[-2]} tokens")
 
 
+def attention_dtype(device: torch.device | str) -> torch.dtype | None:
+    """The dtype :func:`subsampled_attention` casts q / k / v to on ``device`` under the
+    current autocast (``None`` without autocast): a caller that stores q / k / v in it
+    saves the cast's copies and gets the same result."""
+    device_type = torch.device(device).type
+    if torch.amp.is_autocast_available(device_type) and torch.is_autocast_enabled(device_type):
+        return torch.get_autocast_dtype(device_type)
+    return None
+
+
+def _prepared(q, k, v, kept, dropped, diagonal, mean, mean_weight, scale, backend, combine):
+    """The checks, the autocast cast and the key set shared by every query of one call;
+    returns ``attend(rows)``, the output ``[B, heads, len(rows), head_dim]`` of the queries ``rows``."""
+    dtype = attention_dtype(q.device)
+    if dtype is not None:
+        q, k, v = q.to(dtype), k.to(dtype), v.to(dtype)
+    _check_inputs(q, k, v, kept, dropped)
+    if mean_weight not in MEAN_WEIGHTS:
+        raise ValueError(f"mean_weight must be one of {', '.join(map(repr, MEAN_WEIGHTS))}; got {mean_weight!r}")
+    name = resolve_backend(backend, q.device, q.dtype)
+    scale = q.shape[-1] ** -0.5 if scale is None else scale
+    keys = local_keys(k, v, kept, dropped, sums=mean)
+    if combine is not None:
+        keys = combine(keys)
+    options = dict(diagonal=diagonal, mean=mean, count=mean_weight == "count", scale=scale)
+
+    def attend(rows: slice) -> torch.Tensor:
+        q_r, k_r, v_r, dropped_r = q[:, :, rows], k[:, :, rows], v[:, :, rows], dropped[rows]
+        if keys.num_dropped == 0 and name != "reference":
+            return F.scaled_dot_product_attention(q_r, keys.keys, keys.values, scale=scale)
+        if name == "reference":
+            return reference_attention(q_r, k_r, v_r, dropped_r, keys, **options)
+        return merged_attention(q_r, k_r, v_r, dropped_r, keys, attend=_ATTEND[name], **options)
+
+    return attend
+
+
 def subsampled_attention(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -99,20 +139,34 @@ def subsampled_attention(
     ``combine`` turns the :class:`KeySet` of these tokens into the one the queries attend
     to (the frame-parallel mode joins those of all processes there).
     """
-    if torch.amp.is_autocast_available(q.device.type) and torch.is_autocast_enabled(q.device.type):
-        dtype = torch.get_autocast_dtype(q.device.type)
-        q, k, v = q.to(dtype), k.to(dtype), v.to(dtype)
-    _check_inputs(q, k, v, kept, dropped)
-    if mean_weight not in MEAN_WEIGHTS:
-        raise ValueError(f"mean_weight must be one of {', '.join(map(repr, MEAN_WEIGHTS))}; got {mean_weight!r}")
-    name = resolve_backend(backend, q.device, q.dtype)
-    scale = q.shape[-1] ** -0.5 if scale is None else scale
-    keys = local_keys(k, v, kept, dropped, sums=mean)
-    if combine is not None:
-        keys = combine(keys)
-    if keys.num_dropped == 0 and name != "reference":
-        return F.scaled_dot_product_attention(q, keys.keys, keys.values, scale=scale)
-    options = dict(diagonal=diagonal, mean=mean, count=mean_weight == "count", scale=scale)
-    if name == "reference":
-        return reference_attention(q, k, v, dropped, keys, **options)
-    return merged_attention(q, k, v, dropped, keys, attend=_ATTEND[name], **options)
+    attend = _prepared(q, k, v, kept, dropped, diagonal, mean, mean_weight, scale, backend, combine)
+    return attend(slice(None))
+
+
+def subsampled_attention_chunks(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    kept: torch.Tensor,
+    dropped: torch.Tensor,
+    *,
+    chunk: int,
+    diagonal: bool = True,
+    mean: bool = True,
+    mean_weight: str = "single",
+    scale: float | None = None,
+    backend: str = "auto",
+    combine: Callable[[KeySet], KeySet] | None = None,
+) -> Iterator[tuple[slice, torch.Tensor]]:
+    """:func:`subsampled_attention`, ``chunk`` queries at a time: yields ``(rows, out)``
+    with ``out`` the output of the queries ``rows``, so a caller can use each piece (an
+    output projection, a residual add) before the next is computed and the whole output
+    is never alive at once. Each query's terms depend only on it, its own key and value
+    and the shared key set, so the pieces equal the rows of the whole output."""
+    if not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk must be a positive number of queries; got {chunk!r}")
+    attend = _prepared(q, k, v, kept, dropped, diagonal, mean, mean_weight, scale, backend, combine)
+    T = q.shape[-2]
+    for start in range(0, T, chunk):
+        rows = slice(start, min(T, start + chunk))
+        yield rows, attend(rows)
