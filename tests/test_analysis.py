@@ -166,6 +166,7 @@ def test_parse_sweep():
         parse_sweep("t_early")
 
 
+@pytest.mark.slow
 def test_sweep_rows_deviation_grows_with_sigma():
     model = sensitive("vggt")
     rows = sweep(model, random_images(1, 3, 70, 98)[0], param="sigma", values=[1, 4, 9])
@@ -185,6 +186,7 @@ def test_plots_write_pngs_of_the_expected_size(tmp_path):
             assert im.size == size and path.stat().st_size > 5000
 
 
+@pytest.mark.slow
 def test_analyze_cli_end_to_end(tmp_path, capsys):
     import json
 

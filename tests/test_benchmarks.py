@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -14,6 +16,7 @@ def run(script, *args):
     return done.stdout
 
 
+@pytest.mark.slow
 def test_kernel_benchmark(tmp_path):
     out = run("kernel.py", "--frames", 2, "--grid", 4, 5, "--heads", 2, "--head-dim", 16, "--repeats", 1, "--out", tmp_path)
     rows = list(csv.DictReader(open(tmp_path / "kernel.csv")))
@@ -21,6 +24,7 @@ def test_kernel_benchmark(tmp_path):
     assert "sga-reference speedup" in rows[0] and (tmp_path / "kernel.md").exists() and "wrote" in out
 
 
+@pytest.mark.slow
 def test_speed_benchmark(tmp_path):
     run("speed.py", "--families", "vggt", "--frames", 2, "--size", 28, "--width", 32, "--heads", 2, "--repeats", 1,
         "--methods", "original", "sigma4", "sigma4-heads", "--out", tmp_path)
@@ -29,6 +33,7 @@ def test_speed_benchmark(tmp_path):
     assert all(float(r["peak MB"]) > 0 for r in rows) and (tmp_path / "speed.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_speed_benchmark_compiled_beside_eager(tmp_path):
     run("speed.py", "--families", "pi3", "--frames", 2, "--size", 28, "--width", 32, "--heads", 2, "--repeats", 1,
         "--methods", "original", "sigma4", "--compile", "--compile-backend", "eager", "--no-memory", "--out", tmp_path)
@@ -37,6 +42,7 @@ def test_speed_benchmark_compiled_beside_eager(tmp_path):
     assert rows[2]["GFLOPs"] == rows[0]["GFLOPs"] and float(rows[2]["speedup"]) == 1 and float(rows[3]["vs eager original"]) > 0
 
 
+@pytest.mark.slow
 def test_scaling_benchmark(tmp_path):
     run("scaling.py", "--families", "pi3", "--frames", 3, "--size", 28, "--width", 32, "--heads", 2, "--repeats", 1,
         "--model-frames", 2, "--gpus", 1, 2, "--out", tmp_path)
@@ -48,12 +54,14 @@ def test_scaling_benchmark(tmp_path):
     assert (tmp_path / "scaling_model.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_gpu_check_smoke_on_cpu():
     out = run("gpu_check.py", "--smoke")
     final_table = out.split("kernel check PASS")[1]
     assert final_table.count("| pi3 |") == 6 and final_table.count("| vggt |") == 6  # 2 frame counts x 3 methods
 
 
+@pytest.mark.slow
 def test_pointcloud_benchmark(tmp_path):
     out = run("pointcloud.py", "--sizes", 300, 600, "--brute-max", 300, "--out", tmp_path)
     rows = list(csv.DictReader(open(tmp_path / "pointcloud.csv")))
@@ -62,6 +70,7 @@ def test_pointcloud_benchmark(tmp_path):
     assert rows[1]["brute s"] == "" and float(rows[1]["kdtree s"]) > 0 and "wrote" in out
 
 
+@pytest.mark.slow
 def test_memory_benchmark_smoke(tmp_path):
     out = run("memory.py", "--smoke", "--out", tmp_path)
     rows = list(csv.DictReader(open(tmp_path / "memory.csv")))

@@ -51,6 +51,7 @@ def rope_breaks(explained) -> int:
                for b in explained.break_reasons)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x"])
 def test_patched_model_compiles_to_one_graph_where_the_original_breaks_at_rope(family):
     """The stand-ins' RoPE sizes its table with ``int(positions.max())`` as upstream's does,
@@ -65,6 +66,7 @@ def test_patched_model_compiles_to_one_graph_where_the_original_breaks_at_rope(f
         assert graphs_and_breaks(model, images) == (1, 0), variant
 
 
+@pytest.mark.slow
 def test_patched_pi3_breaks_no_more_than_the_original_in_its_head_decoders():
     """pi3's point / confidence / camera decoders call the same RoPE outside ``decode``, where
     it runs as upstream's: there the patched model breaks as often as the original, not more."""
@@ -147,6 +149,7 @@ def test_full_depth_compiles_once_and_a_second_call_compiles_nothing(family):
         torch.testing.assert_close(got, want, rtol=0, atol=0)
 
 
+@pytest.mark.slow
 def test_the_full_vggt_with_heads_compiles_to_one_graph():
     torch.manual_seed(0)
     model = avggt.patch_model(build("vggt").requires_grad_(False), keep_intermediates="heads")
@@ -155,6 +158,7 @@ def test_the_full_vggt_with_heads_compiles_to_one_graph():
 
 @pytest.mark.parametrize("family,variant", [("vggt", dict(keep_intermediates="heads", mean_weight="count")),
                                             ("pi3", dict(selection="norm_high"))])
+@pytest.mark.slow
 def test_inductor_compiled_equals_eager(family, variant):
     model = avggt.patch_model(small(family), t_early=1, **variant)
     images = random_images(1, 3, *SIZE)
@@ -165,6 +169,7 @@ def test_inductor_compiled_equals_eager(family, variant):
     assert ((got - want).norm() / want.norm()).item() < 1e-5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dynamic", [False, None])
 def test_one_compilation_per_shape(dynamic):
     """A repeated shape reuses the graph; a new frame count or image size compiles once
@@ -183,6 +188,7 @@ def test_one_compilation_per_shape(dynamic):
     assert frames == [1, 1, 2, 2, 3, 3, 3]
 
 
+@pytest.mark.slow
 def test_two_threads_with_different_shapes_compiled():
     model = avggt.patch_model(small("pi3"), t_early=1, mean_weight="count")
     inputs = [random_images(1, 3, *SIZE, seed=1), random_images(2, 2, 56, 84, seed=2)]

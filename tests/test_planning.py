@@ -29,6 +29,7 @@ PLANNED = [None, dict(mean_weight="count", backend="sdpa"), dict(sigma=9, backen
 SMALL = dict(embed_dim=32, num_heads=2)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything"])
 def test_fake_forward_counts_the_flops_of_a_real_run(family):
     images = random_images(1, 3, 64 if family == "vggt_omega" else 70, 96 if family == "vggt_omega" else 98)
@@ -200,6 +201,7 @@ def _slope(model, fake, memory, frames=(4, 8), sigma=None):
     return (b - a) / (frames[1] - frames[0])
 
 
+@pytest.mark.slow
 def test_keeping_every_trunk_output_costs_the_bytes_of_the_unread_layers():
     """VGGT's heads read 4 of its 24 aggregator outputs (4, 11, 17, 23), each ``[S, P, 2C]``
     in float32 under CUDA autocast: "all" holds 20 more a frame than "heads" at the heads,
@@ -212,16 +214,17 @@ def test_keeping_every_trunk_output_costs_the_bytes_of_the_unread_layers():
         assert _slope(model, fake, "all", sigma=sigma) - _slope(model, fake, "heads", sigma=sigma) == pytest.approx(unread, rel=0.02)
 
 
+@pytest.mark.slow
 def test_storing_modes_take_what_the_heads_read_off_the_device_or_halve_it():
     """On the CUDA target "offload" keeps VGGT's 4 head-read outputs (``[S, P, 2C]``, float32)
     in host memory and "bf16" stores them in 2 bytes: a frame holds 4 x P x 2C x 4, resp.
-    x 2, bytes less than under "heads"."""
+    x 2, bytes less than under "chunked", which computes in the same pieces."""
     fake = FakeTensorMode()
     model = build_fake(lambda: build("vggt", embed_dim=64, num_heads=2), fake)
     P, C = 5 + (70 // 14) * (98 // 14), 64
-    heads = _slope(model, fake, "heads", frames=(16, 48))
-    assert heads - _slope(model, fake, "offload", frames=(16, 48)) == pytest.approx(4 * P * 2 * C * 4, rel=0.03)
-    assert heads - _slope(model, fake, "bf16", frames=(16, 48)) == pytest.approx(4 * P * 2 * C * 2, rel=0.03)
+    chunked = _slope(model, fake, "chunked", frames=(16, 48))
+    assert chunked - _slope(model, fake, "offload", frames=(16, 48)) == pytest.approx(4 * P * 2 * C * 4, rel=0.03)
+    assert chunked - _slope(model, fake, "bf16", frames=(16, 48)) == pytest.approx(4 * P * 2 * C * 2, rel=0.03)
 
 
 @pytest.mark.slow
