@@ -301,6 +301,19 @@ def test_run_prints_settings_times_and_memory(scene, capsys):
     assert "... loading vggt weights" in printed.err  # stderr is not a terminal here: status lines, no bar
 
 
+def test_run_takes_the_memory_mode_of_its_config_unless_told(scene, capsys, tmp_path):
+    config = tmp_path / "chunked.json"
+    config.write_text(json.dumps({**json.loads((avggt.config.configs_dir() / "vggt_sigma9.json").read_text()), "memory": "chunked"}))
+    common = ("run", "--model", "vggt", "--model-class", "avggt.testing:VGGT", "--weights", scene / "vggt.safetensors",
+              "--images", scene / "images", "--width", 70, "--out", scene / "r.npz", "--quiet")
+    assert run_cli(*common, "--config", config) == 0
+    assert "memory chunked" in capsys.readouterr().out
+    assert run_cli(*common) == 0
+    assert "memory heads" in capsys.readouterr().out
+    assert run_cli(*common, "--config", config, "--memory", "bf16") == 0
+    assert "memory bf16" in capsys.readouterr().out
+
+
 def test_hub_offline_says_so_quickly(monkeypatch, tmp_path):
     """HF_HUB_OFFLINE set and nothing cached: no retries, advice instead."""
     from huggingface_hub import constants

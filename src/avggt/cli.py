@@ -391,7 +391,7 @@ def _run_model(args: argparse.Namespace, parallel: bool, fam: Family, config: AV
         start = time.perf_counter()
         reference = predict(model, fam.name, images, args.dtype, parallel)
         ref_seconds = time.perf_counter() - start
-    patch_model(model, sigma=args.sigma, config=config, memory=args.memory)
+    patch_model(model, sigma=args.sigma, config=config, memory=args.memory or (None if config is not None else "heads"))
     feedback.step("the AVGGT model")
     start = time.perf_counter()
     result = predict(model, fam.name, images, args.dtype, parallel)
@@ -430,7 +430,7 @@ def _plan(args: argparse.Namespace) -> int:
     patch = FAMILIES[args.model].patch
     args.size = args.size or f"{518 // patch * patch}x{392 // patch * patch}"
     rows = plan(args.model, args.frames, args.size, args.sigmas, args.dtype, args.gpu, args.tflops, args.mem_gb, args.efficiency,
-                memory=args.memory)
+                memory=args.memory or "heads")
     feedback.close()
     first = rows[0]
     print(f"{args.model} at {args.size}, {args.dtype} (weights fp32, autocast), {first['gpu']}; model: {first['source']}")
@@ -592,8 +592,9 @@ def _memory(p: argparse.ArgumentParser) -> None:
     from .memory import MEMORY_MODES
 
     modes = ", ".join(f"{k} ({'exact' if exact else 'lossy'})" for k, exact in MEMORY_MODES.items())
-    p.add_argument("--memory", default="heads", choices=list(MEMORY_MODES),
-                   help=f"memory mode: {modes}; 'all' keeps every trunk output, 'heads' only those the heads read")
+    p.add_argument("--memory", default=None, choices=list(MEMORY_MODES),
+                   help=f"memory mode: {modes}; 'all' keeps every trunk output, 'heads' only those the heads read "
+                        "(default: a --config's own, else heads)")
 
 
 def _quiet(p: argparse.ArgumentParser) -> None:
