@@ -1,8 +1,9 @@
 """The frames that fit a 24, 40, 80 and 141 GB card at 518 x 392 (VGGT-Omega: 512 x 384, its
-patch is 16), per family, setting (original, AVGGT(4)) and memory mode, from the planned memory
-at 32 and 96 frames (``avggt.planning.frames_that_fit``: bf16 under CUDA autocast's rules,
-weights fp32, 1 GB for the CUDA context; memory is linear in frames), with
-the planned slope (MB a frame). Writes OUT.csv / OUT.md.
+patch is 16), per family, setting (original, AVGGT(4)) and memory mode, from each module's
+planned peak at 32 and 96 frames (``avggt.planning.frames_that_fit``: bf16 under CUDA
+autocast's rules, weights fp32, 1 GB for the CUDA context; each module's peak linear in
+frames, the memory the largest of them), with the planned slope at large counts (MB a
+frame). Writes OUT.csv / OUT.md.
 
     python benchmarks/plan_table.py --out benchmarks/results/plan_table
 """
