@@ -390,8 +390,10 @@ PI3_DECODERS = ("point_decoder", "conf_decoder", "camera_decoder")
 
 
 class Pi3Memory(MemoryPlan):
-    """pi3 / Pi3X: the decoder blocks, the encoder per chunk of frames, and the point /
-    confidence / camera decoders, which read the trunk output, per chunk of frames."""
+    """pi3 / Pi3X: the decoder blocks, the encoder per chunk of frames, the point /
+    confidence / camera decoders, which read the trunk output, per chunk of frames, and the
+    camera head (per-token residual MLPs on every frame's tokens, then a pose a frame) per
+    chunk of frames."""
 
     modes = tuple(MEMORY_MODES)
 
@@ -411,6 +413,8 @@ class Pi3Memory(MemoryPlan):
         swaps = [(b, ChunkedBlock) for b in model.decoder]
         swaps.append((model.encoder, FrameChunked))
         swaps += [(d, FrameChunkedReader) for d in self.decoders()]
+        if isinstance(camera := getattr(model, "camera_head", None), nn.Module):
+            swaps.append((camera, FrameChunked))
         return swaps
 
 

@@ -46,6 +46,27 @@ class TransformerDecoder(nn.Module):
         return self.linear_out(hidden)
 
 
+def _widened(t: torch.Tensor) -> torch.Tensor:
+    """Half precision to float32, as upstream's ``.float()``; float32 / float64 as they are."""
+    return t.float() if t.dtype in (torch.float16, torch.bfloat16) else t
+
+
+class CameraHead(nn.Module):
+    """Pose from a frame's tokens as pi3's camera head computes it: two per-token residual
+    MLP blocks on all the frame's patch tokens, their mean, an MLP, 9 numbers."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.res_conv = nn.ModuleList([nn.Sequential(nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, dim)) for _ in range(2)])
+        self.more_mlps = nn.Sequential(nn.Linear(dim, dim), nn.ReLU())
+        self.fc = nn.Linear(dim, 9)
+
+    def forward(self, feat: torch.Tensor, patch_h: int, patch_w: int) -> torch.Tensor:
+        for block in self.res_conv:
+            feat = feat + block(feat)
+        return _pose_from_vector(_widened(self.fc(self.more_mlps(feat.mean(1)))))
+
+
 def _pose_from_vector(vec: torch.Tensor) -> torch.Tensor:
     """9 numbers -> camera-to-world ``[..., 4, 4]``: 6D rotation (Gram-Schmidt) + translation."""
     a, b, t = vec[..., 0:3], vec[..., 3:6], vec[..., 6:9]
@@ -61,7 +82,9 @@ class Pi3(nn.Module):
     """``forward(imgs [B, N, 3, H, W])`` -> points, local_points, conf, camera_poses.
 
     ``enc_depth`` encoder blocks; ``head_depth > 0`` adds upstream's point / confidence /
-    camera decoders of that many blocks before the linear heads (5 in the released model)."""
+    camera decoders of that many blocks (5 in the released model; the camera decoder's
+    output half as wide, 512 there) and its camera head, all run before the linear point
+    and confidence heads, their outputs held in float32 as upstream's forward holds them."""
 
     def __init__(
         self, embed_dim: int = 32, num_heads: int = 2, dec_depth: int = 36, init_values: float = 0.01,
@@ -80,13 +103,14 @@ class Pi3(nn.Module):
         self.patch_start_idx = 5
         self.register_token = nn.Parameter(torch.randn(1, 1, 5, embed_dim) * 1e-6)
         area, head_in = self.patch_size**2, 2 * embed_dim
+        self.point_head = nn.Linear(embed_dim if head_depth else head_in, 3 * area)
+        self.conf_head = nn.Linear(embed_dim if head_depth else head_in, area)
         if head_depth:
-            for name in ("point_decoder", "conf_decoder", "camera_decoder"):
-                setattr(self, name, TransformerDecoder(head_in, embed_dim, num_heads, head_depth, embed_dim, self.rope))
-            head_in = embed_dim
-        self.point_head = nn.Linear(head_in, 3 * area)
-        self.conf_head = nn.Linear(head_in, area)
-        self.camera_head = nn.Linear(head_in, 9)
+            for name, out in (("point_decoder", embed_dim), ("conf_decoder", embed_dim), ("camera_decoder", embed_dim // 2)):
+                setattr(self, name, TransformerDecoder(head_in, embed_dim, num_heads, head_depth, out, self.rope))
+            self.camera_head = CameraHead(embed_dim // 2)
+        else:
+            self.camera_head = nn.Linear(head_in, 9)
         self.register_buffer("image_mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
         self.register_buffer("image_std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
 
@@ -108,19 +132,24 @@ class Pi3(nn.Module):
 
     def _heads(self, hidden: torch.Tensor, pos: torch.Tensor, B: int, N: int, H: int, W: int) -> dict[str, torch.Tensor]:
         h, w, p = H // self.patch_size, W // self.patch_size, self.patch_size
-
-        def patches(name: str) -> torch.Tensor:
+        # as upstream: every decoder runs before any head, and each output is held widened to float32
+        decoded = {}
+        for name in ("point", "conf", "camera"):
             decoder = getattr(self, f"{name}_decoder", None)
-            return (hidden if decoder is None else decoder(hidden, xpos=pos))[:, self.patch_start_idx :]
+            decoded[name] = _widened(hidden if decoder is None else decoder(hidden, xpos=pos))[:, self.patch_start_idx :]
 
         def unpatchify(x: torch.Tensor, c: int) -> torch.Tensor:
             return x.reshape(B, N, h, w, p, p, c).permute(0, 1, 2, 4, 3, 5, 6).reshape(B, N, H, W, c)
 
-        xy, z = unpatchify(self.point_head(patches("point")), 3).split([2, 1], dim=-1)
+        xy, z = unpatchify(self.point_head(decoded["point"]), 3).split([2, 1], dim=-1)
         z = z.exp()
         local_points = torch.cat([xy * z, z], dim=-1)
-        conf = unpatchify(self.conf_head(patches("conf")), 1)
-        camera_poses = _pose_from_vector(self.camera_head(patches("camera").mean(1))).reshape(B, N, 4, 4)
+        conf = unpatchify(self.conf_head(decoded["conf"]), 1)
+        if isinstance(self.camera_head, CameraHead):
+            camera_poses = self.camera_head(decoded["camera"], h, w)
+        else:
+            camera_poses = _pose_from_vector(self.camera_head(decoded["camera"].mean(1)))
+        camera_poses = camera_poses.reshape(B, N, 4, 4)
         homogeneous = torch.cat([local_points, torch.ones_like(z)], dim=-1)
         points = torch.einsum("bnij,bnhwj->bnhwi", camera_poses, homogeneous)[..., :3]
         return dict(points=points, local_points=local_points, conf=conf, camera_poses=camera_poses)
