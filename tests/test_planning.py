@@ -238,7 +238,8 @@ def test_plan_rows_share_the_memory_mode_and_the_original_row_is_the_original_mo
     model, _ = planned_model("pi3", fake)
     weights = sum(p.numel() * p.element_size() for p in (*model.parameters(), *model.buffers())) / 1e9
     flops, peak = forward_cost(model, fake, 6, 518, 392, "bf16")
-    assert rows[1]["TFLOPs"] * 1e12 == flops
+    assert rows[1]["TFLOPs"] * 1e12 == pytest.approx(flops, rel=1e-12)
+    assert rows[1]["seconds"] == pytest.approx(flops / (312e12 * avggt.planning.EFFICIENCY), rel=1e-9)  # the A100's bf16 peak
     assert rows[1]["memory GB"] == pytest.approx(weights + avggt.planning.CUDA_OVERHEAD_GB + peak / 1e9, rel=1e-3)
     # the largest count that fits, checked against the planned memory of 3% more frames
     largest = rows[0]["max frames"]
@@ -250,11 +251,16 @@ def test_plan_rows_share_the_memory_mode_and_the_original_row_is_the_original_mo
 @pytest.mark.slow
 def test_planned_time_of_the_original_vggt_is_the_papers_measurement():
     """The paper measured the original VGGT at 800 frames of 518 x 392 in 397 s on an A100
-    (bf16), and AVGGT(9) in 50 s: the plan is within 10% and 25% (FLOPs at one efficiency)."""
-    rows = plan("vggt", frames=[800], sigmas=[9], gpu="a100", mem_gb=8.0)
-    seconds = {r["setting"]: r["seconds"] for r in rows}
-    assert seconds["original"] == pytest.approx(397, rel=0.10)
-    assert seconds["AVGGT(9)"] == pytest.approx(50, rel=0.25)
+    (bf16), and AVGGT(9) in 50 s: the plan's time (its FLOPs at one efficiency, as
+    ``plan``'s "seconds" column, whose other columns the row test checks) is within 10% and
+    25%. The fake forward alone: ``plan`` would also search the largest count that fits."""
+    fake = FakeTensorMode()
+    model, _ = planned_model("vggt", fake)
+    per_second = avggt.planning.GPUS["a100"].tflops["bf16"] * 1e12 * avggt.planning.EFFICIENCY
+    for settings, paper, rel in ((dict(sigma=1, t_early=0), 397, 0.10), (dict(sigma=9), 50, 0.25)):
+        avggt.patch_model(model, memory="heads", **settings)
+        flops, _ = forward_cost(model, fake, 800, 518, 392, "bf16")
+        assert flops / per_second == pytest.approx(paper, rel=rel), settings
 
 
 @pytest.mark.parametrize("kwargs,message", [
