@@ -129,7 +129,8 @@ def _runs_plain(module: nn.Module) -> bool:
     return module.training or torch.is_grad_enabled()
 
 
-def _row_chunks(rows: int, size: int) -> Iterator[slice]:
+def row_chunks(rows: int, size: int) -> Iterator[slice]:
+    """Consecutive slices of at most ``size`` (at least 1) of ``range(rows)``."""
     for start in range(0, rows, max(1, size)):
         yield slice(start, min(start + size, rows))
 
@@ -172,7 +173,7 @@ class _Pieces:
         return tree_unflatten(self.leaves, self.spec)
 
 
-def run_in_row_chunks(fn, x: torch.Tensor, size: int, args: tuple = (), kwargs: dict | None = None, into: torch.Tensor | None = None) -> Any:
+def run_inrow_chunks(fn, x: torch.Tensor, size: int, args: tuple = (), kwargs: dict | None = None, into: torch.Tensor | None = None) -> Any:
     """``fn(x, *args, **kwargs)`` a chunk of ``size`` rows (dim 0) at a time, every tensor
     argument with as many rows sliced alike; outputs written into one preallocated result
     (so only one chunk's transients are alive at once): ``into`` where given and a single
@@ -186,7 +187,7 @@ def run_in_row_chunks(fn, x: torch.Tensor, size: int, args: tuple = (), kwargs: 
         return value[rows_] if isinstance(value, torch.Tensor) and value.ndim and value.shape[0] == rows else value
 
     out = _Pieces(rows, 0, into)
-    for rows_ in _row_chunks(rows, size):
+    for rows_ in row_chunks(rows, size):
         out.add(rows_, fn(x[rows_], *(part(a, rows_) for a in args), **{k: part(v, rows_) for k, v in kwargs.items()}))
     return out.result()
 
@@ -233,7 +234,7 @@ class ChunkedBlock:
         if x.shape[0] == layout.batch * layout.frames and x.shape[0] > layout.batch:
             frames = max(1, cfg.chunk_tokens // x.shape[1])
             run = lambda t, p: super(ChunkedBlock, self).forward(t, **{adapter.pos_name: p})  # noqa: E731
-            return run_in_row_chunks(run, x, frames, (pos,), into=into)
+            return run_inrow_chunks(run, x, frames, (pos,), into=into)
         residual = getattr(self.attn, "_avggt_residual", None)  # a patched attention computes it in pieces
         if residual is not None:
             h = residual(x, self.norm1, self.ls1, out=into, **{adapter.pos_name: pos})
@@ -244,6 +245,12 @@ class ChunkedBlock:
             part = h[:, start : start + step]
             part += self.ls2(self.mlp(self.norm2(part)))
         return h
+
+
+def _chunking(state) -> bool:
+    """Whether a patched attention of the patch ``state`` computes in pieces: in the chunked
+    modes, without gradients."""
+    return state.config.memory in CHUNKED_MODES and not torch.is_grad_enabled()
 
 
 def attention_qkv(
@@ -257,11 +264,11 @@ def attention_qkv(
     norm's output, the ``3C``-wide projection, the q/k norms' and RoPE's outputs)."""
     cfg = state.config
     B, N = x.shape[:2]
-    if cfg.memory not in CHUNKED_MODES or torch.is_grad_enabled() or B * N <= cfg.chunk_tokens:
+    if not _chunking(state) or B * N <= cfg.chunk_tokens:
         parts = state.adapter.attention_qkv(attn, x if norm is None else norm(x), pos)
         return parts if dtype is None else tuple(t.to(dtype) for t in parts)
     out = None
-    for rows in _row_chunks(N, max(1, cfg.chunk_tokens // B)):
+    for rows in row_chunks(N, max(1, cfg.chunk_tokens // B)):
         part_x = x[:, rows] if norm is None else norm(x[:, rows])
         parts = state.adapter.attention_qkv(attn, part_x, None if pos is None else pos[:, rows])
         if out is None:
@@ -274,9 +281,7 @@ def attention_qkv(
 def query_rows(state, tokens: int, batch: int) -> int:
     """How many queries a patched attention's output path (softmax, projection, residual
     add) handles at once: all of them outside the chunked modes, else ``chunk_tokens``."""
-    if state.config.memory not in CHUNKED_MODES or torch.is_grad_enabled():
-        return tokens
-    return max(1, state.config.chunk_tokens // batch)
+    return max(1, state.config.chunk_tokens // batch) if _chunking(state) else tokens
 
 
 class FrameChunked:
@@ -293,7 +298,7 @@ class FrameChunked:
         if self._avggt_reads_stored and cfg.memory in STORING_MODES:
             plain = run
             run = lambda t, *a, **k: plain(restore(t, self), *a, **k)  # noqa: E731
-        return run_in_row_chunks(run, x, cfg.chunk_frames, args, kwargs)
+        return run_inrow_chunks(run, x, cfg.chunk_frames, args, kwargs)
 
 
 class FrameChunkedReader(FrameChunked):
@@ -316,7 +321,7 @@ class FrameChunkedDenseHead:
         size = kwargs.get("frames_chunk_size") or _config(self).chunk_frames
         frames = images.shape[1]
         out = _Pieces(frames, 1)
-        for rows in _row_chunks(frames, size):
+        for rows in row_chunks(frames, size):
             part = [None if t is None else restore(t[:, rows], self) for t in tokens_list]
             out.add(rows, super().forward(part, images[:, rows], patch_start_idx, *args, **kwargs))
         return out.result()

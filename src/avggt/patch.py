@@ -31,7 +31,7 @@ from .config import AVGGTConfig, Sigma, get_preset
 from .context import STATE
 from .kernels import attention_dtype, subsampled_attention, subsampled_attention_chunks
 from .memory import attention_qkv as memory_qkv
-from .memory import memory_plan
+from .memory import memory_plan, row_chunks
 from .memory import query_rows as memory_query_rows
 from .selection import Layout, Selection, is_data_rule, prepare_tokens, select_tokens
 
@@ -179,9 +179,8 @@ class _MeanAttention(_PatchedAttention):
 
     def _avggt_pieces(self, call: _Call, q, k, v, chunk: int):
         mean = v.mean(dim=2, keepdim=True) if call.shard is None else call.shard.sequence_mean(v)
-        for start in range(0, v.shape[2], chunk):
-            rows = slice(start, min(v.shape[2], start + chunk))
-            yield rows, mean.expand(-1, -1, rows.stop - start, -1)
+        for rows in row_chunks(v.shape[2], chunk):
+            yield rows, mean.expand(-1, -1, rows.stop - rows.start, -1)
 
 
 def _entry_mixin(method: str) -> type:
