@@ -92,15 +92,6 @@ def store_into(target: torch.Tensor, source: torch.Tensor) -> None:
         target.copy_(source)
 
 
-def store(t: torch.Tensor, memory: str) -> torch.Tensor:
-    """``t`` kept as ``memory`` keeps head inputs (itself outside the storing modes)."""
-    if memory not in STORING_MODES:
-        return t
-    out = stored_like(t, tuple(t.shape), memory)
-    store_into(out, t)
-    return out
-
-
 def stored_done(device: torch.device) -> None:
     """Make the current CUDA stream wait for the host copies made on ``device``'s side stream."""
     if device.type == "cuda" and device in _SIDE_STREAMS:
@@ -173,7 +164,7 @@ class _Pieces:
         return tree_unflatten(self.leaves, self.spec)
 
 
-def run_inrow_chunks(fn, x: torch.Tensor, size: int, args: tuple = (), kwargs: dict | None = None, into: torch.Tensor | None = None) -> Any:
+def run_in_row_chunks(fn, x: torch.Tensor, size: int, args: tuple = (), kwargs: dict | None = None, into: torch.Tensor | None = None) -> Any:
     """``fn(x, *args, **kwargs)`` a chunk of ``size`` rows (dim 0) at a time, every tensor
     argument with as many rows sliced alike; outputs written into one preallocated result
     (so only one chunk's transients are alive at once): ``into`` where given and a single
@@ -234,7 +225,7 @@ class ChunkedBlock:
         if x.shape[0] == layout.batch * layout.frames and x.shape[0] > layout.batch:
             frames = max(1, cfg.chunk_tokens // x.shape[1])
             run = lambda t, p: super(ChunkedBlock, self).forward(t, **{adapter.pos_name: p})  # noqa: E731
-            return run_inrow_chunks(run, x, frames, (pos,), into=into)
+            return run_in_row_chunks(run, x, frames, (pos,), into=into)
         residual = getattr(self.attn, "_avggt_residual", None)  # a patched attention computes it in pieces
         if residual is not None:
             h = residual(x, self.norm1, self.ls1, out=into, **{adapter.pos_name: pos})
@@ -298,7 +289,7 @@ class FrameChunked:
         if self._avggt_reads_stored and cfg.memory in STORING_MODES:
             plain = run
             run = lambda t, *a, **k: plain(restore(t, self), *a, **k)  # noqa: E731
-        return run_inrow_chunks(run, x, cfg.chunk_frames, args, kwargs)
+        return run_in_row_chunks(run, x, cfg.chunk_frames, args, kwargs)
 
 
 class FrameChunkedReader(FrameChunked):
@@ -392,6 +383,51 @@ class VGGTMemory(MemoryPlan):
 
 
 PI3_DECODERS = ("point_decoder", "conf_decoder", "camera_decoder")
+PI3_HEADS = ("point_head", "conf_head", "camera_head")
+
+
+def _widened(t: torch.Tensor) -> torch.Tensor:
+    """A half-precision head input in float32, as pi3's forward widens them (``.float()``)."""
+    return t.float() if t.dtype in (torch.float16, torch.bfloat16) else t
+
+
+class Pi3FramesForward:
+    """pi3's forward in the chunked modes. Upstream's runs each of its point / confidence /
+    camera decoders on every frame before any head and holds all three outputs, widened to
+    float32, at once: about twice the trunk output again. Here the encoder runs a chunk of
+    ``chunk_frames`` frames at a time (the images normalised a chunk at a time), then the
+    trunk, then, a chunk of frames at a time, the three decoders, the heads (with CUDA
+    autocast off, in float32, as upstream's) and the world points, written into the
+    outputs as they come: the same operations on the same rows."""
+
+    def _avggt_encoded(self, frames: torch.Tensor) -> torch.Tensor:
+        encoded = _Pieces(frames.shape[0], 0)
+        for rows in row_chunks(frames.shape[0], _config(self).chunk_frames):
+            out = self.encoder((frames[rows] - self.image_mean) / self.image_std, is_training=True)
+            encoded.add(rows, out["x_norm_patchtokens"] if isinstance(out, dict) else out)
+        return encoded.result()
+
+    def _avggt_heads(self, hidden: torch.Tensor, pos: torch.Tensor, H: int, W: int) -> dict[str, torch.Tensor]:
+        start, p = self.patch_start_idx, self.patch_size
+        out = _Pieces(hidden.shape[0], 0)
+        for rows in row_chunks(hidden.shape[0], _config(self).chunk_frames):
+            point, conf, camera = (d(hidden[rows], xpos=pos[rows])[:, start:] for d in (self.point_decoder, self.conf_decoder, self.camera_decoder))
+            with torch.amp.autocast("cuda", enabled=False):
+                xy, z = self.point_head([_widened(point)], (H, W)).split([2, 1], dim=-1)
+                z = torch.exp(z)
+                local_points = torch.cat([xy * z, z], dim=-1)
+                conf = self.conf_head([_widened(conf)], (H, W))
+                poses = self.camera_head(_widened(camera), H // p, W // p).reshape(-1, 4, 4)
+                points = torch.einsum("nij,nhwj->nhwi", poses, torch.cat([local_points, torch.ones_like(z)], dim=-1))[..., :3]
+            out.add(rows, dict(points=points, local_points=local_points, conf=conf, camera_poses=poses))
+        return out.result()
+
+    def forward(self, imgs):
+        if _runs_plain(self):
+            return super().forward(imgs)
+        B, N, _, H, W = imgs.shape
+        hidden, pos = self.decode(self._avggt_encoded(imgs.reshape(B * N, *imgs.shape[2:])), N, H, W)
+        return {k: v.reshape(B, N, *v.shape[1:]) for k, v in self._avggt_heads(hidden, pos, H, W).items()}
 
 
 class Pi3Memory(MemoryPlan):
@@ -420,7 +456,14 @@ class Pi3Memory(MemoryPlan):
         swaps += [(d, FrameChunkedReader) for d in self.decoders()]
         if isinstance(camera := getattr(model, "camera_head", None), nn.Module):
             swaps.append((camera, FrameChunked))
-        return swaps
+        return swaps + self.forward_swaps()
+
+    def forward_swaps(self) -> list[tuple[nn.Module, type]]:
+        """pi3's forward a chunk of frames at a time after the trunk (:class:`Pi3FramesForward`),
+        where the model has all three decoders and heads (else upstream's forward runs)."""
+        model = self.adapter.model
+        parts = [getattr(model, name, None) for name in (*PI3_DECODERS, *PI3_HEADS)]
+        return [(model, Pi3FramesForward)] if all(isinstance(m, nn.Module) for m in parts) else []
 
 
 class Pi3XMemory(Pi3Memory):
@@ -429,6 +472,10 @@ class Pi3XMemory(Pi3Memory):
 
     modes = ("all", "heads", "chunked")
     why_not = "Pi3X's metric decoder reads the trunk output of all frames at once, so it cannot be stored elsewhere and streamed back per chunk"
+
+    def forward_swaps(self) -> list[tuple[nn.Module, type]]:
+        """None: Pi3X's forward (its conditions and metric decoder) runs as upstream's."""
+        return []
 
 
 PLANS: dict[str, type[MemoryPlan]] = {"vggt": VGGTMemory, "pi3": Pi3Memory, "pi3x": Pi3XMemory}

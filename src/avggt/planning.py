@@ -75,8 +75,8 @@ STAND_IN_SIZES: dict[str, dict[str, Any]] = {
 }
 STAND_IN_PARTS = {  # what the stand-in at the released size has besides the trunk
     "vggt": "a DINOv2-L-sized encoder, DPT heads and a camera head of upstream's structure and size",
-    "pi3": "a DINOv2-L-sized encoder, pi3's point / confidence / camera decoders and camera head, with linear point and confidence heads",
-    "pi3x": "a DINOv2-L-sized encoder, pi3's point / confidence / camera decoders and camera head, with linear point and confidence heads",
+    "pi3": "a DINOv2-L-sized encoder, pi3's point / confidence / camera decoders and camera head, with its linear point and confidence heads",
+    "pi3x": "a DINOv2-L-sized encoder, pi3's point / confidence / camera decoders and camera head, with its linear point and confidence heads",
     "vggt_omega": "a conv patch embedding and linear heads",
     "da3": "its DINOv2-L backbone and a linear head in place of its DualDPT head",
     "mapanything": "a conv patch encoder and a linear head in place of DINOv2 and its DPT head",

@@ -8,9 +8,11 @@ import torch
 from torch import nn
 
 from ..config import AVGGTConfig
-from ..memory import STORING_MODES, store, stored_done
+from ..context import STATE
+from ..memory import CHUNKED_MODES, stored_done
 from ..selection import Layout
 from .base import FamilyAdapter
+from ..trunk import TrunkStart, joined, run_kept, trunk_inputs, unkept
 from .rope import PI3_ROPE, rope_swaps
 
 
@@ -47,15 +49,25 @@ class Pi3Adapter(FamilyAdapter):
         return self.grid_layout(B, N, H, W, self.model.patch_start_idx, self.model.patch_size), hidden.device
 
     def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
-        """``decode``; in the memory modes that store what the heads read, its trunk output
-        kept there (the head decoders bring it back a chunk of frames at a time)."""
-        out = method(*args, **kwargs)
-        if config.memory not in STORING_MODES or self.model.training:
-            return out
-        hidden, *rest = out
-        stored = store(hidden, config.memory)
-        stored_done(hidden.device)
-        return (stored, *rest)
+        """``decode``; in the chunked modes its block loop runs here, the last two blocks'
+        outputs (what the heads read) written into their halves of the one output as they
+        are made, where the mode keeps it (upstream holds both outputs and their ``cat``)."""
+        if config.memory not in CHUNKED_MODES or self.model.training:
+            return method(*args, **kwargs)
+        tokens, pos = trunk_inputs(method, args, kwargs)
+        BN, P, C = tokens.shape
+        shapes = ((BN, P), (STATE.call.layout.batch, -1))  # even blocks per frame, odd ones global
+        blocks = list(self.model.decoder)
+        kept, last = unkept(), len(blocks) - 2
+        for i, block in enumerate(blocks):
+            tokens = tokens.reshape(*shapes[i % 2], C)
+            run = {"xpos": None if pos is None else pos.reshape(*tokens.shape[:2], -1)}
+            if i < last:
+                tokens = block(tokens, **run)
+            else:
+                tokens, kept = run_kept(block, tokens, run, kept, i - last, (BN, P, C), config.memory)
+        stored_done(tokens.device)
+        return joined(kept), None if pos is None else pos.reshape(BN, P, -1)
 
     def frame_parallel_refusal(self) -> str | None:
         if isinstance(getattr(self.model, "metric_decoder", None), nn.Module):
@@ -73,4 +85,5 @@ class Pi3Adapter(FamilyAdapter):
         return q, k, v
 
     def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
-        return rope_swaps(getattr(self.model, "rope", None), PI3_ROPE)
+        start = [(self.model.decoder[0], TrunkStart)] if config.memory in CHUNKED_MODES else []  # run_entry's block loop
+        return [*start, *rope_swaps(getattr(self.model, "rope", None), PI3_ROPE)]

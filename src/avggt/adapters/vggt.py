@@ -9,33 +9,21 @@ from torch import nn
 
 from ..config import AVGGTConfig
 from ..context import STATE
-from ..memory import STORING_MODES, output_into, store_into, stored_done, stored_like
+from ..memory import stored_done
+from ..trunk import TrunkStart, joined, run_kept, trunk_inputs, unkept
 from .base import FamilyAdapter, FirstFrameSpecials
 from .rope import VGGT_ROPE, rope_swaps
 
 DPT_LAYERS = (4, 11, 17, 23)
 
 
-class _Embedded(Exception):
-    """Raised by the first trunk block once upstream's forward has built the tokens."""
+class _TrunkStart(TrunkStart, FirstFrameSpecials):
+    """The first trunk block: it hands a trimmed forward the tokens upstream built
+    (:class:`avggt.trunk.TrunkStart`); on a shard, with the first frame's special tokens as
+    :class:`FirstFrameSpecials` makes them."""
 
-
-class _TrunkStart(FirstFrameSpecials):
-    """The first trunk block. In a trimmed forward it takes the tokens and positions
-    upstream built and stops upstream's forward there (a class swap rather than a hook,
-    since ``torch.compile`` cannot trace registering a hook inside a forward); on a shard,
-    the first frame's special tokens as :class:`FirstFrameSpecials` makes them. Only the
-    trimmed call of this block's own model, the running one, is stopped: another patched
-    VGGT run from inside that call (a hook) runs as it would alone."""
-
-    def forward(self, x, *args, **kwargs):
-        trimmed = STATE.trunk_input
-        if trimmed is None or trimmed[0] is not STATE.call or STATE.call.state is not self._avggt_state:
-            return super().forward(x, *args, **kwargs)
-        wanted = trimmed[1]
-        wanted["tokens"] = self._avggt_first_frame(x)
-        wanted["pos"] = kwargs.get("pos", args[0] if args else None)
-        raise _Embedded
+    def _avggt_trunk_tokens(self, x: torch.Tensor) -> torch.Tensor:
+        return self._avggt_first_frame(x)
 
 
 class _GatheredCameraHead:
@@ -128,21 +116,11 @@ class VGGTAdapter(FamilyAdapter):
 
     def _trimmed_forward(self, method, args, kwargs, keep: set[int], memory: str) -> tuple[list[torch.Tensor | None], int]:
         """Upstream's aggregator, keeping only the outputs in ``keep`` (``None`` elsewhere),
-        where the ``memory`` mode keeps them (:func:`avggt.memory.store`).
-
-        Upstream's own forward builds the tokens and positions; the first block takes them
-        and stops it there (:class:`_TrunkStart`), and the block loop runs here.
-        """
+        each ``[frame | global]`` written where the ``memory`` mode keeps it as its halves are
+        made (:func:`avggt.trunk.run_kept`). Upstream's own forward builds the tokens and
+        positions (:func:`avggt.trunk.trunk_inputs`); the block loop runs here."""
         agg = self.entry()
-        captured: dict[str, Any] = {}
-        previous, STATE.trunk_input = STATE.trunk_input, (STATE.call, captured)
-        try:
-            method(*args, **kwargs)
-        except _Embedded:
-            pass
-        finally:
-            STATE.trunk_input = previous
-        tokens, pos = captured.pop("tokens"), captured.pop("pos")
+        tokens, pos = trunk_inputs(method, args, kwargs)
         images = args[0] if args else kwargs["images"]
         B, S = images.shape[:2]
         P, C = tokens.shape[-2:]
@@ -150,43 +128,16 @@ class VGGTAdapter(FamilyAdapter):
         blocks = {"frame": iter(agg.frame_blocks), "global": iter(agg.global_blocks)}
         outputs: list[torch.Tensor | None] = []
         for _ in range(len(agg.global_blocks) // agg.aa_block_size):
-            # this stage's kept outputs, [frame | global] on the last dim: True until the first half is made
-            # (then allocated in its dtype where the memory mode keeps it), halves joined at the end under autograd
-            stage: list[Any] = [({} if torch.is_grad_enabled() else True) if len(outputs) + j in keep else None for j in range(agg.aa_block_size)]
+            stage = [unkept() if len(outputs) + j in keep else None for j in range(agg.aa_block_size)]
             for kind in agg.aa_order:
                 tokens = tokens.reshape(*shapes[kind], C)
-                kind_pos = None if pos is None else pos.reshape(*shapes[kind], 2)
+                run = {"pos": None if pos is None else pos.reshape(*shapes[kind], 2)}
                 for j in range(agg.aa_block_size):
-                    tokens, stage[j] = _run_kept(next(blocks[kind]), tokens, kind_pos, stage[j], kind, (B, S, P, C), memory)
-            outputs += [torch.cat([s["frame"], s["global"]], dim=-1) if isinstance(s, dict) else s for s in stage]
+                    block = next(blocks[kind])
+                    if stage[j] is None:
+                        tokens = block(tokens, **run)
+                    else:
+                        tokens, stage[j] = run_kept(block, tokens, run, stage[j], ("frame", "global").index(kind), (B, S, P, C), memory)
+            outputs += [joined(s) for s in stage]
         stored_done(tokens.device)
         return outputs, agg.patch_start_idx
-
-
-def _run_kept(
-    block: nn.Module, tokens: torch.Tensor, pos: torch.Tensor | None, kept: Any, kind: str, shape: tuple[int, ...], memory: str
-) -> tuple[torch.Tensor, Any]:
-    """Run one trunk block and put its output (as ``shape``, ``[B, S, P, C]``) into its half
-    of the kept aggregator output ``kept`` as soon as it is made; return the tokens the next
-    block reads and ``kept``. ``kept`` is ``None`` for a layer that is not kept, ``True``
-    before its first half exists, a dict of halves under autograd. Where ``memory`` keeps
-    the output on the device, the block is offered its half to write into
-    (:func:`avggt.memory.output_into`) and the next block reads it there, so no block
-    output is held twice; the storing modes copy it out (to the host, or narrower)."""
-    C = shape[-1]
-    half_of = (lambda t: t[..., :C]) if kind == "frame" else (lambda t: t[..., C:])  # noqa: E731
-    into = half_of(kept).view(tokens.shape) if isinstance(kept, torch.Tensor) and memory not in STORING_MODES else None
-    with output_into(block, into):
-        out = block(tokens, pos=pos)
-    if kept is None:
-        return out, None
-    if isinstance(kept, dict):
-        kept[kind] = out.reshape(shape)
-        return out, kept
-    if kept is True:
-        kept = stored_like(out, (*shape[:-1], 2 * C), memory)
-    if into is not None and out is into:
-        return out, kept
-    half = half_of(kept)
-    store_into(half, out.reshape(shape))
-    return (out if memory in STORING_MODES else half.view(out.shape)), kept

@@ -46,6 +46,22 @@ class TransformerDecoder(nn.Module):
         return self.linear_out(hidden)
 
 
+class LinearPts3d(nn.Module):
+    """pi3's point / confidence head: each patch token to its ``patch x patch`` pixels of
+    ``out`` channels; ``forward([tokens], (H, W))`` -> ``[B*N, H, W, out]``."""
+
+    def __init__(self, patch_size: int, dim: int, out: int) -> None:
+        super().__init__()
+        self.patch_size = patch_size
+        self.proj = nn.Linear(dim, out * patch_size**2)
+
+    def forward(self, decout: list[torch.Tensor], img_shape: tuple[int, int]) -> torch.Tensor:
+        (H, W), p = img_shape, self.patch_size
+        feat = self.proj(decout[-1])
+        feat = feat.transpose(-1, -2).reshape(feat.shape[0], -1, H // p, W // p)
+        return F.pixel_shuffle(feat, p).permute(0, 2, 3, 1)
+
+
 def _widened(t: torch.Tensor) -> torch.Tensor:
     """Half precision to float32, as upstream's ``.float()``; float32 / float64 as they are."""
     return t.float() if t.dtype in (torch.float16, torch.bfloat16) else t
@@ -102,9 +118,9 @@ class Pi3(nn.Module):
         self.dec_embed_dim = embed_dim
         self.patch_start_idx = 5
         self.register_token = nn.Parameter(torch.randn(1, 1, 5, embed_dim) * 1e-6)
-        area, head_in = self.patch_size**2, 2 * embed_dim
-        self.point_head = nn.Linear(embed_dim if head_depth else head_in, 3 * area)
-        self.conf_head = nn.Linear(embed_dim if head_depth else head_in, area)
+        head_in = 2 * embed_dim
+        self.point_head = LinearPts3d(self.patch_size, embed_dim if head_depth else head_in, 3)
+        self.conf_head = LinearPts3d(self.patch_size, embed_dim if head_depth else head_in, 1)
         if head_depth:
             for name, out in (("point_decoder", embed_dim), ("conf_decoder", embed_dim), ("camera_decoder", embed_dim // 2)):
                 setattr(self, name, TransformerDecoder(head_in, embed_dim, num_heads, head_depth, out, self.rope))
@@ -131,20 +147,16 @@ class Pi3(nn.Module):
         return torch.cat(final, dim=-1), pos.reshape(B * N, hw, -1)
 
     def _heads(self, hidden: torch.Tensor, pos: torch.Tensor, B: int, N: int, H: int, W: int) -> dict[str, torch.Tensor]:
-        h, w, p = H // self.patch_size, W // self.patch_size, self.patch_size
+        h, w = H // self.patch_size, W // self.patch_size
         # as upstream: every decoder runs before any head, and each output is held widened to float32
         decoded = {}
         for name in ("point", "conf", "camera"):
             decoder = getattr(self, f"{name}_decoder", None)
             decoded[name] = _widened(hidden if decoder is None else decoder(hidden, xpos=pos))[:, self.patch_start_idx :]
-
-        def unpatchify(x: torch.Tensor, c: int) -> torch.Tensor:
-            return x.reshape(B, N, h, w, p, p, c).permute(0, 1, 2, 4, 3, 5, 6).reshape(B, N, H, W, c)
-
-        xy, z = unpatchify(self.point_head(decoded["point"]), 3).split([2, 1], dim=-1)
+        xy, z = self.point_head([decoded["point"]], (H, W)).reshape(B, N, H, W, 3).split([2, 1], dim=-1)
         z = z.exp()
         local_points = torch.cat([xy * z, z], dim=-1)
-        conf = unpatchify(self.conf_head(decoded["conf"]), 1)
+        conf = self.conf_head([decoded["conf"]], (H, W)).reshape(B, N, H, W, 1)
         if isinstance(self.camera_head, CameraHead):
             camera_poses = self.camera_head(decoded["camera"], h, w)
         else:
