@@ -288,3 +288,31 @@ def test_plan_command_prints_the_tables(capsys):
     assert "AVGGT(9)" in out and "largest frame count that fits" in out
     assert main(["plan", "--size", "500x392"]) == 2
     assert "size must be WIDTHxHEIGHT" in capsys.readouterr().err
+
+
+def test_pi3s_chunked_modes_hold_the_residual_stream_once_and_its_heads_a_chunk_at_a_time():
+    """What pi3 holds a frame while each part runs (bf16 under CUDA rules, fake tensors at
+    the released width): a middle global block the images, the residual stream (written
+    over, not copied, and the encoder output freed once the trunk has read it) and q / k / v;
+    the last block the two kept halves instead of the stream ("offload": the stream, the
+    halves on the host); outside the blocks the images and either the encoder output and
+    the tokens upstream's decode builds from it, or after the trunk the head input and the
+    outputs, the decoders and heads running a frame at a time. Each term is a fifth or more
+    of its total, so one term too many fails; 3% covers the positions and the fixed chunks."""
+    fake = FakeTensorMode()
+    C, H, W = 1024, 392, 518
+    model = build_fake(lambda: build("pi3", embed_dim=C, num_heads=16, dec_depth=6, head_depth=1), fake)
+    P = 5 + (H // 14) * (W // 14)
+    images, stream, qkv, outputs = 3 * H * W * 4, P * C * 4, 3 * P * C * 2, H * W * (3 + 3 + 1) * 4
+    bounds = {
+        "chunked": {"decoder.3": images + stream + qkv, "decoder.5": images + 2 * stream + qkv, "": images + 2 * stream + outputs},
+        "offload": {"decoder.3": images + stream + qkv, "decoder.5": images + stream + qkv, "": images + max(2 * stream, outputs)},
+    }
+    for memory, bound in bounds.items():
+        avggt.patch_model(model, sigma=4, t_early=1, memory=memory, chunk_frames=1, chunk_tokens=2048)
+        found = [{}, {}]
+        for S, phases in zip((4, 8), found):
+            forward_cost(model, fake, S, W, H, "bf16", flops=False, phases=phases)
+        for phase, most in bound.items():
+            slope = (found[1][phase] - found[0][phase]) / 4
+            assert slope <= most * 1.03 and (phase == "" or slope > most * 0.97), (memory, phase, slope / 1e6, most / 1e6)

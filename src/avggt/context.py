@@ -17,8 +17,9 @@ class _ThreadState(threading.local):
     def __init__(self) -> None:
         self.call: Any = None  # avggt.patch's record of the running forward
         self.shard: Any = None  # avggt.distributed's Shard of the sequence, while it runs its model
-        self.trunk_input: Any = None  # (the trimmed VGGT call, what it wants from its first block)
+        self.trunk_input: Any = None  # (the trimmed trunk's call, what it wants from its first block)
         self.block_output: Any = None  # (a trunk block, the tensor its caller wants its output written into)
+        self.disposable: Any = None  # (a model, a tensor its forward made for its trunk, which the trunk may free)
 
     def shard_of(self, entry: Any) -> Any:
         """The frame-parallel shard if ``avggt.distributed.run`` is running the model whose

@@ -198,6 +198,28 @@ def output_into(block: nn.Module, into: torch.Tensor | None) -> Iterator[None]:
         STATE.block_output = previous
 
 
+@contextlib.contextmanager
+def disposable(owner: nn.Module, t: torch.Tensor) -> Iterator[None]:
+    """While the block runs, ``t``, which ``owner``'s own forward made as its trunk's input
+    and holds nowhere else, may be freed by the trunk once it has read it (:func:`dispose`):
+    the arguments of the calls in between would otherwise keep it alive to the end."""
+    previous, STATE.disposable = STATE.disposable, (owner, t)
+    try:
+        yield
+    finally:
+        STATE.disposable = previous
+
+
+def dispose(owner: nn.Module, t: Any, kept: torch.Tensor) -> None:
+    """Free ``t``'s memory if ``owner`` made it :func:`disposable` and ``kept``, which the
+    trunk goes on with, is not a view of it (the tensor becomes empty)."""
+    offer = STATE.disposable
+    if offer is None or offer[0] is not owner or offer[1] is not t or torch.is_grad_enabled():
+        return
+    if t.untyped_storage() is not kept.untyped_storage():
+        t.set_()
+
+
 def _offered(block: nn.Module, like: torch.Tensor) -> torch.Tensor | None:
     offer = STATE.block_output
     if offer is None or offer[0] is not block or offer[1].shape != like.shape:
@@ -426,7 +448,9 @@ class Pi3FramesForward:
         if _runs_plain(self):
             return super().forward(imgs)
         B, N, _, H, W = imgs.shape
-        hidden, pos = self.decode(self._avggt_encoded(imgs.reshape(B * N, *imgs.shape[2:])), N, H, W)
+        encoded = self._avggt_encoded(imgs.reshape(B * N, *imgs.shape[2:]))
+        with disposable(self, encoded):  # the trunk frees it once it has read it
+            hidden, pos = self.decode(encoded, N, H, W)
         return {k: v.reshape(B, N, *v.shape[1:]) for k, v in self._avggt_heads(hidden, pos, H, W).items()}
 
 

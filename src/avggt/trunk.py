@@ -4,7 +4,7 @@ hold each block output once and keep only what the heads read, where they keep i
 Upstream's own entry builds the trunk's inputs (its embedding, special tokens, position
 grid); the first block, swapped to :class:`TrunkStart`, takes them and stops upstream
 there (:func:`trunk_inputs`); the family's adapter then runs the blocks, each kept output
-through :func:`run_kept`.
+through a :class:`TrunkRun`.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from .context import STATE
-from .memory import STORING_MODES, output_into, store_into, stored_like
+from .memory import STORING_MODES, output_into, store_into, stored_done, stored_like
 
 
 class _Captured(Exception):
@@ -57,40 +57,74 @@ def trunk_inputs(method: Callable[..., Any], args: tuple, kwargs: dict[str, Any]
     return captured["tokens"], captured["pos"]
 
 
-def run_kept(
-    block: nn.Module, tokens: torch.Tensor, block_kwargs: dict[str, Any], kept: Any, half: int, shape: tuple[int, ...], memory: str
-) -> tuple[torch.Tensor, Any]:
-    """Run one trunk block (``block(tokens, **block_kwargs)``) whose output is half ``half`` (0: the first ``C`` channels, 1: the
-    next) of a kept head input of ``shape`` with ``2 C`` channels, and put it there as soon
-    as it is made; return the tokens the next block reads and ``kept``. ``kept`` is
-    ``True`` before either half exists, then the tensor (allocated where ``memory`` keeps
-    head inputs, :func:`avggt.memory.stored_like`), a dict of halves under autograd (join
-    them with :func:`joined`). Where ``memory`` keeps it on the device, the block is
-    offered its half to write into (:func:`avggt.memory.output_into`) and the next block
-    reads it there, so no block output is held twice; the storing modes copy it out."""
-    C = shape[-1]
-    half_of = (lambda t: t[..., :C]) if half == 0 else (lambda t: t[..., C:])  # noqa: E731
-    into = half_of(kept).view(tokens.shape) if isinstance(kept, torch.Tensor) and memory not in STORING_MODES else None
-    with output_into(block, into):
-        out = block(tokens, **block_kwargs)
-    if isinstance(kept, dict):
-        kept[half] = out.reshape(shape)
-        return out, kept
-    if kept is True:
-        kept = stored_like(out, (*shape[:-1], 2 * C), memory)
-    if into is not None and out is into:
-        return out, kept
-    part = half_of(kept)
-    store_into(part, out.reshape(shape))
-    return (out if memory in STORING_MODES else part.view(out.shape)), kept
+class TrunkRun:
+    """A trimmed trunk's blocks, run in order, each offered a tensor for its output
+    (:func:`avggt.memory.output_into`; a chunked block writes there, any other ignores it):
 
+    - a block whose output the heads read (:meth:`kept`) its half of the kept head input,
+      where the memory mode keeps that on the device, so no output is held twice;
+    - any other block its own input, where that input is this run's own (made by an
+      earlier block, not a kept output), so the residual stream is held once rather than
+      as a block's input and output together. That is exact: a chunked block reads each row
+      of its input (all of q / k / v first, on the global layout) before writing that row.
+      In the storing modes a block waits for the host copy of its input to finish first.
 
-def unkept() -> Any:
-    """The ``kept`` to start :func:`run_kept` with: a dict of halves under autograd (the
-    halves are joined by a differentiable ``cat``), else ``True``."""
-    return {} if torch.is_grad_enabled() else True
+    Under autograd nothing is offered (in-place writes would break the graph) and a kept
+    output's halves are joined by a differentiable ``cat``."""
 
+    def __init__(self, memory: str) -> None:
+        self.memory = memory
+        self.grad = torch.is_grad_enabled()
+        self.own = True  # the tokens the next block reads are this run's to overwrite
 
-def joined(kept: Any) -> Any:
-    """The kept head input: the halves joined where :func:`run_kept` kept them apart."""
-    return torch.cat([kept[0], kept[1]], dim=-1) if isinstance(kept, dict) else kept
+    def _own_input(self, tokens: torch.Tensor) -> torch.Tensor | None:
+        if self.grad or not self.own:
+            return None
+        stored_done(tokens.device)  # a host copy of it may still be reading it
+        return tokens
+
+    def block(self, block: nn.Module, tokens: torch.Tensor, block_kwargs: dict[str, Any]) -> torch.Tensor:
+        """``block(tokens, **block_kwargs)``, offered its own input for its output."""
+        with output_into(block, self._own_input(tokens)):
+            out = block(tokens, **block_kwargs)
+        self.own = True
+        return out
+
+    def start(self) -> Any:
+        """The ``kept`` to pass a kept output's first half."""
+        return {} if self.grad else True
+
+    def kept(
+        self, block: nn.Module, tokens: torch.Tensor, block_kwargs: dict[str, Any], kept: Any, half: int, shape: tuple[int, ...]
+    ) -> tuple[torch.Tensor, Any]:
+        """Run a block whose output is half ``half`` (0: the first ``C`` channels, 1: the
+        next) of a kept head input of ``shape`` with ``2 C`` channels and put it there as it
+        is made; return the tokens the next block reads and ``kept``: :meth:`start` before
+        either half exists, then the tensor (allocated where the mode keeps head inputs,
+        :func:`avggt.memory.stored_like`), or a dict of halves under autograd (see :meth:`joined`)."""
+        C, memory = shape[-1], self.memory
+        half_of = (lambda t: t[..., :C]) if half == 0 else (lambda t: t[..., C:])  # noqa: E731
+        on_device = isinstance(kept, torch.Tensor) and memory not in STORING_MODES
+        into = half_of(kept).view(tokens.shape) if on_device else self._own_input(tokens)
+        with output_into(block, into):
+            out = block(tokens, **block_kwargs)
+        self.own = True
+        if isinstance(kept, dict):
+            kept[half] = out.reshape(shape)
+            return out, kept
+        if kept is True:
+            kept = stored_like(out, (*shape[:-1], 2 * C), memory)
+        if on_device and out is into:
+            self.own = False
+            return out, kept
+        part = half_of(kept)
+        store_into(part, out.reshape(shape))
+        if memory in STORING_MODES:
+            return out, kept
+        self.own = False
+        return part.view(out.shape), kept
+
+    @staticmethod
+    def joined(kept: Any) -> Any:
+        """The kept head input: the halves joined where :meth:`kept` kept them apart."""
+        return torch.cat([kept[0], kept[1]], dim=-1) if isinstance(kept, dict) else kept

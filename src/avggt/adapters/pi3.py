@@ -9,10 +9,10 @@ from torch import nn
 
 from ..config import AVGGTConfig
 from ..context import STATE
-from ..memory import CHUNKED_MODES, stored_done
+from ..memory import CHUNKED_MODES, dispose, stored_done
 from ..selection import Layout
 from .base import FamilyAdapter
-from ..trunk import TrunkStart, joined, run_kept, trunk_inputs, unkept
+from ..trunk import TrunkRun, TrunkStart, trunk_inputs
 from .rope import PI3_ROPE, rope_swaps
 
 
@@ -55,19 +55,21 @@ class Pi3Adapter(FamilyAdapter):
         if config.memory not in CHUNKED_MODES or self.model.training:
             return method(*args, **kwargs)
         tokens, pos = trunk_inputs(method, args, kwargs)
+        dispose(self.model, args[0] if args else kwargs["hidden"], tokens)  # upstream's decode has copied it into tokens
         BN, P, C = tokens.shape
         shapes = ((BN, P), (STATE.call.layout.batch, -1))  # even blocks per frame, odd ones global
         blocks = list(self.model.decoder)
-        kept, last = unkept(), len(blocks) - 2
+        trunk = TrunkRun(config.memory)
+        kept, last = trunk.start(), len(blocks) - 2
         for i, block in enumerate(blocks):
             tokens = tokens.reshape(*shapes[i % 2], C)
             run = {"xpos": None if pos is None else pos.reshape(*tokens.shape[:2], -1)}
             if i < last:
-                tokens = block(tokens, **run)
+                tokens = trunk.block(block, tokens, run)
             else:
-                tokens, kept = run_kept(block, tokens, run, kept, i - last, (BN, P, C), config.memory)
+                tokens, kept = trunk.kept(block, tokens, run, kept, i - last, (BN, P, C))
         stored_done(tokens.device)
-        return joined(kept), None if pos is None else pos.reshape(BN, P, -1)
+        return trunk.joined(kept), None if pos is None else pos.reshape(BN, P, -1)
 
     def frame_parallel_refusal(self) -> str | None:
         if isinstance(getattr(self.model, "metric_decoder", None), nn.Module):

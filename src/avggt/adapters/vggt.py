@@ -10,7 +10,7 @@ from torch import nn
 from ..config import AVGGTConfig
 from ..context import STATE
 from ..memory import stored_done
-from ..trunk import TrunkStart, joined, run_kept, trunk_inputs, unkept
+from ..trunk import TrunkRun, TrunkStart, trunk_inputs
 from .base import FamilyAdapter, FirstFrameSpecials
 from .rope import VGGT_ROPE, rope_swaps
 
@@ -117,7 +117,7 @@ class VGGTAdapter(FamilyAdapter):
     def _trimmed_forward(self, method, args, kwargs, keep: set[int], memory: str) -> tuple[list[torch.Tensor | None], int]:
         """Upstream's aggregator, keeping only the outputs in ``keep`` (``None`` elsewhere),
         each ``[frame | global]`` written where the ``memory`` mode keeps it as its halves are
-        made (:func:`avggt.trunk.run_kept`). Upstream's own forward builds the tokens and
+        made (:class:`avggt.trunk.TrunkRun`). Upstream's own forward builds the tokens and
         positions (:func:`avggt.trunk.trunk_inputs`); the block loop runs here."""
         agg = self.entry()
         tokens, pos = trunk_inputs(method, args, kwargs)
@@ -126,18 +126,19 @@ class VGGTAdapter(FamilyAdapter):
         P, C = tokens.shape[-2:]
         shapes = {"frame": (B * S, P), "global": (B, S * P)}
         blocks = {"frame": iter(agg.frame_blocks), "global": iter(agg.global_blocks)}
+        trunk = TrunkRun(memory)
         outputs: list[torch.Tensor | None] = []
         for _ in range(len(agg.global_blocks) // agg.aa_block_size):
-            stage = [unkept() if len(outputs) + j in keep else None for j in range(agg.aa_block_size)]
+            stage = [trunk.start() if len(outputs) + j in keep else None for j in range(agg.aa_block_size)]
             for kind in agg.aa_order:
                 tokens = tokens.reshape(*shapes[kind], C)
                 run = {"pos": None if pos is None else pos.reshape(*shapes[kind], 2)}
                 for j in range(agg.aa_block_size):
                     block = next(blocks[kind])
                     if stage[j] is None:
-                        tokens = block(tokens, **run)
+                        tokens = trunk.block(block, tokens, run)
                     else:
-                        tokens, stage[j] = run_kept(block, tokens, run, stage[j], ("frame", "global").index(kind), (B, S, P, C), memory)
-            outputs += [joined(s) for s in stage]
+                        tokens, stage[j] = trunk.kept(block, tokens, run, stage[j], ("frame", "global").index(kind), (B, S, P, C))
+            outputs += [trunk.joined(s) for s in stage]
         stored_done(tokens.device)
         return outputs, agg.patch_start_idx
