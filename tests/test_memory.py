@@ -174,3 +174,30 @@ def test_chunked_modes_trace_on_fake_tensors(memory):
     with FakeTensorMode(allow_non_fake_inputs=True), torch.no_grad():
         out = model(torch.rand(2, 3, 3, 42, 70))
     assert out["depth"].shape == (2, 3, 42, 70, 1) and out["world_points"].shape == (2, 3, 42, 70, 3)
+
+
+def test_pi3s_trunk_frees_only_the_encoder_output_its_own_forward_handed_over(monkeypatch):
+    """The chunked trunk empties the encoder output pi3's forward made (its memory is then
+    free while the trunk runs), never a tensor a caller passes to ``decode`` itself, and
+    writes over no caller's tensor."""
+    import avggt.adapters.pi3 as pi3_adapter
+
+    model = model_of("pi3", torch.float32)
+    avggt.patch_model(model, sigma=4, t_early=1, memory="chunked", **CHUNKS)
+    left = []
+
+    def recording(owner, t, kept):
+        dispose(owner, t, kept)
+        left.append(t.numel())
+
+    dispose = pi3_adapter.dispose
+    monkeypatch.setattr(pi3_adapter, "dispose", recording)
+    images = random_images(1, 3, 42, 70)
+    with torch.no_grad():
+        out = model(images)
+    assert left == [0] and torch.isfinite(out["points"]).all()
+    hidden = torch.randn(3, 15, model.dec_embed_dim)
+    before = hidden.clone()
+    with torch.no_grad():
+        model.decode(hidden, 3, 42, 70)
+    assert left[1] == hidden.numel() and torch.equal(hidden, before)

@@ -9,14 +9,16 @@ One name per mode, the same in :func:`avggt.patch_model` (``memory=``), the conf
   anyway) (exact);
 - ``"chunked"``: ``"heads"``, plus the per-token work of every trunk block (frame layout:
   the whole block a chunk of frames at a time; global layout: the MLP half a chunk of
-  tokens at a time, added in place, and a patched attention's q / k / v) and the per-frame modules (VGGT's patch embedding and
-  DPT heads, pi3's encoder and point / confidence / camera decoders) a chunk of frames at
+  tokens at a time, added in place, and a patched attention's q / k / v), each block
+  writing over its input where the trunk's loop runs here (:mod:`avggt.trunk`), and the
+  per-frame modules (VGGT's patch embedding and DPT heads, pi3's encoder, and pi3's forward
+  after the trunk: its point / confidence / camera decoders and heads) a chunk of frames at
   a time. Exact: the same operations on the same rows; matrix products over fewer rows may
   sum in another order, so outputs agree to float rounding (measured: 0 on the float64
-  stand-ins; 8e-7 / 1.2e-6 of the output scale on upstream VGGT / pi3 in float32);
+  stand-ins; 9.5e-7 / 3.0e-7 of the output scale on upstream VGGT / pi3 in float32);
 - ``"offload"``: ``"chunked"``, with what the heads read moved to (pinned) host memory as it
   is produced, on a side stream on CUDA, and streamed back a chunk of frames at a time
-  (exact: copies only; on a CPU model it is ``"chunked"``);
+  (exact: copies only; on a CPU model the copies stay in the one memory);
 - ``"bf16"``: ``"chunked"``, with what the heads read stored in bfloat16 and widened back a
   chunk at a time. Lossy: the heads' outputs move by about 2e-3 of their scale (relative
   max; stand-ins with raised layer scales, float64; upstream VGGT 1.9e-3 and pi3 2.3e-3

@@ -63,8 +63,9 @@ class TrunkRun:
 
     - a block whose output the heads read (:meth:`kept`) its half of the kept head input,
       where the memory mode keeps that on the device, so no output is held twice;
-    - any other block its own input, where that input is this run's own (made by an
-      earlier block, not a kept output), so the residual stream is held once rather than
+    - any other block its own input, where that input is this run's own (the tokens
+      upstream's entry built for the first block, which it joins from its parts with a
+      ``cat``, or an earlier block's output; not a kept output), so the residual stream is held once rather than
       as a block's input and output together. That is exact: a chunked block reads each row
       of its input (all of q / k / v first, on the global layout) before writing that row.
       In the storing modes a block waits for the host copy of its input to finish first.

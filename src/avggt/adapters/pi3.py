@@ -11,8 +11,8 @@ from ..config import AVGGTConfig
 from ..context import STATE
 from ..memory import CHUNKED_MODES, dispose, stored_done
 from ..selection import Layout
-from .base import FamilyAdapter
 from ..trunk import TrunkRun, TrunkStart, trunk_inputs
+from .base import FamilyAdapter
 from .rope import PI3_ROPE, rope_swaps
 
 
