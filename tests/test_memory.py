@@ -81,6 +81,18 @@ def test_pi3x_and_a_bare_aggregator_equal_plain(family, memory):
     assert moved <= TOL[torch.float64] if MEMORY_MODES[memory] else 1e-5 < moved < 2e-2
 
 
+def test_a_vggt_whose_stages_start_with_the_global_block_equals_plain():
+    """``aa_order=["global", "frame"]``: the first block takes the global layout
+    ``[B, S*P, C]``, from which the trimmed trunk reads the tokens a frame."""
+    torch.manual_seed(0)
+    model = make_sensitive(build("vggt", aa_order=("global", "frame"))).requires_grad_(False).to(torch.float64)
+    images = random_images(2, 3, 42, 70, seed=4, dtype=torch.float64)
+    ref = plain(model, images, SETTINGS["avggt"])
+    for memory in ("heads", "chunked", "offload"):
+        avggt.patch_model(model, memory=memory, **SETTINGS["avggt"], **CHUNKS)
+        assert deviation(outputs(model, images), ref) <= TOL[torch.float64], memory
+
+
 @pytest.mark.parametrize("family", ["vggt", "pi3"])
 def test_bf16_intermediates_move_outputs_by_a_bounded_measured_amount(family):
     model = model_of(family)
@@ -192,7 +204,7 @@ def test_pi3s_trunk_frees_only_the_encoder_output_its_own_forward_handed_over(mo
 
     dispose = pi3_adapter.dispose
     monkeypatch.setattr(pi3_adapter, "dispose", recording)
-    images = random_images(1, 3, 42, 70)
+    images = random_images(1, 3, 42, 70)  # 3 frames, 2 a chunk: the encoder's output is the forward's own
     with torch.no_grad():
         out = model(images)
     assert left == [0] and torch.isfinite(out["points"]).all()

@@ -451,7 +451,10 @@ class Pi3FramesForward:
             return super().forward(imgs)
         B, N, _, H, W = imgs.shape
         encoded = self._avggt_encoded(imgs.reshape(B * N, *imgs.shape[2:]))
-        with disposable(self, encoded):  # the trunk frees it once it has read it
+        # in pieces the result is this forward's own buffer, which the trunk frees once it has
+        # read it; one piece is the encoder's own output, which a hook may hold
+        own = B * N > _config(self).chunk_frames
+        with disposable(self, encoded) if own else contextlib.nullcontext():
             hidden, pos = self.decode(encoded, N, H, W)
         return {k: v.reshape(B, N, *v.shape[1:]) for k, v in self._avggt_heads(hidden, pos, H, W).items()}
 

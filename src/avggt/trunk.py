@@ -81,7 +81,8 @@ class TrunkRun:
     def _own_input(self, tokens: torch.Tensor) -> torch.Tensor | None:
         if self.grad or not self.own:
             return None
-        stored_done(tokens.device)  # a host copy of it may still be reading it
+        if self.memory in STORING_MODES:
+            stored_done(tokens.device)  # a host copy of it may still be reading it
         return tokens
 
     def block(self, block: nn.Module, tokens: torch.Tensor, block_kwargs: dict[str, Any]) -> torch.Tensor:

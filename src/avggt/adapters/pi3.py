@@ -51,8 +51,9 @@ class Pi3Adapter(FamilyAdapter):
     def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
         """``decode``; in the chunked modes its block loop runs here, the last two blocks'
         outputs (what the heads read) written into their halves of the one output as they
-        are made, where the mode keeps it (upstream holds both outputs and their ``cat``)."""
-        if config.memory not in CHUNKED_MODES or self.model.training:
+        are made, where the mode keeps it (upstream holds both outputs and their ``cat``).
+        Pi3X's own ``decode`` runs: it adds its pose conditions between blocks."""
+        if not self._runs_blocks(config) or self.model.training:
             return method(*args, **kwargs)
         tokens, pos = trunk_inputs(method, args, kwargs)
         dispose(self.model, args[0] if args else kwargs["hidden"], tokens)  # upstream's decode has copied it into tokens
@@ -71,6 +72,9 @@ class Pi3Adapter(FamilyAdapter):
         stored_done(tokens.device)
         return trunk.joined(kept), None if pos is None else pos.reshape(BN, P, -1)
 
+    def _runs_blocks(self, config: AVGGTConfig) -> bool:
+        return config.memory in CHUNKED_MODES and self.family_of() == "pi3"
+
     def frame_parallel_refusal(self) -> str | None:
         if isinstance(getattr(self.model, "metric_decoder", None), nn.Module):
             return ("Pi3X's metric decoder reads the tokens of every view for one metric scale a scene, which scales "
@@ -87,5 +91,5 @@ class Pi3Adapter(FamilyAdapter):
         return q, k, v
 
     def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
-        start = [(self.model.decoder[0], TrunkStart)] if config.memory in CHUNKED_MODES else []  # run_entry's block loop
+        start = [(self.model.decoder[0], TrunkStart)] if self._runs_blocks(config) else []  # run_entry's block loop
         return [*start, *rope_swaps(getattr(self.model, "rope", None), PI3_ROPE)]

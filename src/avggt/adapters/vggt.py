@@ -123,7 +123,8 @@ class VGGTAdapter(FamilyAdapter):
         tokens, pos = trunk_inputs(method, args, kwargs)
         images = args[0] if args else kwargs["images"]
         B, S = images.shape[:2]
-        P, C = tokens.shape[-2:]
+        C = tokens.shape[-1]
+        P = tokens.numel() // (B * S * C)  # the first block may be a global one: [B, S*P, C]
         shapes = {"frame": (B * S, P), "global": (B, S * P)}
         blocks = {"frame": iter(agg.frame_blocks), "global": iter(agg.global_blocks)}
         trunk = TrunkRun(memory)
