@@ -156,6 +156,13 @@ def model_for(family, settings):
     return model
 
 
+def chunked_model(family, memory):
+    """A stand-in (pi3 with its head decoders, so its chunked forward runs) with settings 1 in ``memory``."""
+    torch.manual_seed(0)
+    model = make_sensitive(build(family, **({"head_depth": 1} if family == "pi3" else {}))).requires_grad_(False)
+    return avggt.patch_model(model, memory=memory, chunk_tokens=64, chunk_frames=2, **SETTINGS[1])
+
+
 def flat(outputs):
     """The output tensors of a model, by name (VGGT's pose_enc_list flattened)."""
     found = {}
@@ -182,6 +189,11 @@ def worker(rank, world, init, out_dir, shard_plan):
                 else:
                     assert out is None
                 assert avggt.is_patched(model) == (settings is not None)
+        for family in ("vggt", "pi3"):  # a shard's trunk and heads in pieces
+            with torch.no_grad():
+                out = avggt.distributed.run(chunked_model(family, "chunked"), images_for(family))
+            if rank == 0:
+                results["chunked", family] = flat(out)
         with torch.no_grad():
             out = avggt.distributed.run(model_for("pi3", NORM).double(), images_for("pi3").double())
         if rank == 0:
@@ -278,6 +290,10 @@ def test_two_processes_equal_one(tmp_path, single):
     # rank 0 receives rank 1's kept keys and values (frames 3 and 4) at every layer that gathers them
     assert saved["vggt", 0][1] == kept_bytes(layers=24, frames=2, tokens_per_frame=5 + 5 * 7)  # dense: every token
     assert saved["vggt", 1][1] == kept_bytes(layers=24 - 9, frames=2, tokens_per_frame=5 + 3 * 4)  # SGA after t_early 9
+    for family in ("vggt", "pi3"):
+        with torch.no_grad():
+            whole = flat(chunked_model(family, "all")(images_for(family)))
+        assert_same(saved["chunked", family], whole, (family, "memory='chunked', 2 ranks"))
     with torch.no_grad():
         norm = flat(model_for("pi3", NORM).double()(images_for("pi3").double()))
     assert max(((saved["norm_high"][n] - w).norm() / w.norm()).item() for n, w in norm.items()) < 1e-12
