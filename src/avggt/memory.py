@@ -424,12 +424,16 @@ class Pi3FramesForward:
     autocast off, in float32, as upstream's) and the world points, written into the
     outputs as they come: the same operations on the same rows."""
 
-    def _avggt_encoded(self, frames: torch.Tensor) -> torch.Tensor:
+    def _avggt_encoded(self, frames: torch.Tensor) -> tuple[torch.Tensor, bool]:
+        """The encoder's patch tokens, and whether they are this forward's own buffer (in
+        pieces) rather than the encoder's output itself (one piece), which a hook may hold."""
         encoded = _Pieces(frames.shape[0], 0)
         for rows in row_chunks(frames.shape[0], _config(self).chunk_frames):
             out = self.encoder((frames[rows] - self.image_mean) / self.image_std, is_training=True)
-            encoded.add(rows, out["x_norm_patchtokens"] if isinstance(out, dict) else out)
-        return encoded.result()
+            piece = out["x_norm_patchtokens"] if isinstance(out, dict) else out
+            encoded.add(rows, piece)
+        result = encoded.result()
+        return result, result is not piece
 
     def _avggt_heads(self, hidden: torch.Tensor, pos: torch.Tensor, H: int, W: int) -> dict[str, torch.Tensor]:
         start, p = self.patch_start_idx, self.patch_size
@@ -450,11 +454,8 @@ class Pi3FramesForward:
         if _runs_plain(self):
             return super().forward(imgs)
         B, N, _, H, W = imgs.shape
-        encoded = self._avggt_encoded(imgs.reshape(B * N, *imgs.shape[2:]))
-        # in pieces the result is this forward's own buffer, which the trunk frees once it has
-        # read it; one piece is the encoder's own output, which a hook may hold
-        own = B * N > _config(self).chunk_frames
-        with disposable(self, encoded) if own else contextlib.nullcontext():
+        encoded, own = self._avggt_encoded(imgs.reshape(B * N, *imgs.shape[2:]))
+        with disposable(self, encoded) if own else contextlib.nullcontext():  # the trunk frees its own buffer once read
             hidden, pos = self.decode(encoded, N, H, W)
         return {k: v.reshape(B, N, *v.shape[1:]) for k, v in self._avggt_heads(hidden, pos, H, W).items()}
 
