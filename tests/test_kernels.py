@@ -8,7 +8,8 @@ import torch
 from avggt import BackendUnavailable, select_tokens, sigma_to_strides, subsampled_attention
 from avggt.kernels import attention_dtype, subsampled_attention_chunks
 from avggt.kernels.reference import reference_attention
-from avggt.kernels.terms import local_keys
+from avggt.kernels import KeyStream
+from avggt.kernels.terms import local_keys, rowwise_dot
 from avggt.selection import Layout
 from oracle import dense_sga, kept_mask_loop
 
@@ -71,6 +72,48 @@ def test_query_chunks_are_the_rows_of_the_whole_output(backend, flags, chunk):
     torch.testing.assert_close(torch.cat([out for _, out in pieces], dim=2), expected, atol=1e-12, rtol=1e-10)
 
 
+def stream_of(q, k, v, sel, token_chunk, sums=True, own=True):
+    """A KeyStream as the memory modes build it: every token's q / k / v a chunk of
+    ``token_chunk`` tokens at a time, with the kept indices of each chunk."""
+    stream = KeyStream(sel.kept.numel(), sel.dropped, sums=sums, own=own)
+    for start, kept in zip(range(0, q.shape[2], token_chunk), sel.kept_in_chunks(token_chunk), strict=True):
+        rows = slice(start, start + token_chunk)
+        stream.add(rows, kept, q[:, :, rows], k[:, :, rows], v[:, :, rows])
+    return stream
+
+
+@pytest.mark.parametrize("backend", ["reference", "sdpa"])
+@pytest.mark.parametrize("flags", [dict(diagonal=True, mean=True, mean_weight="single"), dict(diagonal=True, mean=True, mean_weight="count"),
+                                   dict(diagonal=True, mean=False, mean_weight="single"), dict(diagonal=False, mean=True, mean_weight="count")])
+@pytest.mark.parametrize("grid,sigma,whole,token_chunk", [((5, 7), 4, (0,), 13), ((37, 28), 4, (0,), 500), ((6, 9), (3, 2), (), 1), ((4, 4), 1, (0,), 7)])
+def test_keys_streamed_a_chunk_of_tokens_at_a_time_give_the_dense_formula(backend, flags, grid, sigma, whole, token_chunk):
+    """k given as a KeyStream (sums and own-key dots taken a chunk of tokens at a time,
+    chunks that divide nothing; sigma 1: nothing dropped) gives the dense formula, whole and
+    in query pieces."""
+    q, k, v, sel, keep = make_case(2, 3, grid, sigma, whole, seed=3)
+    expected = dense_sga(q, k, v, keep, diagonal=flags["diagonal"], mean=flags["mean"], count=flags["mean_weight"] == "count")
+    stream = stream_of(q, k, v, sel, token_chunk, sums=flags["mean"], own=flags["diagonal"])
+    torch.testing.assert_close(subsampled_attention(q, stream, v, sel.kept, sel.dropped, backend=backend, **flags), expected, atol=1e-12, rtol=1e-10)
+    pieces = subsampled_attention_chunks(q, stream, v, sel.kept, sel.dropped, chunk=29, backend=backend, **flags)
+    torch.testing.assert_close(torch.cat([out for _, out in pieces], dim=2), expected, atol=1e-12, rtol=1e-10)
+
+
+def test_a_stream_without_what_the_flags_need_is_refused():
+    q, k, v, sel, _ = make_case(1, 2, (4, 4), 4)
+    with pytest.raises(ValueError, match="KeyStream built without the own-key dots or dropped sums"):
+        subsampled_attention(q, stream_of(q, k, v, sel, 5, sums=False), v, sel.kept, sel.dropped)
+    with pytest.raises(ValueError, match="KeyStream built without the own-key dots or dropped sums"):
+        subsampled_attention(q, stream_of(q, k, v, sel, 5, own=False), v, sel.kept, sel.dropped)
+    with pytest.raises(ValueError, match="share one floating dtype"):
+        subsampled_attention(q.float(), stream_of(q, k, v, sel, 5), v.float(), sel.kept, sel.dropped)
+    with pytest.raises(ValueError, match=r"KeyStream of \d+ kept keys, but kept holds \d+ indices"):
+        subsampled_attention(q, stream_of(q, k, v, sel, 5), v, sel.kept[:-1], sel.dropped)
+    partial = KeyStream(sel.kept.numel(), sel.dropped, sums=True, own=True)
+    partial.add(slice(0, 5), sel.kept_in_chunks(5)[0], q[:, :, :5], k[:, :, :5], v[:, :, :5])
+    with pytest.raises(ValueError, match=r"KeyStream that has taken in \d+ of its \d+ kept keys"):
+        subsampled_attention(q, partial, v, sel.kept, sel.dropped)
+
+
 def test_query_chunks_refuse_a_bad_chunk_and_autocast_names_its_dtype():
     q, k, v, sel, _ = make_case(1, 2, (4, 4), 4)
     with pytest.raises(ValueError, match="chunk must be a positive"):
@@ -90,7 +133,7 @@ def test_vggt_resolution_grid():
 def test_reference_chunking_covers_every_query(max_logits):
     q, k, v, sel, keep = make_case(batch=2, frames=3, grid=(5, 7), sigma=4)
     keys = local_keys(k, v, sel.kept, sel.dropped, sums=True)
-    out = reference_attention(q, k, v, sel.dropped, keys, diagonal=True, mean=True, count=True, scale=8**-0.5, max_logits=max_logits)
+    out = reference_attention(q, v, rowwise_dot(q, k), sel.dropped, keys, diagonal=True, mean=True, count=True, scale=8**-0.5, max_logits=max_logits)
     torch.testing.assert_close(out, dense_sga(q, k, v, keep, count=True), atol=1e-12, rtol=1e-10)
 
 

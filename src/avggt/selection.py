@@ -69,10 +69,18 @@ class Selection:
 
     kept: torch.Tensor
     dropped: torch.Tensor
+    split: tuple = ()  # what it was built from: (layout, strides, whole_frames, rule, seed, device)
 
     @property
     def num_dropped(self) -> int:
         return self.dropped.numel() - self.kept.numel()
+
+    def kept_in_chunks(self, size: int) -> tuple[torch.Tensor, ...]:
+        """For consecutive chunks of ``size`` tokens, the kept indices each holds, counted
+        from its first token: a constant of the layout, as ``kept`` is, so a caller that
+        gathers them a chunk at a time reads no count from the device."""
+        layout, *rest, device = self.split
+        return _kept_in_chunks(layout, *rest, size, device=device)
 
 
 SelectionRule = Callable[..., torch.Tensor]
@@ -190,8 +198,9 @@ def select_tokens(
     the grid split."""
     if rule not in selection_rules():
         raise ValueError(f"selection must be one of {', '.join(map(repr, selection_rules()))}; got {rule!r}")
-    kept, dropped = _split(layout, tuple(strides), tuple(whole_frames), rule, seed, device=device)
-    return Selection(kept=kept, dropped=dropped)
+    split = (layout, tuple(strides), tuple(whole_frames), rule, seed)
+    kept, dropped = _split(*split, device=device)
+    return Selection(kept=kept, dropped=dropped, split=(*split, torch.device(device)))
 
 
 @layout_constant
@@ -200,6 +209,12 @@ def _split(layout: Layout, strides, whole_frames, rule, seed) -> tuple[torch.Ten
     keep = make(layout, strides, whole_frames, torch.device("cpu"), seed=seed).reshape(-1)
     keep = torch.cat([keep, torch.ones(layout.extra, dtype=torch.bool)])  # scene tokens: always kept
     return keep.nonzero().squeeze(1), ~keep
+
+
+@layout_constant
+def _kept_in_chunks(layout: Layout, strides, whole_frames, rule, seed, size: int) -> tuple[torch.Tensor, ...]:
+    kept, _ = _split(layout, strides, whole_frames, rule, seed)
+    return tuple(kept[(kept >= start) & (kept < start + size)] - start for start in range(0, layout.num_tokens, size))
 
 
 @layout_constant

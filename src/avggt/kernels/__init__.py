@@ -17,10 +17,10 @@ from ..config import BACKENDS, MEAN_WEIGHTS
 from .lse import BackendUnavailable, flash_attn_support, flash_attn_with_lse, sdpa_support, sdpa_with_lse
 from .merged import merged_attention
 from .reference import reference_attention
-from .terms import KeySet, local_keys
+from .terms import KeySet, KeyStream, local_keys, rowwise_dot
 
 __all__ = [
-    "BackendUnavailable", "KeySet", "attention_dtype", "available_backends", "resolve_backend",
+    "BackendUnavailable", "KeySet", "KeyStream", "attention_dtype", "available_backends", "resolve_backend",
     "subsampled_attention", "subsampled_attention_chunks",
 ]
 
@@ -59,14 +59,18 @@ def resolve_backend(backend: str, device: torch.device | str, dtype: torch.dtype
     return backend
 
 
-def _check_inputs(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, kept: torch.Tensor, dropped: torch.Tensor) -> None:
-    if q.ndim != 4 or k.shape != q.shape or v.shape != q.shape:
+def _check_inputs(q: torch.Tensor, k: torch.Tensor | KeyStream, v: torch.Tensor, kept: torch.Tensor, dropped: torch.Tensor) -> None:
+    streamed = isinstance(k, KeyStream)
+    keys = k.key_set().keys if streamed else k
+    if q.ndim != 4 or v.shape != q.shape or (not streamed and k.shape != q.shape):
         raise ValueError(
-            f"q, k, v must share one shape [B, heads, T, head_dim]; got {tuple(q.shape)}, {tuple(k.shape)}, {tuple(v.shape)}"
+            f"q, k, v must share one shape [B, heads, T, head_dim]; got {tuple(q.shape)}, {tuple(keys.shape)}, {tuple(v.shape)}"
         )
-    if not q.is_floating_point() or k.dtype != q.dtype or v.dtype != q.dtype:
-        raise ValueError(f"q, k, v must share one floating dtype; got {q.dtype}, {k.dtype}, {v.dtype}")
-    for name, t in (("k", k), ("v", v), ("kept", kept), ("dropped", dropped)):
+    if streamed and (keys.shape[:2] != q.shape[:2] or keys.shape[-1] != q.shape[-1] or k.dropped.shape != dropped.shape):
+        raise ValueError(f"k is a KeyStream of kept keys {tuple(keys.shape)} and {k.dropped.numel()} tokens, but q is {tuple(q.shape)}")
+    if not q.is_floating_point() or keys.dtype != q.dtype or v.dtype != q.dtype:
+        raise ValueError(f"q, k, v must share one floating dtype; got {q.dtype}, {keys.dtype}, {v.dtype}")
+    for name, t in (("k", keys), ("v", v), ("kept", kept), ("dropped", dropped)):
         if t.device != q.device:
             raise ValueError(f"{name} is on {t.device} but q is on {q.device}; move them to one device")
     if kept.ndim != 1 or kept.dtype != torch.long or kept.numel() == 0:
@@ -75,6 +79,8 @@ def _check_inputs(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, kept: torch
         raise ValueError(f"dropped must be a bool mask of shape ({q.shape[-2]},); got {tuple(dropped.shape)}, {dropped.dtype}")
     if kept.numel() > q.shape[-2]:
         raise ValueError(f"kept holds {kept.numel()} indices but there are only {q.shape[-2]} tokens")
+    if streamed and keys.shape[-2] != kept.numel():
+        raise ValueError(f"k is a KeyStream of {keys.shape[-2]} kept keys, but kept holds {kept.numel()} indices")
 
 
 def attention_dtype(device: torch.device | str) -> torch.dtype | None:
@@ -91,32 +97,39 @@ def _prepared(q, k, v, kept, dropped, diagonal, mean, mean_weight, scale, backen
     """The checks, the autocast cast and the key set shared by every query of one call;
     returns ``attend(rows)``, the output ``[B, heads, len(rows), head_dim]`` of the queries ``rows``."""
     dtype = attention_dtype(q.device)
+    streamed = isinstance(k, KeyStream)
     if dtype is not None:
-        q, k, v = q.to(dtype), k.to(dtype), v.to(dtype)
+        q, v = q.to(dtype), v.to(dtype)
+        k = k if streamed else k.to(dtype)  # a stream's caller computed it in that dtype
     _check_inputs(q, k, v, kept, dropped)
+    if streamed and ((diagonal and not k.own) or (mean and not k.sums)):
+        raise ValueError("k is a KeyStream built without the own-key dots or dropped sums that diagonal / mean need")
     if mean_weight not in MEAN_WEIGHTS:
         raise ValueError(f"mean_weight must be one of {', '.join(map(repr, MEAN_WEIGHTS))}; got {mean_weight!r}")
     name = resolve_backend(backend, q.device, q.dtype)
     scale = q.shape[-1] ** -0.5 if scale is None else scale
-    keys = local_keys(k, v, kept, dropped, sums=mean)
+    keys = k.key_set() if streamed else local_keys(k, v, kept, dropped, sums=mean)
     if combine is not None:
         keys = combine(keys)
     options = dict(diagonal=diagonal, mean=mean, count=mean_weight == "count", scale=scale)
 
     def attend(rows: slice) -> torch.Tensor:
-        q_r, k_r, v_r, dropped_r = q[:, :, rows], k[:, :, rows], v[:, :, rows], dropped[rows]
+        q_r, v_r, dropped_r = q[:, :, rows], v[:, :, rows], dropped[rows]
         if keys.num_dropped == 0 and name != "reference":
             return F.scaled_dot_product_attention(q_r, keys.keys, keys.values, scale=scale)
+        own = None
+        if diagonal and keys.num_dropped > 0:
+            own = k.own_dots[:, :, rows] if streamed else rowwise_dot(q_r, k[:, :, rows])
         if name == "reference":
-            return reference_attention(q_r, k_r, v_r, dropped_r, keys, **options)
-        return merged_attention(q_r, k_r, v_r, dropped_r, keys, attend=_ATTEND[name], **options)
+            return reference_attention(q_r, v_r, own, dropped_r, keys, **options)
+        return merged_attention(q_r, v_r, own, dropped_r, keys, attend=_ATTEND[name], **options)
 
     return attend
 
 
 def subsampled_attention(
     q: torch.Tensor,
-    k: torch.Tensor,
+    k: torch.Tensor | KeyStream,
     v: torch.Tensor,
     kept: torch.Tensor,
     dropped: torch.Tensor,
@@ -131,7 +144,9 @@ def subsampled_attention(
     """Every query attends, under one softmax, to the kept keys, to its own key if it is
     dropped (``diagonal``), and to the mean key/value of the dropped tokens (``mean``).
 
-    ``q, k, v``: ``[B, heads, T, head_dim]``; ``kept``: sorted int64 indices into ``T``;
+    ``q, k, v``: ``[B, heads, T, head_dim]``, or ``k`` a :class:`KeyStream` of them (what
+    the memory modes build a chunk of tokens at a time: the keys of every token never held);
+    ``kept``: sorted int64 indices into ``T``;
     ``dropped``: bool ``[T]``, the complement of ``kept``. The mean is taken per scene
     (batch element) and head; ``mean_weight="count"`` adds ``log|D|`` to its logit.
     With nothing dropped this is exactly ``F.scaled_dot_product_attention``. Under
@@ -145,7 +160,7 @@ def subsampled_attention(
 
 def subsampled_attention_chunks(
     q: torch.Tensor,
-    k: torch.Tensor,
+    k: torch.Tensor | KeyStream,
     v: torch.Tensor,
     kept: torch.Tensor,
     dropped: torch.Tensor,

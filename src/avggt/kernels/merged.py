@@ -14,8 +14,8 @@ AttentionWithLSE = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, float], t
 
 def merged_attention(
     q: torch.Tensor,
-    k: torch.Tensor,
     v: torch.Tensor,
+    own_dots: torch.Tensor | None,
     dropped: torch.Tensor,
     keys: KeySet,
     *,
@@ -32,12 +32,12 @@ def merged_attention(
         k_mean, v_mean = keys.means()
     if mean and not count:
         # An unweighted mean column is just one more key of the fused call.
-        k_kept = torch.cat([k_kept, k_mean.to(k.dtype).unsqueeze(2)], dim=2)
+        k_kept = torch.cat([k_kept, k_mean.to(q.dtype).unsqueeze(2)], dim=2)
         v_kept = torch.cat([v_kept, v_mean.to(v.dtype).unsqueeze(2)], dim=2)
     out_kept, lse = attend(q, k_kept, v_kept, scale)
     extra: list[tuple[torch.Tensor, torch.Tensor]] = []  # (logit [B,H,T], value [B,H,T|1,D])
     if diagonal:
-        extra.append((diagonal_logits(q, k, dropped, scale), v))
+        extra.append((diagonal_logits(own_dots, dropped, scale), v))
     if mean and count:
         extra.append((mean_logits(q, k_mean, scale, keys.num_dropped, count), v_mean.unsqueeze(-2)))
     if not extra:

@@ -11,8 +11,8 @@ DEFAULT_MAX_LOGITS = 1 << 24
 
 def reference_attention(
     q: torch.Tensor,
-    k: torch.Tensor,
     v: torch.Tensor,
+    own_dots: torch.Tensor | None,
     dropped: torch.Tensor,
     keys: KeySet,
     *,
@@ -22,7 +22,9 @@ def reference_attention(
     scale: float,
     max_logits: int = DEFAULT_MAX_LOGITS,
 ) -> torch.Tensor:
-    """Subsampled attention with the logits of at most ``max_logits`` entries alive at once."""
+    """Subsampled attention with the logits of at most ``max_logits`` entries alive at once;
+    ``own_dots`` ``[B, H, T]``: each query's dot product with its own key (read only for
+    the diagonal column)."""
     B, H, T, _ = q.shape
     acc = accumulation_dtype(q.dtype)
     diagonal = diagonal and keys.num_dropped > 0
@@ -38,7 +40,7 @@ def reference_attention(
         q_c = q[:, :, rows].to(acc)
         columns = [torch.matmul(q_c, k_kept.transpose(-1, -2)) * scale]
         if diagonal:
-            columns.append(diagonal_logits(q_c, k[:, :, rows].to(acc), dropped[rows], scale).unsqueeze(-1))
+            columns.append(diagonal_logits(own_dots[:, :, rows], dropped[rows], scale).unsqueeze(-1))
         if mean:
             columns.append(mean_logits(q_c, k_mean, scale, keys.num_dropped, count).unsqueeze(-1))
         probs = torch.softmax(torch.cat(columns, dim=-1), dim=-1)

@@ -46,6 +46,48 @@ def local_keys(k: torch.Tensor, v: torch.Tensor, kept: torch.Tensor, dropped: to
     return keys
 
 
+class KeyStream:
+    """What subsampled attention reads of the keys of ``T`` tokens, for a caller that never
+    holds them all (the memory modes compute q / k / v a chunk of tokens at a time): as each
+    chunk comes (:meth:`add`), its kept keys and values are gathered into the
+    :class:`KeySet`, its dropped ones added to the sums, and each token's dot product with
+    its own key kept ``[B, H, T]`` (the diagonal column's only use of the keys). The same
+    terms as :func:`local_keys`, the sums added in another order."""
+
+    def __init__(self, num_kept: int, dropped: torch.Tensor, *, sums: bool, own: bool) -> None:
+        self.num_kept, self.dropped, self.sums, self.own = num_kept, dropped, sums, own
+        self.keys: KeySet | None = None
+        self.own_dots: torch.Tensor | None = None
+        self.filled = 0
+
+    def add(self, rows: slice, kept: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> None:
+        """Take in the q / k / v ``[B, H, len(rows), D]`` of the tokens ``rows``, of which
+        ``kept`` (indices counted from ``rows.start``) are kept; chunks in order."""
+        if self.keys is None:
+            B, H, _, D = k.shape
+            acc = accumulation_dtype(k.dtype)
+            self.keys = KeySet(k.new_empty((B, H, self.num_kept, D)), v.new_empty((B, H, self.num_kept, D)), self.dropped.numel() - self.num_kept)
+            if self.sums:
+                self.keys.k_sum, self.keys.v_sum = (k.new_zeros((B, H, D), dtype=acc) for _ in range(2))
+            if self.own:
+                self.own_dots = k.new_empty((B, H, self.dropped.numel()), dtype=acc)
+        here = slice(self.filled, self.filled + kept.numel())
+        self.keys.keys[:, :, here], self.keys.values[:, :, here] = k.index_select(2, kept), v.index_select(2, kept)
+        self.filled = here.stop
+        if self.sums and self.keys.num_dropped:
+            weights = self.dropped[rows].to(k.dtype)
+            self.keys.k_sum += torch.matmul(weights, k)
+            self.keys.v_sum += torch.matmul(weights, v)
+        if self.own:
+            self.own_dots[:, :, rows] = rowwise_dot(q, k)
+
+    def key_set(self) -> KeySet:
+        """The key set, once every kept key has been taken in."""
+        if self.keys is None or self.filled != self.num_kept:
+            raise ValueError(f"k is a KeyStream that has taken in {self.filled} of its {self.num_kept} kept keys")
+        return self.keys
+
+
 def rowwise_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``sum(a * b, -1)`` in :func:`accumulation_dtype`: einsum (a batched GEMV, about 3x
     faster) where that is the input dtype, else products summed in float32 so half-precision
@@ -56,11 +98,11 @@ def rowwise_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a * b).sum(-1, dtype=acc)
 
 
-def diagonal_logits(q: torch.Tensor, k: torch.Tensor, dropped: torch.Tensor, scale: float) -> torch.Tensor:
-    """``[B, H, T]`` logit of each query for its own key; ``-inf`` where the token is kept
-    (its own key is then already among the kept keys)."""
-    logits = rowwise_dot(q, k) * scale
-    return logits.masked_fill(~dropped, float("-inf"))
+def diagonal_logits(own_dots: torch.Tensor, dropped: torch.Tensor, scale: float) -> torch.Tensor:
+    """``[B, H, T]`` logit of each query for its own key, from their dot products
+    (:func:`rowwise_dot`); ``-inf`` where the token is kept (its own key is then already
+    among the kept keys)."""
+    return (own_dots * scale).masked_fill(~dropped, float("-inf"))
 
 
 def mean_logits(q: torch.Tensor, k_mean: torch.Tensor, scale: float, num_dropped: int, count: bool) -> torch.Tensor:
