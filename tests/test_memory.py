@@ -58,6 +58,29 @@ def test_exact_modes_equal_the_plain_path_in_float64(family, setting, shape):
         avggt.unpatch_model(model)
 
 
+@pytest.mark.parametrize("family", ["vggt", "pi3"])
+def test_keys_streamed_a_chunk_at_a_time_equal_the_plain_path_in_float64(family, monkeypatch):
+    """With sigma 9 over 6 frames of 5 x 7 patches most keys are dropped (95 of 240 kept), so the chunked modes never hold the
+    keys of every token (:class:`avggt.kernels.KeyStream`): the outputs still equal "all",
+    and every patched global layer of the trunk took its keys as a stream."""
+    from avggt.kernels import KeyStream
+
+    added = []
+    add = KeyStream.add
+    monkeypatch.setattr(KeyStream, "add", lambda self, rows, *a: (added.append(rows), add(self, rows, *a))[1])
+    model = model_of(family)
+    images = random_images(2, 6, 14 * 5, 14 * 7, seed=2, dtype=torch.float64)
+    settings = dict(sigma=9, t_early=2)
+    ref = plain(model, images, settings)
+    assert not added
+    for memory in EXACT[2:]:
+        avggt.patch_model(model, memory=memory, **settings, **CHUNKS)
+        assert deviation(outputs(model, images), ref) <= TOL[torch.float64], memory
+        avggt.unpatch_model(model)
+        assert len(added) > 0, memory
+        added.clear()
+
+
 def test_dense_chunked_equals_the_unpatched_model():
     for family in ("vggt", "pi3"):
         model = model_of(family, torch.float32)

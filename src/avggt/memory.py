@@ -9,13 +9,15 @@ One name per mode, the same in :func:`avggt.patch_model` (``memory=``), the conf
   anyway) (exact);
 - ``"chunked"``: ``"heads"``, plus the per-token work of every trunk block (frame layout:
   the whole block a chunk of frames at a time; global layout: the MLP half a chunk of
-  tokens at a time, added in place, and a patched attention's q / k / v), each block
+  tokens at a time, added in place, and a patched attention's q / k / v, of k only what
+  the kernel reads where most keys are dropped: :func:`attention_qkv`), each block
   writing over its input where the trunk's loop runs here (:mod:`avggt.trunk`), and the
   per-frame modules (VGGT's patch embedding and DPT heads, pi3's encoder, and pi3's forward
   after the trunk: its point / confidence / camera decoders and heads) a chunk of frames at
   a time. Exact: the same operations on the same rows; matrix products over fewer rows may
   sum in another order, so outputs agree to float rounding (measured: 0 on the float64
-  stand-ins; 9.5e-7 / 3.0e-7 of the output scale on upstream VGGT / pi3 in float32);
+  stand-ins; 9.5e-7 / 3.0e-7 of the output scale on upstream VGGT / pi3 in float32, and
+  8.3e-7 for both with 6 frames, where a global layer takes its keys as a stream);
 - ``"offload"``: ``"chunked"``, with what the heads read moved to (pinned) host memory as it
   is produced, on a side stream on CUDA, and streamed back a chunk of frames at a time
   (exact: copies only; on a CPU model the copies stay in the one memory);
@@ -34,7 +36,7 @@ so the planner can trace it.
 from __future__ import annotations
 
 import contextlib
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any, Iterator
 
 import torch
 from torch import nn
@@ -42,6 +44,9 @@ from torch._subclasses.fake_tensor import is_fake
 from torch.utils._pytree import tree_flatten, tree_unflatten
 
 from .context import STATE
+
+if TYPE_CHECKING:
+    from .kernels import KeyStream
 
 MEMORY_MODES: dict[str, bool] = {"all": True, "heads": True, "chunked": True, "offload": True, "bf16": False}
 CHUNKED_MODES = ("chunked", "offload", "bf16")
@@ -269,28 +274,52 @@ def _chunking(state) -> bool:
 
 
 def attention_qkv(
-    state, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None, norm: nn.Module | None = None, dtype: torch.dtype | None = None
-) -> tuple[torch.Tensor, ...]:
+    state,
+    attn: nn.Module,
+    x: torch.Tensor,
+    pos: torch.Tensor | None,
+    norm: nn.Module | None = None,
+    dtype: torch.dtype | None = None,
+    selection: Any = None,
+) -> tuple[torch.Tensor | KeyStream, ...]:
     """``state.adapter.attention_qkv`` of a patched attention on ``norm(x)`` (``x`` when
     ``norm`` is ``None``); in the chunked modes computed a chunk of ``chunk_tokens`` tokens
     at a time into the full ``q, k, v``, stored in ``dtype`` (the dtype the attention casts
     them to; their own by default). The norm, the projection, q/k norms and RoPE act on each
     token alone, so this is exact, and it leaves out their full-sequence transients (the
-    norm's output, the ``3C``-wide projection, the q/k norms' and RoPE's outputs)."""
+    norm's output, the ``3C``-wide projection, the q/k norms' and RoPE's outputs).
+
+    Given the subsampled attention's ``selection`` (kept indices, dropped mask), ``k`` comes
+    back as a :class:`~avggt.kernels.KeyStream` instead, so the keys of every token are
+    never held: each chunk's keys give up their kept rows, the dropped sums and the own-key
+    dots, then go. Where at least half the tokens are kept (few frames, whole first frame),
+    holding ``k`` is smaller, and it comes back as a tensor."""
     cfg = state.config
     B, N = x.shape[:2]
     if not _chunking(state) or B * N <= cfg.chunk_tokens:
         parts = state.adapter.attention_qkv(attn, x if norm is None else norm(x), pos)
         return parts if dtype is None else tuple(t.to(dtype) for t in parts)
+
+    from .kernels import KeyStream  # avggt.kernels imports avggt.config, which imports this module
+
+    step = max(1, cfg.chunk_tokens // B)
+    stream = None
+    if selection is not None and 2 * selection.kept.numel() < N:  # else the kept keys / values outweigh k
+        stream = KeyStream(selection.kept.numel(), selection.dropped, sums=cfg.mean, own=cfg.diagonal)
+        kept_in_chunks = selection.kept_in_chunks(step)
     out = None
-    for rows in row_chunks(N, max(1, cfg.chunk_tokens // B)):
+    for i, rows in enumerate(row_chunks(N, step)):
         part_x = x[:, rows] if norm is None else norm(x[:, rows])
         parts = state.adapter.attention_qkv(attn, part_x, None if pos is None else pos[:, rows])
+        q, k, v = (t if dtype is None else t.to(dtype) for t in parts)
+        if stream is not None:
+            stream.add(rows, kept_in_chunks[i], q, k, v)
+        held = [q, k, v] if stream is None else [q, v]
         if out is None:
-            out = [t.new_empty((*t.shape[:2], N, *t.shape[3:]), dtype=dtype or t.dtype) for t in parts]
-        for target, part in zip(out, parts):
+            out = [t.new_empty((*t.shape[:2], N, *t.shape[3:])) for t in held]
+        for target, part in zip(out, held):
             target[:, :, rows].copy_(part)
-    return tuple(out)
+    return tuple(out) if stream is None else (out[0], stream, out[1])
 
 
 def query_rows(state, tokens: int, batch: int) -> int:

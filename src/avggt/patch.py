@@ -132,7 +132,7 @@ class _PatchedAttention:
         projection and residual add a chunk of queries at a time, written into ``out``
         where it is given and of the result's dtype (and returned)."""
         call, pos = self._avggt_begin(x, args, kwargs)
-        q, k, v = memory_qkv(call.state, self, x, pos, norm=norm, dtype=self._avggt_dtype(x))
+        q, k, v = memory_qkv(call.state, self, x, pos, norm=norm, dtype=self._avggt_dtype(x), selection=self._avggt_streams(call))
         h = None
         for rows, piece in self._avggt_pieces(call, q, k, v, memory_query_rows(call.state, x.shape[1], x.shape[0])):
             piece = x[:, rows] + layer_scale(self._avggt_project(piece))
@@ -156,6 +156,11 @@ class _SubsampledAttention(_PatchedAttention):
     def _avggt_dtype(self, x: torch.Tensor) -> torch.dtype | None:
         return attention_dtype(x.device)  # the kernel casts to it: storing q / k / v in it saves the copies
 
+    def _avggt_streams(self, call: _Call) -> Selection | None:
+        """The split whose keys q / k / v computed in pieces come as a stream (the keys of
+        every token never held); none for a data-dependent rule, which rearranges the tokens."""
+        return None if is_data_rule(call.state.config.selection) else call.selection
+
     def _avggt_pieces(self, call: _Call, q, k, v, chunk: int):
         cfg = call.state.config
         options = dict(
@@ -175,6 +180,9 @@ class _MeanAttention(_PatchedAttention):
     _avggt_label = "mean attention (G2M)"
 
     def _avggt_dtype(self, x: torch.Tensor) -> None:
+        return None
+
+    def _avggt_streams(self, call: _Call) -> None:
         return None
 
     def _avggt_pieces(self, call: _Call, q, k, v, chunk: int):
