@@ -1,6 +1,8 @@
 """What ``avggt.io`` and ``avggt.inference`` make of a user's files: videos and sampling,
 checkpoints (their family, their format), and each family's outputs in the common names."""
 
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -157,3 +159,37 @@ def test_model_inputs_follow_each_family():
     (views,) = model_inputs("mapanything", images)
     assert len(views) == 3 and views[2]["data_norm_type"] == ["dinov2"]
     torch.testing.assert_close(views[2]["img"][0], da3[0, 2])
+
+
+def test_random_vggt_omega_gets_upstreams_init_for_what_its_init_leaves_empty(tmp_path, monkeypatch):
+    """Upstream VGGT-Omega's ``__init__`` leaves its layer scales and its key-bias masks to the
+    checkpoint (``torch.empty``; the masks NaN), so ``--weights random`` applies upstream's own
+    ``init_weights_vit``. Here a stand-in package in its place: its class leaves one layer
+    scale NaN, and its init function fills it."""
+    package = tmp_path / "vggt_omega" / "models"
+    (package / "layers").mkdir(parents=True)
+    (tmp_path / "vggt_omega" / "__init__.py").write_text("")
+    (package / "__init__.py").write_text("from .vggt_omega import VGGTOmega\n")
+    (package / "layers" / "__init__.py").write_text("")
+    (package / "vggt_omega.py").write_text(
+        "import math\nfrom avggt.testing import VGGTOmega as StandIn\n\n"
+        "class VGGTOmega(StandIn):\n"
+        "    def __init__(self):\n"
+        "        super().__init__()\n"
+        "        self.aggregator.frame_blocks[0].ls1.gamma.data.fill_(math.nan)\n")
+    (package / "layers" / "vision_transformer.py").write_text(
+        "from avggt.testing.layers import LayerScale\n\n"
+        "def init_weights_vit(module, name=''):\n"
+        "    if isinstance(module, LayerScale):\n"
+        "        module.gamma.data.fill_(1e-5)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from avggt.io import build_model
+
+    try:
+        model, what = build_model("vggt_omega", "random")
+    finally:  # later tests must not find this package as upstream's
+        for name in [m for m in sys.modules if m.split(".")[0] == "vggt_omega"]:
+            del sys.modules[name]
+    assert what == "vggt_omega.models.vggt_omega.VGGTOmega with random weights"
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+    assert model.aggregator.frame_blocks[0].ls1.gamma.eq(1e-5).all()

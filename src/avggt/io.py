@@ -366,7 +366,8 @@ def _construct(family_name: str, cls: type[nn.Module], state: dict[str, torch.Te
     """An instance of ``cls``: its defaults, except for the upstream classes that need a
     configuration: Depth Anything 3 takes the preset whose width the checkpoint has (large
     for random weights), MapAnything is built from its hub configuration."""
-    upstream = (cls.__module__, cls.__name__) == (FAMILIES[family_name].module, FAMILIES[family_name].cls)
+    fam = FAMILIES[family_name]
+    upstream = cls.__name__ == fam.cls and (cls.__module__ == fam.module or cls.__module__.startswith(fam.module + "."))
     if upstream and family_name == "da3":
         from depth_anything_3.cfg import create_object, load_config
         from depth_anything_3.registry import MODEL_REGISTRY
@@ -378,7 +379,14 @@ def _construct(family_name: str, cls: type[nn.Module], state: dict[str, torch.Te
     if upstream and family_name == "mapanything":
         raise ValueError("MapAnything is built from its hub configuration: give --weights as its Hugging Face id "
                          "(facebook/map-anything) or a folder holding config.json and model.safetensors")
-    return cls()
+    model = cls()
+    if upstream and family_name == "vggt_omega" and state is None:
+        # Its __init__ leaves the layer scales and the key-bias masks (DINOv3's) to the checkpoint, in
+        # torch.empty memory (NaN masks: every output NaN); random weights get upstream's own ViT init.
+        from vggt_omega.models.layers.vision_transformer import init_weights_vit
+
+        model.apply(init_weights_vit)
+    return model
 
 
 def build_model(family_name: str, weights: str | Path, model_class_name: str | None = None) -> tuple[nn.Module, str]:
