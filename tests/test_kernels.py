@@ -6,11 +6,10 @@ import pytest
 import torch
 
 from avggt import BackendUnavailable, select_tokens, sigma_to_strides, subsampled_attention
-from avggt.kernels import attention_dtype, subsampled_attention_chunks
+from avggt.kernels import KeyStream, attention_dtype, subsampled_attention_chunks
 from avggt.kernels.reference import reference_attention
-from avggt.kernels import KeyStream
-from avggt.kernels.terms import local_keys, rowwise_dot
-from avggt.selection import Layout
+from avggt.kernels.terms import local_keys, own_key_dots
+from avggt.selection import Layout, Selection
 from oracle import dense_sga, kept_mask_loop
 
 SIGMAS = [1, 2, 4, 6, 9, (3, 2)]
@@ -108,10 +107,15 @@ def test_a_stream_without_what_the_flags_need_is_refused():
         subsampled_attention(q.float(), stream_of(q, k, v, sel, 5), v.float(), sel.kept, sel.dropped)
     with pytest.raises(ValueError, match=r"KeyStream of \d+ kept keys, but kept holds \d+ indices"):
         subsampled_attention(q, stream_of(q, k, v, sel, 5), v, sel.kept[:-1], sel.dropped)
+    chunks = sel.kept_in_chunks(5)
     partial = KeyStream(sel.kept.numel(), sel.dropped, sums=True, own=True)
-    partial.add(slice(0, 5), sel.kept_in_chunks(5)[0], q[:, :, :5], k[:, :, :5], v[:, :, :5])
-    with pytest.raises(ValueError, match=r"KeyStream that has taken in \d+ of its \d+ kept keys"):
+    partial.add(slice(0, 5), chunks[0], q[:, :, :5], k[:, :, :5], v[:, :, :5])
+    with pytest.raises(ValueError, match=r"KeyStream that has taken in 5 of its \d+ tokens"):
         subsampled_attention(q, partial, v, sel.kept, sel.dropped)
+    with pytest.raises(ValueError, match=r"takes the tokens in order: it has taken 5 of \d+ .* given tokens 10:15"):
+        partial.add(slice(10, 15), chunks[2], q[:, :, 10:15], k[:, :, 10:15], v[:, :, 10:15])
+    with pytest.raises(ValueError, match="not made by select_tokens"):
+        Selection(kept=sel.kept, dropped=sel.dropped).kept_in_chunks(5)
 
 
 def test_query_chunks_refuse_a_bad_chunk_and_autocast_names_its_dtype():
@@ -133,7 +137,7 @@ def test_vggt_resolution_grid():
 def test_reference_chunking_covers_every_query(max_logits):
     q, k, v, sel, keep = make_case(batch=2, frames=3, grid=(5, 7), sigma=4)
     keys = local_keys(k, v, sel.kept, sel.dropped, sums=True)
-    out = reference_attention(q, v, rowwise_dot(q, k), sel.dropped, keys, diagonal=True, mean=True, count=True, scale=8**-0.5, max_logits=max_logits)
+    out = reference_attention(q, v, own_key_dots(q, k), sel.dropped, keys, diagonal=True, mean=True, count=True, scale=8**-0.5, max_logits=max_logits)
     torch.testing.assert_close(out, dense_sga(q, k, v, keep, count=True), atol=1e-12, rtol=1e-10)
 
 

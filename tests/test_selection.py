@@ -125,6 +125,10 @@ def test_a_rule_registered_again_replaces_the_cached_split():
 
     layout = Layout(batch=1, frames=2, grid=(3, 5), specials=1)
     register_selection("test_again")(grid_keep_mask)
-    assert select_tokens(layout, (2, 2), (), "test_again").kept.numel() == 2 * (1 + 6)
-    register_selection("test_again")(lambda layout, strides, whole, device, seed=0: torch.ones(layout.frames, layout.tokens_per_frame, dtype=torch.bool))
-    assert select_tokens(layout, (2, 2), (), "test_again").kept.numel() == 2 * 16
+    first = select_tokens(layout, (2, 2), (), "test_again")
+    assert first.kept.numel() == 2 * (1 + 6) and sum(c.numel() for c in first.kept_in_chunks(7)) == 14
+    keep_late = lambda layout, strides, whole, device, seed=0: torch.arange(layout.frames * layout.tokens_per_frame).reshape(layout.frames, -1) >= 18  # noqa: E731
+    register_selection("test_again")(keep_late)  # as many kept (14), other ones: the chunks must follow
+    again = select_tokens(layout, (2, 2), (), "test_again")
+    assert again.kept.tolist() == list(range(18, 32))
+    assert torch.cat([c + 7 * i for i, c in enumerate(again.kept_in_chunks(7))]).tolist() == again.kept.tolist()

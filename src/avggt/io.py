@@ -382,7 +382,8 @@ def _construct(family_name: str, cls: type[nn.Module], state: dict[str, torch.Te
     model = cls()
     if upstream and family_name == "vggt_omega" and state is None:
         # Its __init__ leaves the layer scales and the key-bias masks (DINOv3's) to the checkpoint, in
-        # torch.empty memory (NaN masks: every output NaN); random weights get upstream's own ViT init.
+        # torch.empty memory (NaN masks: every output NaN); random weights get upstream's own ViT init,
+        # which also draws every linear layer, norm and patch embedding again.
         from vggt_omega.models.layers.vision_transformer import init_weights_vit
 
         model.apply(init_weights_vit)

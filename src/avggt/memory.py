@@ -47,6 +47,7 @@ from .context import STATE
 
 if TYPE_CHECKING:
     from .kernels import KeyStream
+    from .selection import Selection
 
 MEMORY_MODES: dict[str, bool] = {"all": True, "heads": True, "chunked": True, "offload": True, "bf16": False}
 CHUNKED_MODES = ("chunked", "offload", "bf16")
@@ -280,7 +281,7 @@ def attention_qkv(
     pos: torch.Tensor | None,
     norm: nn.Module | None = None,
     dtype: torch.dtype | None = None,
-    selection: Any = None,
+    selection: Selection | None = None,
 ) -> tuple[torch.Tensor | KeyStream, ...]:
     """``state.adapter.attention_qkv`` of a patched attention on ``norm(x)`` (``x`` when
     ``norm`` is ``None``); in the chunked modes computed a chunk of ``chunk_tokens`` tokens
@@ -292,8 +293,8 @@ def attention_qkv(
     Given the subsampled attention's ``selection`` (kept indices, dropped mask), ``k`` comes
     back as a :class:`~avggt.kernels.KeyStream` instead, so the keys of every token are
     never held: each chunk's keys give up their kept rows, the dropped sums and the own-key
-    dots, then go. Where at least half the tokens are kept (few frames, whole first frame),
-    holding ``k`` is smaller, and it comes back as a tensor."""
+    dots, then go (k whole would hold those kept rows twice: the kernel gathers them). With
+    nothing dropped k comes back as a tensor: the kept keys are all of it."""
     cfg = state.config
     B, N = x.shape[:2]
     if not _chunking(state) or B * N <= cfg.chunk_tokens:
@@ -304,7 +305,7 @@ def attention_qkv(
 
     step = max(1, cfg.chunk_tokens // B)
     stream = None
-    if selection is not None and 2 * selection.kept.numel() < N:  # else the kept keys / values outweigh k
+    if selection is not None and selection.num_dropped > 0:
         stream = KeyStream(selection.kept.numel(), selection.dropped, sums=cfg.mean, own=cfg.diagonal)
         kept_in_chunks = selection.kept_in_chunks(step)
     out = None

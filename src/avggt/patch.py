@@ -116,6 +116,10 @@ class _PatchedAttention:
         _check_tokens(self, x, call.layout)
         return call, pos
 
+    def _avggt_streamed_split(self, call: _Call) -> Selection | None:
+        """The split by which q / k / v computed in pieces hand k over as a stream; none: k whole."""
+        return None
+
     def _avggt_project(self, out: torch.Tensor) -> torch.Tensor:
         B, H, rows, D = out.shape
         return self.proj_drop(self.proj(out.transpose(1, 2).reshape(B, rows, H * D)))
@@ -132,7 +136,7 @@ class _PatchedAttention:
         projection and residual add a chunk of queries at a time, written into ``out``
         where it is given and of the result's dtype (and returned)."""
         call, pos = self._avggt_begin(x, args, kwargs)
-        q, k, v = memory_qkv(call.state, self, x, pos, norm=norm, dtype=self._avggt_dtype(x), selection=self._avggt_streams(call))
+        q, k, v = memory_qkv(call.state, self, x, pos, norm=norm, dtype=self._avggt_dtype(x), selection=self._avggt_streamed_split(call))
         h = None
         for rows, piece in self._avggt_pieces(call, q, k, v, memory_query_rows(call.state, x.shape[1], x.shape[0])):
             piece = x[:, rows] + layer_scale(self._avggt_project(piece))
@@ -156,9 +160,10 @@ class _SubsampledAttention(_PatchedAttention):
     def _avggt_dtype(self, x: torch.Tensor) -> torch.dtype | None:
         return attention_dtype(x.device)  # the kernel casts to it: storing q / k / v in it saves the copies
 
-    def _avggt_streams(self, call: _Call) -> Selection | None:
-        """The split whose keys q / k / v computed in pieces come as a stream (the keys of
-        every token never held); none for a data-dependent rule, which rearranges the tokens."""
+    def _avggt_streamed_split(self, call: _Call) -> Selection | None:
+        """The kept / dropped split by which q / k / v computed in pieces hand k over as a
+        stream (the keys of every token never held); none for a data-dependent rule, which
+        rearranges the tokens first."""
         return None if is_data_rule(call.state.config.selection) else call.selection
 
     def _avggt_pieces(self, call: _Call, q, k, v, chunk: int):
@@ -180,9 +185,6 @@ class _MeanAttention(_PatchedAttention):
     _avggt_label = "mean attention (G2M)"
 
     def _avggt_dtype(self, x: torch.Tensor) -> None:
-        return None
-
-    def _avggt_streams(self, call: _Call) -> None:
         return None
 
     def _avggt_pieces(self, call: _Call, q, k, v, chunk: int):

@@ -79,6 +79,8 @@ class Selection:
         """For consecutive chunks of ``size`` tokens, the kept indices each holds, counted
         from its first token: a constant of the layout, as ``kept`` is, so a caller that
         gathers them a chunk at a time reads no count from the device."""
+        if not self.split:
+            raise ValueError("this Selection was not made by select_tokens, so the layout its chunks come from is unknown")
         layout, *rest, device = self.split
         return _kept_in_chunks(layout, *rest, size, device=device)
 
@@ -96,6 +98,7 @@ def register_selection(name: str) -> Callable[[SelectionRule], SelectionRule]:
     def add(rule: SelectionRule) -> SelectionRule:
         if name in _RULES:
             _split.cache_clear()
+            _kept_in_chunks.cache_clear()
         _RULES[name] = rule
         return rule
 
@@ -214,7 +217,9 @@ def _split(layout: Layout, strides, whole_frames, rule, seed) -> tuple[torch.Ten
 @layout_constant
 def _kept_in_chunks(layout: Layout, strides, whole_frames, rule, seed, size: int) -> tuple[torch.Tensor, ...]:
     kept, _ = _split(layout, strides, whole_frames, rule, seed)
-    return tuple(kept[(kept >= start) & (kept < start + size)] - start for start in range(0, layout.num_tokens, size))
+    starts = range(0, layout.num_tokens, size)
+    bounds = torch.searchsorted(kept, torch.tensor([*starts, layout.num_tokens])).tolist()
+    return tuple(kept[a:b] - start for start, a, b in zip(starts, bounds, bounds[1:]))
 
 
 @layout_constant

@@ -17,7 +17,7 @@ from ..config import BACKENDS, MEAN_WEIGHTS
 from .lse import BackendUnavailable, flash_attn_support, flash_attn_with_lse, sdpa_support, sdpa_with_lse
 from .merged import merged_attention
 from .reference import reference_attention
-from .terms import KeySet, KeyStream, local_keys, rowwise_dot
+from .terms import KeySet, KeyStream, local_keys, own_key_dots, rowwise_dot
 
 __all__ = [
     "BackendUnavailable", "KeySet", "KeyStream", "attention_dtype", "available_backends", "resolve_backend",
@@ -64,12 +64,14 @@ def _check_inputs(q: torch.Tensor, k: torch.Tensor | KeyStream, v: torch.Tensor,
     keys = k.key_set().keys if streamed else k
     if q.ndim != 4 or v.shape != q.shape or (not streamed and k.shape != q.shape):
         raise ValueError(
-            f"q, k, v must share one shape [B, heads, T, head_dim]; got {tuple(q.shape)}, {tuple(keys.shape)}, {tuple(v.shape)}"
+            f"q, k, v must share one shape [B, heads, T, head_dim]; got {tuple(q.shape)}, "
+            f"{'a KeyStream of kept keys ' if streamed else ''}{tuple(keys.shape)}, {tuple(v.shape)}"
         )
     if streamed and (keys.shape[:2] != q.shape[:2] or keys.shape[-1] != q.shape[-1] or k.dropped.shape != dropped.shape):
         raise ValueError(f"k is a KeyStream of kept keys {tuple(keys.shape)} and {k.dropped.numel()} tokens, but q is {tuple(q.shape)}")
     if not q.is_floating_point() or keys.dtype != q.dtype or v.dtype != q.dtype:
-        raise ValueError(f"q, k, v must share one floating dtype; got {q.dtype}, {keys.dtype}, {v.dtype}")
+        also = " (a KeyStream is built in the dtype q / v are cast to: the autocast dtype under autocast)" if streamed else ""
+        raise ValueError(f"q, k, v must share one floating dtype; got {q.dtype}, {keys.dtype}, {v.dtype}{also}")
     for name, t in (("k", keys), ("v", v), ("kept", kept), ("dropped", dropped)):
         if t.device != q.device:
             raise ValueError(f"{name} is on {t.device} but q is on {q.device}; move them to one device")
@@ -118,8 +120,10 @@ def _prepared(q, k, v, kept, dropped, diagonal, mean, mean_weight, scale, backen
         if keys.num_dropped == 0 and name != "reference":
             return F.scaled_dot_product_attention(q_r, keys.keys, keys.values, scale=scale)
         own = None
-        if diagonal and keys.num_dropped > 0:
-            own = k.own_dots[:, :, rows] if streamed else rowwise_dot(q_r, k[:, :, rows])
+        if diagonal and keys.num_dropped > 0 and streamed:
+            own = k.own_dots[:, :, rows]
+        elif diagonal and keys.num_dropped > 0:  # the oracle's products exact; the fused path's in the input dtype
+            own = (own_key_dots if name == "reference" else rowwise_dot)(q_r, k[:, :, rows])
         if name == "reference":
             return reference_attention(q_r, v_r, own, dropped_r, keys, **options)
         return merged_attention(q_r, v_r, own, dropped_r, keys, attend=_ATTEND[name], **options)

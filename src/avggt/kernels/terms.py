@@ -51,51 +51,70 @@ class KeyStream:
     holds them all (the memory modes compute q / k / v a chunk of tokens at a time): as each
     chunk comes (:meth:`add`), its kept keys and values are gathered into the
     :class:`KeySet`, its dropped ones added to the sums, and each token's dot product with
-    its own key kept ``[B, H, T]`` (the diagonal column's only use of the keys). The same
-    terms as :func:`local_keys`, the sums added in another order."""
+    its own key kept ``[B, H, T]`` (:func:`own_key_dots`; the diagonal column's only use of
+    the keys). The same terms as :func:`local_keys`, the sums added in another order."""
 
     def __init__(self, num_kept: int, dropped: torch.Tensor, *, sums: bool, own: bool) -> None:
         self.num_kept, self.dropped, self.sums, self.own = num_kept, dropped, sums, own
         self.keys: KeySet | None = None
         self.own_dots: torch.Tensor | None = None
-        self.filled = 0
+        self.filled = self.covered = 0  # kept keys gathered, tokens taken in
 
     def add(self, rows: slice, kept: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> None:
-        """Take in the q / k / v ``[B, H, len(rows), D]`` of the tokens ``rows``, of which
-        ``kept`` (indices counted from ``rows.start``) are kept; chunks in order."""
+        """Take in the q / k / v ``[B, H, len(rows), D]`` of the tokens ``rows``, the next
+        ones in order, of which ``kept`` (indices counted from ``rows.start``) are kept."""
+        start, stop, _ = rows.indices(self.dropped.numel())
+        if start != self.covered or stop != start + k.shape[2] or self.filled + kept.numel() > self.num_kept:
+            raise ValueError(
+                f"KeyStream.add takes the tokens in order: it has taken {self.covered} of {self.dropped.numel()} "
+                f"and {self.filled} of {self.num_kept} kept keys, and was given tokens {start}:{stop} "
+                f"({k.shape[2]} keys) with {kept.numel()} kept"
+            )
         if self.keys is None:
             B, H, _, D = k.shape
             acc = accumulation_dtype(k.dtype)
-            self.keys = KeySet(k.new_empty((B, H, self.num_kept, D)), v.new_empty((B, H, self.num_kept, D)), self.dropped.numel() - self.num_kept)
+            kept_shape = (B, H, self.num_kept, D)
+            self.keys = KeySet(k.new_empty(kept_shape), v.new_empty(kept_shape), self.dropped.numel() - self.num_kept)
             if self.sums:
                 self.keys.k_sum, self.keys.v_sum = (k.new_zeros((B, H, D), dtype=acc) for _ in range(2))
             if self.own:
                 self.own_dots = k.new_empty((B, H, self.dropped.numel()), dtype=acc)
         here = slice(self.filled, self.filled + kept.numel())
         self.keys.keys[:, :, here], self.keys.values[:, :, here] = k.index_select(2, kept), v.index_select(2, kept)
-        self.filled = here.stop
+        self.filled, self.covered = here.stop, stop
         if self.sums and self.keys.num_dropped:
             weights = self.dropped[rows].to(k.dtype)
             self.keys.k_sum += torch.matmul(weights, k)
             self.keys.v_sum += torch.matmul(weights, v)
         if self.own:
-            self.own_dots[:, :, rows] = rowwise_dot(q, k)
+            self.own_dots[:, :, rows] = own_key_dots(q, k)
 
     def key_set(self) -> KeySet:
-        """The key set, once every kept key has been taken in."""
-        if self.keys is None or self.filled != self.num_kept:
-            raise ValueError(f"k is a KeyStream that has taken in {self.filled} of its {self.num_kept} kept keys")
+        """The key set, once every token has been taken in."""
+        if self.keys is None or self.covered != self.dropped.numel() or self.filled != self.num_kept:
+            raise ValueError(
+                f"k is a KeyStream that has taken in {self.covered} of its {self.dropped.numel()} tokens "
+                f"and {self.filled} of its {self.num_kept} kept keys"
+            )
         return self.keys
 
 
 def rowwise_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``sum(a * b, -1)`` in :func:`accumulation_dtype`: einsum (a batched GEMV, about 3x
-    faster) where that is the input dtype, else products summed in float32 so half-precision
-    logits are not rounded."""
+    faster) where that is the input dtype, else the products, in the input dtype, summed in
+    float32 (no float32 copies of ``a`` and ``b``: the fused backend's whole-sequence path)."""
     acc = accumulation_dtype(a.dtype)
     if a.dtype == acc:
         return torch.einsum("...d,...d->...", a, b)
     return (a * b).sum(-1, dtype=acc)
+
+
+def own_key_dots(q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    """``[B, H, T]`` each query's dot product with its own key, the products and their sum in
+    :func:`accumulation_dtype` (exact products for half-precision inputs, as the reference
+    backend's logits are)."""
+    acc = accumulation_dtype(q.dtype)
+    return rowwise_dot(q.to(acc), k.to(acc))
 
 
 def diagonal_logits(own_dots: torch.Tensor, dropped: torch.Tensor, scale: float) -> torch.Tensor:
