@@ -67,6 +67,22 @@ def test_patched_model_compiles_to_one_graph_where_the_original_breaks_at_rope(f
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("memory", ["chunked", "bf16"])
+def test_chunked_memory_modes_compile_to_one_graph_with_keys_streamed(memory):
+    """The chunked modes read nothing from the device either: a VGGT aggregator with q / k / v
+    in token chunks and its keys as a stream (sigma 9 over 6 frames) is one graph, and the
+    compiled trunk equals eager."""
+    model = small("vggt")
+    avggt.patch_model(model, sigma=9, t_early=1, memory=memory, chunk_tokens=80, chunk_frames=2)
+    images = random_images(1, 6, *SIZE)
+    assert graphs_and_breaks(model, images) == (1, 0)
+    torch._dynamo.reset()
+    compiled = torch.compile(model, backend="eager", fullgraph=True, dynamic=False)
+    with torch.no_grad():
+        torch.testing.assert_close(trunk(compiled(images)), trunk(model(images)), rtol=0, atol=0)
+
+
+@pytest.mark.slow
 def test_patched_pi3_breaks_no_more_than_the_original_in_its_head_decoders():
     """pi3's point / confidence / camera decoders call the same RoPE outside ``decode``, where
     it runs as upstream's: there the patched model breaks as often as the original, not more."""
