@@ -10,7 +10,7 @@ One name per mode, the same in :func:`avggt.patch_model` (``memory=``), the conf
 - ``"chunked"``: ``"heads"``, plus the per-token work of every trunk block (frame layout:
   the whole block a chunk of frames at a time; global layout: the MLP half a chunk of
   tokens at a time, added in place, and a patched attention's q / k / v, of k only what
-  the kernel reads where most keys are dropped: :func:`attention_qkv`), each block
+  the kernel reads where any key is dropped: :func:`attention_qkv`), each block
   writing over its input where the trunk's loop runs here (:mod:`avggt.trunk`), and the
   per-frame modules (VGGT's patch embedding and DPT heads, pi3's encoder, and pi3's forward
   after the trunk: its point / confidence / camera decoders and heads) a chunk of frames at

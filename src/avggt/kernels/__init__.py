@@ -120,10 +120,8 @@ def _prepared(q, k, v, kept, dropped, diagonal, mean, mean_weight, scale, backen
         if keys.num_dropped == 0 and name != "reference":
             return F.scaled_dot_product_attention(q_r, keys.keys, keys.values, scale=scale)
         own = None
-        if diagonal and keys.num_dropped > 0 and streamed:
-            own = k.own_dots[:, :, rows]
-        elif diagonal and keys.num_dropped > 0:  # the oracle's products exact; the fused path's in the input dtype
-            own = (own_key_dots if name == "reference" else rowwise_dot)(q_r, k[:, :, rows])
+        if diagonal and keys.num_dropped > 0:  # the oracle's products exact; the fused path's in the input dtype
+            own = k.own_dots[:, :, rows] if streamed else (own_key_dots if name == "reference" else rowwise_dot)(q_r, k[:, :, rows])
         if name == "reference":
             return reference_attention(q_r, v_r, own, dropped_r, keys, **options)
         return merged_attention(q_r, v_r, own, dropped_r, keys, attend=_ATTEND[name], **options)
