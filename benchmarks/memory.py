@@ -154,7 +154,7 @@ def main(argv=None) -> None:
     p.add_argument("--chunk-frames", type=int, default=8)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--smoke", action="store_true", help="tiny sizes: VGGT, the original maths, 'all' and 'chunked', two frame counts, one repeat")
+    p.add_argument("--smoke", action="store_true", help="tiny sizes: VGGT, the original maths, 'all' and 'chunked', two frame counts, one repeat, one thread")
     p.add_argument("--out", default="benchmarks/results")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -162,6 +162,7 @@ def main(argv=None) -> None:
         return worker(json.loads(args.worker))
     if args.smoke:
         args.frames, args.time_frames, args.height, args.width_px, args.width, args.heads, args.repeats = [2, 3], 2, 28, 42, 32, 2, 1
+        args.threads = 1
         args.chunk_tokens, args.chunk_frames = 16, 2
         args.families, args.settings, args.modes = ["vggt"], ["original"], ["all", "chunked"]
     rows = measure(args)

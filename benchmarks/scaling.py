@@ -157,7 +157,7 @@ def model_rows(args) -> list[dict]:
             global_layers = len(blocks) - per_frame  # the layers that gather keys and values
             dim = blocks[0].attn.qkv.in_features
             for frames in args.model_frames:
-                flops, _ = forward_cost(model, fake, frames, width, height, "bf16")
+                flops, peak = forward_cost(model, fake, frames, width, height, "bf16")
                 grid = (height // 14, width // 14)
                 layout = avggt.Layout(1, frames, grid, 5)
                 kept = layout.num_tokens if cfg is None else avggt.select_tokens(
@@ -165,7 +165,7 @@ def model_rows(args) -> list[dict]:
                 base = None
                 for gpus in args.gpus:
                     local = -(-frames // gpus)
-                    _, activations = forward_cost(model, fake, local, width, height, "bf16")
+                    activations = peak if local == frames else forward_cost(model, fake, local, width, height, "bf16", flops=False)[1]
                     gathered = kept * 2 * dim * 2  # the layer's keys and values of the whole sequence, bf16
                     comm = 0.0 if gpus == 1 else global_layers * (gathered * (gpus - 1) / gpus / bandwidth + 2 * LATENCY_S)
                     compute = flops / gpus / tflops

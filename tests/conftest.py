@@ -1,5 +1,7 @@
-"""Suite-wide settings: under pytest-xdist each worker computes on one thread, so the
-workers share the machine's cores instead of oversubscribing them."""
+"""Suite-wide settings: under pytest-xdist each worker computes on one thread, and so do
+the processes it starts (benchmarks, the CLI, distributed ranks), so the workers share the
+machine's cores instead of oversubscribing them (OpenMP threads that spin on a busy core
+slow everything beside them)."""
 
 import os
 
@@ -7,3 +9,4 @@ import torch
 
 if os.environ.get("PYTEST_XDIST_WORKER"):
     torch.set_num_threads(1)
+    os.environ["OMP_NUM_THREADS"] = "1"

@@ -16,6 +16,10 @@ VARIANTS = [
     dict(selection="random"), dict(selection="norm_high"), dict(selection="norm_low"),
     dict(selection="cell_mean"), dict(sigma=1, t_early=0), dict(t_end=1, mean_weight="count"),
 ]
+# The kernels' options are the same code for every family: VGGT compiles each, the others a
+# variant of each path through their patched layers (layout, data-dependent selection, no-op).
+FAMILY_VARIANTS = {"vggt": VARIANTS, "pi3": VARIANTS[:1] + [dict(early="mean", selection="norm_high"), dict(sigma=1, t_early=0)]}
+FAMILY_VARIANTS["pi3x"] = FAMILY_VARIANTS["pi3"]
 
 
 def small(family, seed=0, depth="small"):
@@ -61,7 +65,7 @@ def test_patched_model_compiles_to_one_graph_where_the_original_breaks_at_rope(f
     images = random_images(1, 3, *SIZE)
     original = explain(model, images)
     assert original.graph_break_count > 0 and 0 < rope_breaks(original) == len(original.break_reasons)
-    for variant in VARIANTS:
+    for variant in FAMILY_VARIANTS[family]:
         avggt.patch_model(model, **{"t_early": 1, **variant})
         assert graphs_and_breaks(model, images) == (1, 0), variant
 

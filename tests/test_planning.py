@@ -163,9 +163,9 @@ MEASURE = textwrap.dedent("""
     model = build(family, embed_dim=128, num_heads=4, **({"head_depth": 1} if family == "pi3" else {})).requires_grad_(False)
     avggt.patch_model(model, **(dict(sigma=sigma) if sigma else dict(sigma=1, t_early=0)), memory=memory)
     with torch.no_grad():
-        model(torch.rand(1, 2, 3, 224, 224))  # warm-up: kernels and allocator pools
+        model(torch.rand(1, 2, 3, 168, 168))  # warm-up: kernels and allocator pools
         before = peak_rss_bytes()
-        out = model(torch.rand(1, frames, 3, 224, 224))
+        out = model(torch.rand(1, frames, 3, 168, 168))
         after = peak_rss_bytes()
     print(json.dumps(after - before))
 """)
@@ -190,7 +190,7 @@ def test_planned_memory_of_each_mode_predicts_a_real_cpu_forward(family, sigma, 
     fake = FakeTensorMode()
     model = build_fake(lambda: build(family, embed_dim=128, num_heads=4, **({"head_depth": 1} if family == "pi3" else {})), fake)
     avggt.patch_model(model, **(dict(sigma=sigma) if sigma else dict(sigma=1, t_early=0)), memory=memory)
-    _, predicted = forward_cost(model, fake, 32, 224, 224, device="cpu")
+    _, predicted = forward_cost(model, fake, 32, 168, 168, device="cpu")
     assert measured > 50e6
     assert abs(predicted - measured) / measured < 0.10, (predicted, measured)
 
