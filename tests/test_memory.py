@@ -1,5 +1,6 @@
 """Memory modes: every mode equals the plain path (the exact ones to float rounding, bf16 to
-its stated bound), bad values are refused by name, and the chunked modes measurably hold less."""
+its stated bound), bad values are refused by name, the chunked modes measurably hold less,
+and in them the images stay in host memory, moved to the device a chunk of frames at a time."""
 
 from __future__ import annotations
 
@@ -7,8 +8,12 @@ import pytest
 import torch
 
 import avggt
+from torch.utils._python_dispatch import TorchDispatchMode
+
 from avggt.bench import PeakMemory
-from avggt.memory import MEMORY_MODES
+from avggt.inference import predict
+from avggt.memory import MEMORY_MODES, takes_host_images
+from avggt.planning import PositionBound
 from avggt.testing import build, make_sensitive, random_images
 
 EXACT = [m for m, exact in MEMORY_MODES.items() if exact]
@@ -184,8 +189,6 @@ def test_chunked_blocks_fall_back_to_the_plain_forward_with_gradients():
 
 
 def test_predict_runs_one_call_in_a_memory_mode_and_puts_the_model_back():
-    from avggt.inference import predict
-
     model = model_of("vggt", torch.float32)
     images = random_images(1, 3, 42, 70, seed=5)[0]
     ref = predict(model, "vggt", images)
@@ -236,3 +239,39 @@ def test_pi3s_trunk_frees_only_the_encoder_output_its_own_forward_handed_over(mo
     with torch.no_grad():
         model.decode(hidden, 3, 42, 70)
     assert left[1] == hidden.numel() and torch.equal(hidden, before)
+
+
+class _ImageCopies(TorchDispatchMode):
+    """The frame counts of the copies of ``[..., 3, H, W]`` images from the CPU to another device."""
+
+    def __init__(self, height: int, width: int) -> None:
+        super().__init__()
+        self.shape, self.frames = (3, height, width), []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        if func is torch.ops.aten._to_copy.default and args[0].device.type == "cpu" != out.device.type and args[0].shape[-3:] == self.shape:
+            self.frames.append(args[0].numel() // args[0].shape[-3:].numel())
+        return out
+
+
+@pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x"])
+def test_images_in_host_memory_reach_the_device_a_chunk_of_frames_at_a_time(family):
+    """A model on another device ("meta", which refuses CPU operands as CUDA does), the images
+    in host memory: in the chunked modes of VGGT and pi3 predict leaves them there and the
+    model moves each chunk of frames as it reads it, so they are never whole on the device;
+    "heads", and Pi3X (whose forward, upstream's, normalises all frames at once), get them
+    moved whole first. Any operation mixing the two devices would raise."""
+    torch.manual_seed(0)
+    model = build(family, **({} if family == "vggt" else dict(head_depth=1))).requires_grad_(False).to("meta")
+    images = random_images(1, 5, 42, 70)[0]
+    for memory, chunked in (("chunked", family != "pi3x"), ("offload", family != "pi3x"), ("heads", False)):
+        try:
+            avggt.patch_model(model, sigma=4, memory=memory, chunk_frames=2)
+        except ValueError:  # Pi3X has no "offload"
+            continue
+        assert takes_host_images(model) == chunked, memory
+        with PositionBound(70), _ImageCopies(42, 70) as copies:
+            out = predict(model, family, images)
+        assert copies.frames == ([2, 2, 1] if chunked else [5]), memory
+        assert out["points"].shape == (5, 42, 70, 3) and out["points"].device.type == "meta"

@@ -292,24 +292,25 @@ def test_plan_command_prints_the_tables(capsys):
 
 def test_pi3s_chunked_modes_hold_the_residual_stream_once_and_its_heads_a_chunk_at_a_time():
     """What pi3 holds a frame while each part runs (bf16 under CUDA rules, fake tensors at
-    the released width): a middle global block the images, the residual stream (written
-    over, not copied, and the encoder output freed once the trunk has read it), q and v,
-    and the kept keys / values (the keys of every token are never held: a stream);
-    the last block the two kept halves instead of the stream ("offload": the stream, the
-    halves on the host); outside the blocks the images and either the encoder output and
-    the tokens upstream's decode builds from it, or after the trunk the head input and the
-    outputs, the decoders and heads running a frame at a time. Each term is a fifth or more
-    of its total, so one term too many fails; 3% covers the positions and the fixed chunks."""
+    the released width): a middle global block the residual stream (written over, not
+    copied, and the encoder output freed once the trunk has read it), q and v, and the kept
+    keys / values (the keys of every token are never held: a stream); the last block the
+    two kept halves instead of the stream ("offload": the stream, the halves on the host);
+    outside the blocks either the encoder output and the tokens upstream's decode builds
+    from it, or after the trunk the head input and the outputs, the decoders and heads
+    running a frame at a time. The images stay on the host, each chunk moved to the device
+    as the encoder reads it. Each term is a fifth or more of its total, so one term too
+    many (the images on the device, say) fails; 3% covers the positions and the fixed chunks."""
     fake = FakeTensorMode()
     C, H, W = 1024, 392, 518
     model = build_fake(lambda: build("pi3", embed_dim=C, num_heads=16, dec_depth=6, head_depth=1), fake)
     P = 5 + (H // 14) * (W // 14)
     kept = 5 + -(-(H // 14) // 2) * -(-(W // 14) // 2)  # a frame after the first, sigma 4: strides 2 x 2
-    images, stream, outputs = 3 * H * W * 4, P * C * 4, H * W * (3 + 3 + 1) * 4
+    stream, outputs = P * C * 4, H * W * (3 + 3 + 1) * 4
     qkv = 2 * P * C * 2 + 2 * kept * C * 2  # q, v, kept k / v in bf16
     bounds = {
-        "chunked": {"decoder.3": images + stream + qkv, "decoder.5": images + 2 * stream + qkv, "": images + 2 * stream + outputs},
-        "offload": {"decoder.3": images + stream + qkv, "decoder.5": images + stream + qkv, "": images + max(2 * stream, outputs)},
+        "chunked": {"decoder.3": stream + qkv, "decoder.5": 2 * stream + qkv, "": 2 * stream + outputs},
+        "offload": {"decoder.3": stream + qkv, "decoder.5": stream + qkv, "": max(2 * stream, outputs)},
     }
     for memory, bound in bounds.items():
         avggt.patch_model(model, sigma=4, t_early=1, memory=memory, chunk_frames=1, chunk_tokens=2048)

@@ -384,8 +384,7 @@ def _run_model(args: argparse.Namespace, parallel: bool, fam: Family, config: AV
         chosen = f" ({len(names)} of {available})" if len(names) < available else ""
         print(f"{len(names)} frame{'s' if len(names) != 1 else ''}{chosen} -> {images.shape[-1]}x{images.shape[-2]} pixels{processes}", file=sys.stderr)
     model, what, load_seconds = _load_model(args, fam, feedback)
-    images = images.to(args.device)
-    reference = None
+    reference = None  # predict moves the images to the device (in the chunked modes a chunk of frames at a time)
     if args.compare:
         feedback.step("the original model")
         start = time.perf_counter()

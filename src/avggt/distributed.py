@@ -27,6 +27,7 @@ from .adapters import detect
 from .context import STATE
 from .kernels import KeySet
 from .kernels.terms import accumulation_dtype
+from .memory import model_device
 from .patch import is_patched, patch_model, patched_model, unpatch_model
 from .selection import Layout
 
@@ -268,9 +269,10 @@ def run(
     world, rank = dist.get_world_size(group), dist.get_rank(group)
     if world == 1:
         return model(images, **model_kwargs)
-    sizes = _agree_on_sizes(images, group, world, rank, sharded)
+    device = model_device(model, images.device)  # the images may be in host memory (avggt.memory.takes_host_images)
+    sizes = _agree_on_sizes(images, group, world, rank, sharded, device)
     local = images if sharded else images[:, sum(sizes[:rank]) : sum(sizes[: rank + 1])]
-    shard = Shard(group, sizes, images.device, stats, entry=adapter.entry())
+    shard = Shard(group, sizes, device, stats, entry=adapter.entry())
     patched = is_patched(model)
     if not patched:
         patch_model(model, sigma=1, t_early=0)
@@ -286,11 +288,11 @@ def run(
             unpatch_model(model)
 
 
-def _agree_on_sizes(images: torch.Tensor, group: Any, world: int, rank: int, sharded: bool) -> list[int]:
+def _agree_on_sizes(images: torch.Tensor, group: Any, world: int, rank: int, sharded: bool, device: torch.device) -> list[int]:
     """Every process's shard size, after checking, on every process alike (so all raise the
     same error before any work), that the scenes agree and no shard is empty."""
     B, S, C, H, W = images.shape
-    mine = torch.tensor([B, S, C, H, W], dtype=torch.int64, device=images.device)
+    mine = torch.tensor([B, S, C, H, W], dtype=torch.int64, device=device)
     shapes = [torch.empty_like(mine) for _ in range(world)]
     dist.all_gather(shapes, mine, group=group)
     shapes = [tuple(s.tolist()) for s in shapes]

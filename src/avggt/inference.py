@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from .geometry import extrinsic_to_c2w, quaternion_to_matrix, vggt_pose_to_cameras
-from .memory import check_memory, memory_mode
+from .memory import check_memory, memory_mode, model_device, takes_host_images
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -26,15 +26,23 @@ def predict(
     ``frame_parallel`` the frames are split over the ``torch.distributed`` processes
     (:func:`avggt.distributed.run`) and the outputs come back on rank 0, ``None`` elsewhere.
     ``memory`` runs this call in that memory mode (:data:`avggt.memory.MEMORY_MODES`; an
-    unpatched model with its original maths), the model's own patch put back after it."""
+    unpatched model with its original maths), the model's own patch put back after it.
+
+    ``images`` may be in host memory while the model is on a GPU: they are moved to the
+    model's device, or, where the model reads them a chunk of frames at a time and moves
+    each chunk itself (:func:`avggt.memory.takes_host_images`: VGGT and pi3 in the chunked
+    modes), left where they are, so they never take device memory whole. Autocast runs
+    for the model's device."""
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {sorted(DTYPES)}; got {dtype!r}")
     if memory is not None:
         check_memory(memory)
-    device_type = images.device.type
-    amp = torch.autocast(device_type, dtype=DTYPES[dtype]) if dtype != "fp32" else contextlib.nullcontext()
+    device = model_device(model, images.device)
+    amp = torch.autocast(device.type, dtype=DTYPES[dtype]) if dtype != "fp32" else contextlib.nullcontext()
     mode = contextlib.nullcontext() if memory is None else memory_mode(model, memory)
     with amp, mode:
+        if not takes_host_images(model):
+            images = images.to(device)
         if frame_parallel:
             from .distributed import run
 

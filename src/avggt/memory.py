@@ -12,12 +12,15 @@ One name per mode, the same in :func:`avggt.patch_model` (``memory=``), the conf
   tokens at a time, added in place, and a patched attention's q / k / v, of k only what
   the kernel reads where any key is dropped: :func:`attention_qkv`), each block
   writing over its input where the trunk's loop runs here (:mod:`avggt.trunk`), and the
-  per-frame modules (VGGT's patch embedding and DPT heads, pi3's encoder, and pi3's forward
-  after the trunk: its point / confidence / camera decoders and heads) a chunk of frames at
-  a time. Exact: the same operations on the same rows; matrix products over fewer rows may
-  sum in another order, so outputs agree to float rounding (measured: 0 on the float64
-  stand-ins; 9.5e-7 / 3.0e-7 of the output scale on upstream VGGT / pi3 in float32, and
-  8.3e-7 for both with 6 frames, where a global layer takes its keys as a stream);
+  per-frame modules (VGGT's aggregator entry and DPT heads, pi3's encoder, and pi3's
+  forward after the trunk: its point / confidence / camera decoders and heads) a chunk of
+  frames at a time; where a model reads its images so (:func:`takes_host_images`),
+  :func:`avggt.inference.predict` leaves them in host memory and each chunk is moved to
+  the device as it is read. Exact: the same operations on the same rows; matrix products
+  over fewer rows may sum in another order, so outputs agree to float rounding (measured:
+  0 on the float64 stand-ins; 9.5e-7 / 3.0e-7 of the output scale on upstream VGGT / pi3
+  in float32, and 8.3e-7 for both with 6 frames, where a global layer takes its keys as a
+  stream);
 - ``"offload"``: ``"chunked"``, with what the heads read moved to (pinned) host memory as it
   is produced, on a side stream on CUDA, and streamed back a chunk of frames at a time
   (exact: copies only; on a CPU model the copies stay in the one memory);
@@ -117,6 +120,32 @@ def restore(t: torch.Tensor | None, like: nn.Module) -> torch.Tensor | None:
     return t.to(device=param.device, dtype=dtype, non_blocking=True)
 
 
+def model_device(model: nn.Module, default: torch.device | None = None) -> torch.device | None:
+    """The device of ``model``'s first parameter (or buffer); ``default`` without either."""
+    t = next(model.parameters(), None)
+    if t is None:
+        t = next(model.buffers(), None)
+    return default if t is None else t.device
+
+
+def frames_to_device(frames: torch.Tensor, like: nn.Module) -> torch.Tensor:
+    """A chunk of input frames on the device of the module ``like`` that reads them: a copy
+    where they are in host memory (asynchronous where that memory is pinned)."""
+    device = model_device(like, frames.device)
+    return frames.to(device, non_blocking=True)
+
+
+def takes_host_images(model: nn.Module) -> bool:
+    """Whether ``model``, as patched, reads its input images a chunk of frames at a time and
+    moves each chunk to its device itself, so that a caller may leave them in host memory:
+    in the chunked modes, where the family's :class:`MemoryPlan` reads them so and the patch
+    covers the whole model (its heads, too, are given the images)."""
+    state = next((s for m in model.modules() if (s := getattr(m, "_avggt_state", None)) is not None), None)
+    if state is None or state.adapter.model is not model:
+        return False
+    return memory_plan(state.adapter).frames_from_host(state.config.memory)
+
+
 # --- chunked pieces (class-swapped in, like the AVGGT layers) -------------------------------
 
 
@@ -134,7 +163,7 @@ def row_chunks(rows: int, size: int) -> Iterator[slice]:
         yield slice(start, min(start + size, rows))
 
 
-class _Pieces:
+class Pieces:
     """The outputs of a module run on pieces of its rows along ``dim``, written into one
     preallocated result as they come (tensor leaves with as many rows as the piece), so
     the pieces and the whole are never alive together; other leaves come from the first.
@@ -185,7 +214,7 @@ def run_in_row_chunks(fn, x: torch.Tensor, size: int, args: tuple = (), kwargs: 
     def part(value: Any, rows_: slice) -> Any:
         return value[rows_] if isinstance(value, torch.Tensor) and value.ndim and value.shape[0] == rows else value
 
-    out = _Pieces(rows, 0, into)
+    out = Pieces(rows, 0, into)
     for rows_ in row_chunks(rows, size):
         out.add(rows_, fn(x[rows_], *(part(a, rows_) for a in args), **{k: part(v, rows_) for k, v in kwargs.items()}))
     return out.result()
@@ -365,7 +394,7 @@ class FrameChunkedDenseHead:
             return super().forward(tokens_list, images, patch_start_idx, *args, **kwargs)
         size = kwargs.get("frames_chunk_size") or _config(self).chunk_frames
         frames = images.shape[1]
-        out = _Pieces(frames, 1)
+        out = Pieces(frames, 1)
         for rows in row_chunks(frames, size):
             part = [None if t is None else restore(t[:, rows], self) for t in tokens_list]
             out.add(rows, super().forward(part, images[:, rows], patch_start_idx, *args, **kwargs))
@@ -415,18 +444,27 @@ class MemoryPlan:
     def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
         raise NotImplementedError
 
+    def frames_from_host(self, memory: str) -> bool:
+        """Whether under ``memory`` the model reads its input images a chunk of frames at a
+        time, each moved to the device as it is read (:func:`frames_to_device`)."""
+        return False
+
 
 class VGGTMemory(MemoryPlan):
-    """VGGT: frame and global blocks, the patch embedding (DINOv2) per chunk of frames, the
-    DPT heads (``intermediate_layer_idx``) per chunk of frames, the camera head on the
-    specials of the last output."""
+    """VGGT: frame and global blocks, upstream's aggregator entry (normalisation, patch
+    embedding, special tokens) per chunk of frames, each moved to the device as it is read
+    (:meth:`avggt.adapters.vggt.VGGTAdapter.run_entry`), the DPT heads
+    (``intermediate_layer_idx``) per chunk of frames, the camera head on the specials of
+    the last output."""
 
     modes = tuple(MEMORY_MODES)
+
+    def frames_from_host(self, memory: str) -> bool:
+        return memory in CHUNKED_MODES
 
     def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
         agg = self.adapter.entry()
         swaps = [(b, ChunkedBlock) for b in [*agg.frame_blocks, *agg.global_blocks]]
-        swaps.append((agg.patch_embed, FrameChunked))
         trunk = {id(m) for m in agg.modules()}
         heads = [m for m in self.adapter.model.modules() if id(m) not in trunk and hasattr(m, "intermediate_layer_idx")]
         swaps += [(h, FrameChunkedDenseHead) for h in heads]
@@ -449,7 +487,8 @@ class Pi3FramesForward:
     """pi3's forward in the chunked modes. Upstream's runs each of its point / confidence /
     camera decoders on every frame before any head and holds all three outputs, widened to
     float32, at once: about twice the trunk output again. Here the encoder runs a chunk of
-    ``chunk_frames`` frames at a time (the images normalised a chunk at a time), then the
+    ``chunk_frames`` frames at a time (each chunk of images moved to the device and
+    normalised as it is read, so the images may stay in host memory), then the
     trunk, then, a chunk of frames at a time, the three decoders, the heads (with CUDA
     autocast off, in float32, as upstream's) and the world points, written into the
     outputs as they come: the same operations on the same rows."""
@@ -457,9 +496,9 @@ class Pi3FramesForward:
     def _avggt_encoded(self, frames: torch.Tensor) -> tuple[torch.Tensor, bool]:
         """The encoder's patch tokens, and whether they are this forward's own buffer (in
         pieces) rather than the encoder's output itself (one piece), which a hook may hold."""
-        encoded = _Pieces(frames.shape[0], 0)
+        encoded = Pieces(frames.shape[0], 0)
         for rows in row_chunks(frames.shape[0], _config(self).chunk_frames):
-            out = self.encoder((frames[rows] - self.image_mean) / self.image_std, is_training=True)
+            out = self.encoder((frames_to_device(frames[rows], self) - self.image_mean) / self.image_std, is_training=True)
             piece = out["x_norm_patchtokens"] if isinstance(out, dict) else out
             encoded.add(rows, piece)
         result = encoded.result()
@@ -467,7 +506,7 @@ class Pi3FramesForward:
 
     def _avggt_heads(self, hidden: torch.Tensor, pos: torch.Tensor, H: int, W: int) -> dict[str, torch.Tensor]:
         start, p = self.patch_start_idx, self.patch_size
-        out = _Pieces(hidden.shape[0], 0)
+        out = Pieces(hidden.shape[0], 0)
         for rows in row_chunks(hidden.shape[0], _config(self).chunk_frames):
             point, conf, camera = (d(hidden[rows], xpos=pos[rows])[:, start:] for d in (self.point_decoder, self.conf_decoder, self.camera_decoder))
             with torch.amp.autocast("cuda", enabled=False):
@@ -517,6 +556,9 @@ class Pi3Memory(MemoryPlan):
         if isinstance(camera := getattr(model, "camera_head", None), nn.Module):
             swaps.append((camera, FrameChunked))
         return swaps + self.forward_swaps()
+
+    def frames_from_host(self, memory: str) -> bool:
+        return memory in CHUNKED_MODES and bool(self.forward_swaps())
 
     def forward_swaps(self) -> list[tuple[nn.Module, type]]:
         """pi3's forward a chunk of frames at a time after the trunk (:class:`Pi3FramesForward`),

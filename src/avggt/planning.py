@@ -33,7 +33,7 @@ from .adapters import detect
 from .bench import PeakMemory
 from .config import sigma_to_strides
 from .inference import DTYPES, model_inputs
-from .memory import MEMORY_MODES, check_memory
+from .memory import MEMORY_MODES, check_memory, takes_host_images
 from .patch import patch_model, unpatch_model
 
 
@@ -285,32 +285,34 @@ class PositionBound(TorchFunctionMode):
 
 
 @contextlib.contextmanager
-def _offloaded_to_host(model: nn.Module, memory: PeakMemory) -> Iterator[None]:
-    """With ``memory="offload"`` a CUDA run keeps what the heads read in host memory and
-    brings each chunk back to the device. A trace on CPU tensors cannot tell host from
-    device, so here the stored copies are made outside the count and each chunk brought
-    back is a new, counted copy, as it is on the device."""
+def _host_memory(model: nn.Module, memory: PeakMemory) -> Iterator[None]:
+    """A CUDA run keeps some tensors in host memory and brings them to the device a chunk at
+    a time: the input images where the model moves them itself
+    (:func:`avggt.memory.takes_host_images`), and with ``memory="offload"`` what the heads
+    read. A trace on CPU tensors cannot tell host from device, so here the host copies are
+    made outside the count (the images by :func:`forward_cost`) and each chunk brought to
+    the device is a new, counted copy, as it is on the device."""
     from . import memory as modes
     from .patch import patch_config
 
     config = patch_config(model)
-    if config is None or config.memory != "offload":
-        yield
-        return
-    stored_like, restore = modes.stored_like, modes.restore
+    to_device, stored_like, restore = modes.frames_to_device, modes.stored_like, modes.restore
+    replaced = {}
+    if modes.takes_host_images(model):
+        replaced[to_device] = lambda t, like: to_device(t, like).clone()
+    if config is not None and config.memory == "offload":
+        def on_host(*args, **kwargs):
+            with memory.excluding():
+                return stored_like(*args, **kwargs)
 
-    def on_host(*args, **kwargs):
-        with memory.excluding():
-            return stored_like(*args, **kwargs)
-
-    def to_device(t, like):
-        return None if t is None else restore(t, like).clone()
-
+        replaced[stored_like] = on_host
+        replaced[restore] = lambda t, like: None if t is None else restore(t, like).clone()
     # every avggt module that imported them by name
+    by_id = {id(fn): new for fn, new in replaced.items()}
     swapped = [(m, name, fn) for m in list(sys.modules.values()) if getattr(m, "__name__", "").startswith("avggt")
-               for name, fn in (("stored_like", stored_like), ("restore", restore)) if getattr(m, name, None) is fn]
+               for name, fn in list(vars(m).items()) if id(fn) in by_id]
     for m, name, fn in swapped:
-        setattr(m, name, on_host if fn is stored_like else to_device)
+        setattr(m, name, by_id[id(fn)])
     try:
         yield
     finally:
@@ -359,8 +361,10 @@ def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int
                  device: str = "cuda", flops: bool = True, phases: dict[str, int] | None = None) -> tuple[int, int]:
     """FLOPs and peak bytes of one forward of ``model`` (built under ``fake``) on one scene of
     ``frames`` fake ``width x height`` images, under the autocast rules of ``device`` for
-    bf16 / fp16. The peak counts what is alive at once from the input images on: images,
-    activations, what the heads read and the outputs (weights are not counted here).
+    bf16 / fp16. The peak counts what is alive at once from the input images on: images
+    (on a CUDA target not where the model moves them to the device a chunk of frames at a
+    time, :func:`avggt.memory.takes_host_images`: then each chunk), activations, what the
+    heads read and the outputs (weights are not counted here).
     ``flops=False`` skips the FLOP counter (0 FLOPs; about a third faster). A ``phases``
     dict is filled with :class:`PhasePeaks`' peak of each module."""
     family = detect(model).family_of()
@@ -369,9 +373,11 @@ def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int
         warnings.filterwarnings("ignore", message=".*torch.cuda.amp.autocast.*deprecated.*", category=FutureWarning)
         counter = FlopCounterMode(display=False) if flops else contextlib.nullcontext()
         meter = PeakMemory() if phases is None else PhasePeaks(model)
+        on_host = device == "cuda" and takes_host_images(model)
         with torch.no_grad(), PositionBound(max(width, height)), counter, meter as memory:
-            args = model_inputs(family, torch.empty(frames, 3, height, width))
-            with autocast_rules(device, dtype), _offloaded_to_host(model, memory) if device == "cuda" else contextlib.nullcontext():
+            with memory.excluding() if on_host else contextlib.nullcontext():
+                args = model_inputs(family, torch.empty(frames, 3, height, width))
+            with autocast_rules(device, dtype), _host_memory(model, memory) if device == "cuda" else contextlib.nullcontext():
                 out = model(*args)
             del out, args
     if phases is not None:

@@ -27,24 +27,28 @@ class TrunkStart:
     takes the tokens and positions upstream built and stops upstream's entry there (a class
     swap rather than a hook, since ``torch.compile`` cannot trace registering a hook inside
     a forward); any other call (another patched model run from inside that call, a hook)
-    runs it as usual. ``_avggt_trunk_tokens`` may adjust the tokens first."""
+    runs it as usual. ``_avggt_trunk_tokens`` may adjust the tokens first (given the index,
+    in the call's frames, of the first frame upstream's entry was run on)."""
 
-    def _avggt_trunk_tokens(self, x: torch.Tensor) -> torch.Tensor:
+    def _avggt_trunk_tokens(self, x: torch.Tensor, first: int) -> torch.Tensor:
         return x
 
     def forward(self, x, *args, **kwargs):
         wanted = STATE.trunk_input
         if wanted is None or wanted[0] is not STATE.call or STATE.call.state is not self._avggt_state:
             return super().forward(x, *args, **kwargs)
-        wanted[1]["tokens"] = self._avggt_trunk_tokens(x)
+        wanted[1]["tokens"] = self._avggt_trunk_tokens(x, wanted[1]["first"])
         wanted[1]["pos"] = kwargs.get(self._avggt_state.adapter.pos_name, args[0] if args else None)
         raise _Captured
 
 
-def trunk_inputs(method: Callable[..., Any], args: tuple, kwargs: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor | None]:
+def trunk_inputs(
+    method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], first: int = 0
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The tokens and positions upstream's entry ``method`` gives its first trunk block
-    (a :class:`TrunkStart`), without running the blocks."""
-    captured: dict[str, Any] = {}
+    (a :class:`TrunkStart`), without running the blocks. ``first``: the index in the call's
+    frames of the first frame in ``args`` (upstream's entry run on a chunk of them)."""
+    captured: dict[str, Any] = {"first": first}
     previous, STATE.trunk_input = STATE.trunk_input, (STATE.call, captured)
     try:
         method(*args, **kwargs)

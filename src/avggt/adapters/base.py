@@ -13,6 +13,7 @@ from torch import nn
 from ..config import AVGGTConfig
 from ..context import STATE
 from ..kernels import KeySet
+from ..memory import model_device
 from ..selection import Layout
 
 
@@ -115,11 +116,12 @@ class FamilyAdapter:
 
     def call_layout(self, args: tuple, kwargs: dict[str, Any]) -> tuple[Layout, torch.device]:
         """The layout and device of one call of the entry method; by default one on images
-        ``[B, S, 3, H, W]``, its first argument."""
+        ``[B, S, 3, H, W]``, its first argument, on the entry's device (the images may be in
+        host memory: :func:`avggt.memory.takes_host_images`)."""
         images = args[0] if args else kwargs[self.images_name]
         if images.ndim != 5:
             raise ValueError(f"images must be [B, S, 3, H, W] at the {type(self.entry()).__name__}; got shape {tuple(images.shape)}")
-        return self.image_layout(images), images.device
+        return self.image_layout(images), model_device(self.entry(), images.device)
 
     def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
         """Further modules to class-swap (with these mixins) for ``config``, beyond the global layers."""
@@ -204,18 +206,19 @@ class SearchedEntryAdapter(FamilyAdapter):
 
 
 class FirstFrameSpecials:
-    """On the block where a family's frame-0 special tokens first take effect: on a shard
-    that does not hold the sequence's first frame, give the shard's first frame the special
-    tokens of the later frames (``adapter.later_frame_specials()``), as upstream gives them
-    to every frame but frame 0."""
+    """On the block where a family's frame-0 special tokens first take effect: where upstream
+    ran on frames that do not start at the sequence's first frame (a shard of the frames,
+    or a chunk of them, ``first`` frames into the call's), give the first of them the
+    special tokens of the later frames (``adapter.later_frame_specials()``), as upstream
+    gives them to every frame but frame 0."""
 
-    def _avggt_first_frame(self, x: torch.Tensor) -> torch.Tensor:
+    def _avggt_first_frame(self, x: torch.Tensor, first: int = 0) -> torch.Tensor:
         call = STATE.call
-        if call is None or call.layout.frame_offset == 0:
+        if call is None or call.layout.frame_offset + first == 0:
             return x
         layout = call.layout
-        B, S, P = layout.batch, layout.frames, layout.tokens_per_frame
-        frames = x.reshape(B, S, P, x.shape[-1])
+        B, P = layout.batch, layout.tokens_per_frame
+        frames = x.reshape(B, -1, P, x.shape[-1])
         later = call.state.adapter.later_frame_specials().to(x.dtype)
         first = torch.cat([later.expand(B, -1, -1)[:, None], frames[:, :1, later.shape[1] :]], dim=2)
         return torch.cat([first, frames[:, 1:]], dim=1).reshape(x.shape)

@@ -9,7 +9,7 @@ from torch import nn
 
 from ..config import AVGGTConfig
 from ..context import STATE
-from ..memory import stored_done
+from ..memory import CHUNKED_MODES, Pieces, frames_to_device, row_chunks, stored_done
 from ..trunk import TrunkRun, TrunkStart, trunk_inputs
 from .base import FamilyAdapter, FirstFrameSpecials
 from .rope import VGGT_ROPE, rope_swaps
@@ -19,11 +19,11 @@ DPT_LAYERS = (4, 11, 17, 23)
 
 class _TrunkStart(TrunkStart, FirstFrameSpecials):
     """The first trunk block: it hands a trimmed forward the tokens upstream built
-    (:class:`avggt.trunk.TrunkStart`); on a shard, with the first frame's special tokens as
-    :class:`FirstFrameSpecials` makes them."""
+    (:class:`avggt.trunk.TrunkStart`); on a shard or a chunk of the frames, with the first
+    frame's special tokens as :class:`FirstFrameSpecials` makes them."""
 
-    def _avggt_trunk_tokens(self, x: torch.Tensor) -> torch.Tensor:
-        return self._avggt_first_frame(x)
+    def _avggt_trunk_tokens(self, x: torch.Tensor, first: int) -> torch.Tensor:
+        return self._avggt_first_frame(x, first)
 
 
 class _GatheredCameraHead:
@@ -112,16 +112,36 @@ class VGGTAdapter(FamilyAdapter):
         entry = self.entry()
         if config.memory == "all" or entry.training:
             return method(*args, **kwargs)
-        return self._trimmed_forward(method, args, kwargs, self.head_layers(), config.memory)
+        return self._trimmed_forward(method, args, kwargs, self.head_layers(), config)
 
-    def _trimmed_forward(self, method, args, kwargs, keep: set[int], memory: str) -> tuple[list[torch.Tensor | None], int]:
+    def _inputs_in_chunks(self, method, images: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The trunk's tokens and positions from upstream's entry run on ``size`` frames at a
+        time, each chunk moved to the device as it is read, so the images may stay in host
+        memory and only a chunk's normalised copy and patch embedding exist at once. Exact:
+        the entry works on each frame alone but for frame 0's special tokens, which
+        :class:`_TrunkStart` puts right on a chunk that does not start at frame 0."""
+        B, S = images.shape[:2]
+        pieces = Pieces(S, 1)
+        for rows in row_chunks(S, size):
+            tokens, pos = trunk_inputs(method, (frames_to_device(images[:, rows], self.entry()),), {}, first=rows.start)
+            n = rows.stop - rows.start
+            pieces.add(rows, [t if t is None else t.reshape(B, n, -1, t.shape[-1]) for t in (tokens, pos)])
+        tokens, pos = pieces.result()
+        return tokens.reshape(B * S, -1, tokens.shape[-1]), None if pos is None else pos.reshape(B * S, -1, pos.shape[-1])
+
+    def _trimmed_forward(self, method, args, kwargs, keep: set[int], config: AVGGTConfig) -> tuple[list[torch.Tensor | None], int]:
         """Upstream's aggregator, keeping only the outputs in ``keep`` (``None`` elsewhere),
-        each ``[frame | global]`` written where the ``memory`` mode keeps it as its halves are
+        each ``[frame | global]`` written where the memory mode keeps it as its halves are
         made (:class:`avggt.trunk.TrunkRun`). Upstream's own forward builds the tokens and
-        positions (:func:`avggt.trunk.trunk_inputs`); the block loop runs here."""
+        positions (:func:`avggt.trunk.trunk_inputs`; in the chunked modes a chunk of frames
+        at a time); the block loop runs here."""
         agg = self.entry()
-        tokens, pos = trunk_inputs(method, args, kwargs)
+        memory = config.memory
         images = args[0] if args else kwargs["images"]
+        if memory in CHUNKED_MODES:
+            tokens, pos = self._inputs_in_chunks(method, images, config.chunk_frames)
+        else:
+            tokens, pos = trunk_inputs(method, args, kwargs)
         B, S = images.shape[:2]
         C = tokens.shape[-1]
         P = tokens.numel() // (B * S * C)  # the first block may be a global one: [B, S*P, C]

@@ -226,7 +226,8 @@ class DenseHead(nn.Module):
 
 class VGGT(nn.Module):
     """``aggregator`` plus camera, depth and point heads; ``forward([S|B,S, 3, H, W])`` -> dict.
-    The heads run outside autocast (float32), as upstream's. ``head_features`` /
+    The heads run with CUDA autocast off (float32 on a GPU), as upstream's (which leaves
+    CPU autocast on). ``head_features`` /
     ``head_channels`` size the DPT heads, ``camera_depth`` / ``camera_heads`` the camera
     head's trunk (released: 256, (256, 512, 1024, 1024), 4, 16; the DPT's last hidden width
     is 32 there, ``head_hidden``)."""
@@ -248,7 +249,7 @@ class VGGT(nn.Module):
         if images.ndim == 4:
             images = images.unsqueeze(0)
         tokens_list, patch_start_idx = self.aggregator(images)
-        with torch.autocast(images.device.type, enabled=False):
+        with torch.amp.autocast("cuda", enabled=False):
             pose_enc_list = self.camera_head(tokens_list)
             depth, depth_conf = self.depth_head(tokens_list, images=images, patch_start_idx=patch_start_idx)
             points, points_conf = self.point_head(tokens_list, images=images, patch_start_idx=patch_start_idx)
