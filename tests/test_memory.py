@@ -275,3 +275,23 @@ def test_images_in_host_memory_reach_the_device_a_chunk_of_frames_at_a_time(fami
             out = predict(model, family, images)
         assert copies.frames == ([2, 2, 1] if chunked else [5]), memory
         assert out["points"].shape == (5, 42, 70, 3) and out["points"].device.type == "meta"
+
+
+def test_vggt_dense_heads_take_chunk_frames_frames_at_a_time():
+    """``chunk_frames`` sets the DPT heads' chunk (passed on as ``frames_chunk_size``), so
+    upstream's default of 8 does not split a larger chunk, and a caller's size is honoured."""
+    model = build("vggt", embed_dim=32, num_heads=2).requires_grad_(False)
+    rows = []
+    model.depth_head.projects[0].register_forward_pre_hook(lambda m, args: rows.append(args[0].shape[0]))
+    images = random_images(1, 10, 28, 42)
+    for chunk, want in ((10, [10]), (4, [4, 4, 2])):
+        rows.clear()
+        avggt.patch_model(model, memory="chunked", chunk_frames=chunk)
+        with torch.no_grad():
+            model(images)
+        assert rows == want, chunk
+    rows.clear()
+    with torch.no_grad():
+        tokens, start = model.aggregator(images)
+        model.depth_head(tokens, images=images, patch_start_idx=start, frames_chunk_size=3)
+    assert rows == [3, 3, 3, 1]

@@ -387,17 +387,19 @@ class FrameChunkedDenseHead:
     """A VGGT dense (DPT) head ``forward(tokens_list, images, patch_start_idx, ...)`` run on a
     chunk of frames at a time, each reading only its frames of the stored trunk outputs
     (brought back to the device, in the head's dtype, in the storing modes). A caller's
-    ``frames_chunk_size`` is honoured; ``chunk_frames`` otherwise."""
+    ``frames_chunk_size`` is honoured; ``chunk_frames`` otherwise, passed on as it, so that
+    upstream's default of 8 does not split a chunk further."""
 
-    def forward(self, tokens_list, images, patch_start_idx, *args, **kwargs):
+    def forward(self, tokens_list, images, patch_start_idx, frames_chunk_size=None, **kwargs):
         if _runs_plain(self):
-            return super().forward(tokens_list, images, patch_start_idx, *args, **kwargs)
-        size = kwargs.get("frames_chunk_size") or _config(self).chunk_frames
+            given = {} if frames_chunk_size is None else {"frames_chunk_size": frames_chunk_size}
+            return super().forward(tokens_list, images, patch_start_idx, **given, **kwargs)
+        size = frames_chunk_size or _config(self).chunk_frames
         frames = images.shape[1]
         out = Pieces(frames, 1)
         for rows in row_chunks(frames, size):
             part = [None if t is None else restore(t[:, rows], self) for t in tokens_list]
-            out.add(rows, super().forward(part, images[:, rows], patch_start_idx, *args, **kwargs))
+            out.add(rows, super().forward(part, images[:, rows], patch_start_idx, frames_chunk_size=size, **kwargs))
         return out.result()
 
 
