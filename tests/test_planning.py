@@ -33,11 +33,11 @@ SMALL = dict(embed_dim=32, num_heads=2)
 @pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything"])
 def test_fake_forward_counts_the_flops_of_a_real_run(family):
     images = random_images(1, 3, 64 if family == "vggt_omega" else 70, 96 if family == "vggt_omega" else 98)
-    for settings in PLANNED:
-        torch.manual_seed(0)
-        model = build(family).requires_grad_(False)
-        fake = FakeTensorMode()
-        faked = build_fake(lambda: build(family), fake)
+    torch.manual_seed(0)
+    model = build(family).requires_grad_(False)
+    fake = FakeTensorMode()
+    faked = build_fake(lambda: build(family), fake)
+    for settings in PLANNED:  # unpatched first; each patch then replaces the one before
         if settings is not None:
             try:
                 avggt.patch_model(model, **settings)
