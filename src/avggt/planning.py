@@ -481,16 +481,22 @@ def _largest_fitting(memory_at: Callable[[int], float], planned: dict[int, float
     """The largest frame count whose planned memory fits ``budget_gb`` (0 if none), to within
     1%: a linear fit through the two largest planned counts, then walked down until it fits
     and up while a step of 1% more still fits, planning each count it tries."""
+    at = dict(planned)
+
+    def memory(S: int) -> float:  # each count planned once
+        if S not in at:
+            at[S] = memory_at(S)
+        return at[S]
+
     counts = sorted(planned)
     b = counts[-1]
     a = counts[-2] if len(counts) > 1 else (2 * b if b == 1 else b // 2)
-    at = {**planned, a: planned[a] if a in planned else memory_at(a)}
-    slope = (at[b] - at[a]) / (b - a)
+    slope = (memory(b) - memory(a)) / (b - a)
     guess = max(1, int(b + (budget_gb - at[b]) / slope)) if slope > 0 else b
-    while memory_at(guess) > budget_gb:
+    while memory(guess) > budget_gb:
         if guess == 1:
             return 0
         guess = max(1, int(guess * 0.98))
-    while memory_at(guess + max(1, guess // 100)) <= budget_gb:
+    while memory(guess + max(1, guess // 100)) <= budget_gb:
         guess += max(1, guess // 100)
     return guess
