@@ -253,12 +253,16 @@ def test_planned_time_of_the_original_vggt_is_the_papers_measurement():
     """The paper measured the original VGGT at 800 frames of 518 x 392 in 397 s on an A100
     (bf16), and AVGGT(9) in 50 s: the plan's time (its FLOPs at one efficiency, as
     ``plan``'s "seconds" column, whose other columns the row test checks) is within 10% and
-    25%. The fake forward alone: ``plan`` would also search the largest count that fits."""
+    25%. The fake forward alone: ``plan`` would also search the largest count that fits.
+    FLOPs do not depend on the memory mode (the same count for "heads" and this at 40
+    frames); "chunked" in one chunk of every token and frame runs the DPT heads on all
+    frames at once, where "heads" runs upstream's 8 at a time: 100 chunks to trace."""
     fake = FakeTensorMode()
     model, _ = planned_model("vggt", fake)
     per_second = avggt.planning.GPUS["a100"].tflops["bf16"] * 1e12 * avggt.planning.EFFICIENCY
+    one_chunk = dict(memory="chunked", chunk_frames=800, chunk_tokens=10**9)
     for settings, paper, rel in ((dict(sigma=1, t_early=0), 397, 0.10), (dict(sigma=9), 50, 0.25)):
-        avggt.patch_model(model, memory="heads", **settings)
+        avggt.patch_model(model, **one_chunk, **settings)
         flops, _ = forward_cost(model, fake, 800, 518, 392, "bf16")
         assert flops / per_second == pytest.approx(paper, rel=rel), settings
 
