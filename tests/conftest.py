@@ -10,3 +10,9 @@ import torch
 if os.environ.get("PYTEST_XDIST_WORKER"):
     torch.set_num_threads(1)
     os.environ["OMP_NUM_THREADS"] = "1"
+
+
+def pytest_collection_modifyitems(config, items):
+    """The slow tests first (in their order), so that the workers end on short tests rather
+    than one of them on a long one while the other waits."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
