@@ -6,10 +6,9 @@ from __future__ import annotations
 
 import pytest
 import torch
-
-import avggt
 from torch.utils._python_dispatch import TorchDispatchMode
 
+import avggt
 from avggt.bench import PeakMemory
 from avggt.inference import predict
 from avggt.memory import MEMORY_MODES, takes_host_images

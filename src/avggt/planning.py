@@ -285,10 +285,10 @@ class PositionBound(TorchFunctionMode):
 
 
 @contextlib.contextmanager
-def _host_memory(model: nn.Module, memory: PeakMemory) -> Iterator[None]:
+def _host_memory(model: nn.Module, memory: PeakMemory, images_on_host: bool) -> Iterator[None]:
     """A CUDA run keeps some tensors in host memory and brings them to the device a chunk at
-    a time: the input images where the model moves them itself
-    (:func:`avggt.memory.takes_host_images`), and with ``memory="offload"`` what the heads
+    a time: the input images where the model moves them itself (``images_on_host``:
+    :func:`avggt.memory.takes_host_images`), and with ``memory="offload"`` what the heads
     read. A trace on CPU tensors cannot tell host from device, so here the host copies are
     made outside the count (the images by :func:`forward_cost`) and each chunk brought to
     the device is a new, counted copy, as it is on the device."""
@@ -298,7 +298,7 @@ def _host_memory(model: nn.Module, memory: PeakMemory) -> Iterator[None]:
     config = patch_config(model)
     to_device, stored_like, restore = modes.frames_to_device, modes.stored_like, modes.restore
     replaced = {}
-    if modes.takes_host_images(model):
+    if images_on_host:
         replaced[to_device] = lambda t, like: to_device(t, like).clone()
     if config is not None and config.memory == "offload":
         def on_host(*args, **kwargs):
@@ -377,7 +377,7 @@ def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int
         with torch.no_grad(), PositionBound(max(width, height)), counter, meter as memory:
             with memory.excluding() if on_host else contextlib.nullcontext():
                 args = model_inputs(family, torch.empty(frames, 3, height, width))
-            with autocast_rules(device, dtype), _host_memory(model, memory) if device == "cuda" else contextlib.nullcontext():
+            with autocast_rules(device, dtype), _host_memory(model, memory, on_host) if device == "cuda" else contextlib.nullcontext():
                 out = model(*args)
             del out, args
     if phases is not None:

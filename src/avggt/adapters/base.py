@@ -220,8 +220,8 @@ class FirstFrameSpecials:
         B, P = layout.batch, layout.tokens_per_frame
         frames = x.reshape(B, -1, P, x.shape[-1])
         later = call.state.adapter.later_frame_specials().to(x.dtype)
-        first = torch.cat([later.expand(B, -1, -1)[:, None], frames[:, :1, later.shape[1] :]], dim=2)
-        return torch.cat([first, frames[:, 1:]], dim=1).reshape(x.shape)
+        opening = torch.cat([later.expand(B, -1, -1)[:, None], frames[:, :1, later.shape[1] :]], dim=2)
+        return torch.cat([opening, frames[:, 1:]], dim=1).reshape(x.shape)
 
     def forward(self, x, *args, **kwargs):
         return super().forward(self._avggt_first_frame(x), *args, **kwargs)
