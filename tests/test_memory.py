@@ -11,24 +11,42 @@ from torch.utils._python_dispatch import TorchDispatchMode
 import avggt
 from avggt.bench import PeakMemory
 from avggt.inference import predict
-from avggt.memory import MEMORY_MODES, takes_host_images
+from avggt.adapters import detect
+from avggt.memory import MEMORY_MODES, memory_plan, takes_host_images
 from avggt.planning import PositionBound
 from avggt.testing import build, make_sensitive, random_images
 
 EXACT = [m for m, exact in MEMORY_MODES.items() if exact]
-TOL = {torch.float64: 1e-10, torch.float32: 2e-6}
+# float64: rounding (1e-16) amplified through the sensitive stand-ins' blocks, by up to 2e5 in one
+# VGGT-Omega block (measured); five orders below the smallest effect of a term gone wrong (1e-4)
+TOL = {torch.float64: 1e-9, torch.float32: 2e-6}
 SETTINGS = {"dense": dict(sigma=1, t_early=0), "avggt": dict(sigma=(1, 2), t_early=3)}
 CHUNKS = dict(chunk_tokens=80, chunk_frames=2)  # 4 frames or 40 tokens a row, 2 frames a head call: none divides the shapes below
 
 
+FAMILIES = ["vggt", "pi3", "vggt_omega", "da3", "mapanything"]  # every family: each has the chunked modes
+
+
+def patch_of(family: str) -> int:
+    return 16 if family == "vggt_omega" else 14
+
+
+def exact_modes(model) -> list[str]:
+    """The exact modes ``model``'s family takes beyond "all"."""
+    return [m for m in EXACT[1:] if m in memory_plan(detect(model)).modes]
+
+
 def model_of(family: str, dtype=torch.float64):
     torch.manual_seed(0)
-    kwargs = dict(head_depth=2, dec_depth=8) if family in ("pi3", "pi3x") else {}
+    kwargs = dict(head_depth=2, dec_depth=8) if family in ("pi3", "pi3x") else dict(enable_alignment=True) if family == "vggt_omega" else {}
     return make_sensitive(build(family, **kwargs)).requires_grad_(False).to(dtype)
 
 
 @torch.no_grad()
 def outputs(model, images) -> dict[str, torch.Tensor]:
+    if detect(model).family_of() == "mapanything":  # a list of views in, a dict a view out
+        out = model([{"img": images[:, s], "data_norm_type": ["dinov2"]} for s in range(images.shape[1])])
+        return {f"{k}{v}": t for v, view in enumerate(out) for k, t in view.items() if isinstance(t, torch.Tensor)}
     out = model(images)
     if isinstance(out, tuple):  # a bare aggregator: its kept outputs
         return {f"layer{i}": t for i, t in enumerate(out[0]) if t is not None}
@@ -47,22 +65,23 @@ def plain(model, images, settings):
     return ref
 
 
-@pytest.mark.parametrize("family", ["vggt", "pi3"])
+@pytest.mark.parametrize("family", FAMILIES)
 @pytest.mark.parametrize("setting", sorted(SETTINGS))
 @pytest.mark.parametrize("shape", [(2, 3, 3, 5), (1, 1, 5, 3)])  # batch, frames, grid rows, grid columns
 def test_exact_modes_equal_the_plain_path_in_float64(family, setting, shape):
     B, S, h, w = shape
     model = model_of(family)
-    images = random_images(B, S, 14 * h, 14 * w, seed=1, dtype=torch.float64)
+    images = random_images(B, S, patch_of(family) * h, patch_of(family) * w, seed=1, dtype=torch.float64)
     ref = plain(model, images, SETTINGS[setting])
     chunks = CHUNKS if S > 1 else dict(chunk_tokens=7)  # one frame: the global layout, 7 tokens at a time
-    for memory in EXACT[1:]:
+    assert "chunked" in exact_modes(model)
+    for memory in exact_modes(model):
         avggt.patch_model(model, memory=memory, **SETTINGS[setting], **chunks)
         assert deviation(outputs(model, images), ref) <= TOL[torch.float64], memory
         avggt.unpatch_model(model)
 
 
-@pytest.mark.parametrize("family", ["vggt", "pi3"])
+@pytest.mark.parametrize("family", FAMILIES)
 def test_keys_streamed_a_chunk_at_a_time_equal_the_plain_path_in_float64(family, monkeypatch):
     """With sigma 9 over 6 frames of 5 x 7 patches most keys are dropped (95 of 240 kept), so the chunked modes never hold the
     keys of every token (:class:`avggt.kernels.KeyStream`): the outputs still equal "all",
@@ -73,11 +92,11 @@ def test_keys_streamed_a_chunk_at_a_time_equal_the_plain_path_in_float64(family,
     add = KeyStream.add
     monkeypatch.setattr(KeyStream, "add", lambda self, rows, *a: (added.append(rows), add(self, rows, *a))[1])
     model = model_of(family)
-    images = random_images(2, 6, 14 * 5, 14 * 7, seed=2, dtype=torch.float64)
+    images = random_images(2, 6, patch_of(family) * 5, patch_of(family) * 7, seed=2, dtype=torch.float64)
     settings = dict(sigma=9, t_early=2)
     ref = plain(model, images, settings)
     assert not added
-    for memory in EXACT[2:]:
+    for memory in exact_modes(model)[1:]:
         avggt.patch_model(model, memory=memory, **settings, **CHUNKS)
         assert deviation(outputs(model, images), ref) <= TOL[torch.float64], memory
         avggt.unpatch_model(model)
@@ -120,13 +139,15 @@ def test_a_vggt_whose_stages_start_with_the_global_block_equals_plain():
         assert deviation(outputs(model, images), ref) <= TOL[torch.float64], memory
 
 
-@pytest.mark.parametrize("family", ["vggt", "pi3"])
+@pytest.mark.parametrize("family", ["vggt", "pi3", "vggt_omega"])
 def test_bf16_intermediates_move_outputs_by_a_bounded_measured_amount(family):
     model = model_of(family)
-    images = random_images(2, 3, 42, 70, seed=4, dtype=torch.float64)
+    images = random_images(2, 3, 3 * patch_of(family), 5 * patch_of(family), seed=4, dtype=torch.float64)
     ref = plain(model, images, SETTINGS["avggt"])
     avggt.patch_model(model, memory="bf16", **SETTINGS["avggt"], **CHUNKS)
-    moved = deviation(outputs(model, images), ref)
+    out = outputs(model, images)
+    assert {k: v.dtype for k, v in out.items()} == {k: v.dtype for k, v in ref.items()}
+    moved = deviation(out, ref)
     # bf16 keeps 8 mantissa bits (relative rounding 2**-9 = 2e-3): really rounded, and not more than a few roundings
     assert 1e-5 < moved < 2e-2
 
@@ -139,19 +160,27 @@ def peak(call) -> int:
 
 
 def test_chunked_modes_hold_less_than_the_plain_path():
-    """VGGT whole; pi3's trunk (``decode``), since at stand-in widths its per-pixel outputs
-    outweigh everything the trunk holds."""
+    """VGGT, VGGT-Omega and DA3 whole; pi3's trunk (``decode``), since at stand-in widths its
+    per-pixel outputs outweigh everything the trunk holds."""
     torch.manual_seed(0)
     vggt = build("vggt", embed_dim=64, num_heads=2).requires_grad_(False)
+    omega = build("vggt_omega", embed_dim=64, num_heads=2).requires_grad_(False)
     pi3 = build("pi3", embed_dim=96, num_heads=2, dec_depth=8, head_depth=1).requires_grad_(False)
+    da3 = build("da3", embed_dim=64, num_heads=2).requires_grad_(False)
     images, hidden = random_images(1, 6, 56, 84), torch.randn(6, 24, 96)
-    calls = {"vggt": (vggt, lambda: vggt(images)), "pi3": (pi3, lambda: pi3.decode(hidden, 6, 56, 84))}
+    calls = {
+        "vggt": (vggt, lambda: vggt(images)),
+        "vggt_omega": (omega, lambda: omega(random_images(1, 6, 64, 96))),
+        "pi3": (pi3, lambda: pi3.decode(hidden, 6, 56, 84)),
+        "da3": (da3, lambda: da3(images)),
+    }
     for family, (model, call) in calls.items():
         peaks = {}
         for memory in ("all", "heads", "chunked", "bf16"):
-            avggt.patch_model(model, sigma=1, t_early=0, memory=memory, chunk_tokens=64, chunk_frames=2)
-            peaks[memory] = peak(call)
-            avggt.unpatch_model(model)
+            if memory in memory_plan(detect(model)).modes:
+                avggt.patch_model(model, sigma=1, t_early=0, memory=memory, chunk_tokens=64, chunk_frames=2)
+                peaks[memory] = peak(call)
+                avggt.unpatch_model(model)
         assert peaks["chunked"] < peaks["heads"] <= peaks["all"], (family, peaks)
         if family == "vggt":
             assert peaks["bf16"] < peaks["chunked"], peaks
@@ -167,8 +196,9 @@ def test_bad_values_are_refused_by_name():
     with pytest.raises(ValueError, match="keep_intermediates is the older name of memory"):
         avggt.patch_model(model, memory="chunked", keep_intermediates="heads")
     assert not avggt.is_patched(model)
-    with pytest.raises(ValueError, match="memory='chunked' is not supported for family 'da3'.*supported: 'all', 'heads'"):
-        avggt.patch_model(build("da3"), memory="chunked")
+    for family in ("da3", "mapanything"):
+        with pytest.raises(ValueError, match=f"memory='offload' is not supported for family '{family}'.*supported: 'all', 'heads', 'chunked'$"):
+            avggt.patch_model(build(family), memory="offload")
     with pytest.raises(ValueError, match="memory='bf16' is not supported for family 'pi3x'.*metric decoder"):
         avggt.patch_model(build("pi3x", head_depth=1), memory="bf16")
     with pytest.raises(ValueError, match="memory='offload' needs pi3's point / confidence / camera decoders"):
@@ -254,26 +284,28 @@ class _ImageCopies(TorchDispatchMode):
         return out
 
 
-@pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x"])
+@pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x", "vggt_omega", "da3"])
 def test_images_in_host_memory_reach_the_device_a_chunk_of_frames_at_a_time(family):
     """A model on another device ("meta", which refuses CPU operands as CUDA does), the images
-    in host memory: in the chunked modes of VGGT and pi3 predict leaves them there and the
-    model moves each chunk of frames as it reads it, so they are never whole on the device;
-    "heads", and Pi3X (whose forward, upstream's, normalises all frames at once), get them
-    moved whole first. Any operation mixing the two devices would raise."""
+    in host memory: in the chunked modes of VGGT, pi3 and VGGT-Omega predict leaves them
+    there and the model moves each chunk of frames as it reads it, so they are never whole
+    on the device; "heads", Pi3X (whose forward, upstream's, normalises all frames at once)
+    and DA3 (whose backbone embeds all frames at once) get them moved whole first. Any
+    operation mixing the two devices would raise."""
     torch.manual_seed(0)
-    model = build(family, **({} if family == "vggt" else dict(head_depth=1))).requires_grad_(False).to("meta")
-    images = random_images(1, 5, 42, 70)[0]
-    for memory, chunked in (("chunked", family != "pi3x"), ("offload", family != "pi3x"), ("heads", False)):
-        try:
-            avggt.patch_model(model, sigma=4, memory=memory, chunk_frames=2)
-        except ValueError:  # Pi3X has no "offload"
+    model = build(family, **(dict(head_depth=1) if family in ("pi3", "pi3x") else {})).requires_grad_(False).to("meta")
+    H, W = 3 * patch_of(family), 5 * patch_of(family)
+    images = random_images(1, 5, H, W)[0]
+    in_chunks = family in ("vggt", "pi3", "vggt_omega")
+    for memory, chunked in (("chunked", in_chunks), ("offload", in_chunks), ("heads", False)):
+        if memory not in memory_plan(detect(model)).modes:
             continue
+        avggt.patch_model(model, sigma=4, memory=memory, chunk_frames=2)
         assert takes_host_images(model) == chunked, memory
-        with PositionBound(70), _ImageCopies(42, 70) as copies:
+        with PositionBound(W), _ImageCopies(H, W) as copies:
             out = predict(model, family, images)
         assert copies.frames == ([2, 2, 1] if chunked else [5]), memory
-        assert out["points"].shape == (5, 42, 70, 3) and out["points"].device.type == "meta"
+        assert out["points"].shape == (5, H, W, 3) and out["points"].device.type == "meta"
 
 
 def test_vggt_dense_heads_take_chunk_frames_frames_at_a_time():

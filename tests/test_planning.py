@@ -159,18 +159,19 @@ MEASURE = textwrap.dedent("""
     import json, sys, torch, avggt
     from avggt.bench import peak_rss_bytes
     from avggt.testing import build
-    family, frames, sigma, memory = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+    family, frames, sigma, memory, side = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], int(sys.argv[5])
     model = build(family, embed_dim=128, num_heads=4, **({"head_depth": 1} if family == "pi3" else {})).requires_grad_(False)
     avggt.patch_model(model, **(dict(sigma=sigma) if sigma else dict(sigma=1, t_early=0)), memory=memory)
     with torch.no_grad():
-        model(torch.rand(1, 2, 3, 168, 168))  # warm-up: kernels and allocator pools
+        model(torch.rand(1, 2, 3, side, side))  # warm-up: kernels and allocator pools
         before = peak_rss_bytes()
-        out = model(torch.rand(1, frames, 3, 168, 168))
+        out = model(torch.rand(1, frames, 3, side, side))
         after = peak_rss_bytes()
     print(json.dumps(after - before))
 """)
 MODES = [("vggt", 0, "all"), ("vggt", 4, "heads"), ("vggt", 4, "chunked"), ("vggt", 0, "offload"), ("vggt", 4, "bf16"),
-         ("pi3", 4, "heads"), ("pi3", 0, "chunked"), ("pi3", 4, "bf16")]
+         ("pi3", 4, "heads"), ("pi3", 0, "chunked"), ("pi3", 4, "bf16"), ("vggt_omega", 4, "chunked"), ("da3", 0, "chunked")]
+SIDE = {"vggt_omega": 160}  # a multiple of its patch, 16; 168 for the others (patch 14)
 
 
 @pytest.mark.slow
@@ -184,13 +185,14 @@ def test_planned_memory_of_each_mode_predicts_a_real_cpu_forward(family, sigma, 
     written, and outputs preallocated whole and filled a chunk at a time are otherwise
     only partly resident at the peak."""
     env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_PERTURB_": "1"}
-    done = subprocess.run([sys.executable, "-c", MEASURE, family, "32", str(sigma), memory],
+    side = SIDE.get(family, 168)
+    done = subprocess.run([sys.executable, "-c", MEASURE, family, "32", str(sigma), memory, str(side)],
                           capture_output=True, text=True, timeout=300, check=True, env=env)
     measured = json.loads(done.stdout.strip().splitlines()[-1])
     fake = FakeTensorMode()
     model = build_fake(lambda: build(family, embed_dim=128, num_heads=4, **({"head_depth": 1} if family == "pi3" else {})), fake)
     avggt.patch_model(model, **(dict(sigma=sigma) if sigma else dict(sigma=1, t_early=0)), memory=memory)
-    _, predicted = forward_cost(model, fake, 32, 168, 168, device="cpu")
+    _, predicted = forward_cost(model, fake, 32, side, side, device="cpu")
     assert measured > 50e6
     assert abs(predicted - measured) / measured < 0.10, (predicted, measured)
 

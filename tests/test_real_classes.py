@@ -120,3 +120,20 @@ def test_avggt_run_builds_the_real_da3_from_a_checkpoint(tmp_path):
     want = predict(model, "da3", torch.from_numpy(saved["images"]))
     np.testing.assert_allclose(saved["depth"], want["depth"].numpy(), rtol=1e-4)
     np.testing.assert_allclose(saved["extrinsic"], want["extrinsic"].numpy(), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("family", CASES)
+def test_the_chunked_memory_mode_equals_all_on_the_real_class(family):
+    """``"chunked"`` (blocks in pieces of 8 tokens / 2 frames, DA3's kept outputs normalised in
+    place) against ``"all"``, the same AVGGT setting, in float64, on 4 frames."""
+    case = CASES[family]
+    model = case["part"](case["make"]()).double()
+    inputs = case["inputs"](frames=4, dtype=torch.float64)
+    settings = dict(sigma=4, t_early=case["t_early"])
+    with torch.no_grad():
+        avggt.patch_model(model, memory="all", **settings)
+        want_trunk, want_heads = trunk_outputs(model, inputs)
+        avggt.patch_model(model, memory="chunked", chunk_tokens=8, chunk_frames=2, **settings)
+        trunk, heads = trunk_outputs(model, inputs)
+    assert rel(trunk, want_trunk) < 1e-10 and rel(heads, want_heads) < 1e-10
+    avggt.unpatch_model(model)

@@ -257,7 +257,8 @@ def dispose(owner: nn.Module, t: Any, kept: torch.Tensor) -> None:
         t.set_()
 
 
-def _offered(block: nn.Module, like: torch.Tensor) -> torch.Tensor | None:
+def offered(block: Any, like: torch.Tensor) -> torch.Tensor | None:
+    """The tensor :func:`output_into` offers ``block`` for an output shaped like ``like``; ``None`` if none."""
     offer = STATE.block_output
     if offer is None or offer[0] is not block or offer[1].shape != like.shape:
         return None
@@ -272,29 +273,41 @@ class ChunkedBlock:
     output path a chunk of queries at a time (any other attention runs whole); then the MLP
     half, ``x + ls2(mlp(norm2(x)))``, a chunk of tokens at a time, added in place."""
 
+    _avggt_per_frame = False  # a block of the trunk's per-frame layers: its positions pass to its own forward as they are
+
     def forward(self, x, *args, **kwargs):
         call = STATE.call
         if _runs_plain(self) or call is None or call.state is not self._avggt_state:
             return super().forward(x, *args, **kwargs)
         adapter = call.state.adapter
         cfg = call.state.config
-        pos = adapter.bind(lambda: f"trunk block ({type(self).__name__}), chunked for memory,", "block", args, kwargs)
         layout = call.layout
-        into = _offered(self, x)
-        if x.shape[0] == layout.batch * layout.frames and x.shape[0] > layout.batch:
+        per_frame = x.shape[0] == layout.batch * layout.frames and x.shape[0] > layout.batch
+        where = lambda: f"trunk block ({type(self).__name__}), chunked for memory,"  # noqa: E731
+        pos = adapter.bind(where, "frame block" if self._avggt_per_frame else "block", args, kwargs)
+        into = offered(self, x)
+        if per_frame:
             frames = max(1, cfg.chunk_tokens // x.shape[1])
             run = lambda t, p: super(ChunkedBlock, self).forward(t, **{adapter.pos_name: p})  # noqa: E731
             return run_in_row_chunks(run, x, frames, (pos,), into=into)
         residual = getattr(self.attn, "_avggt_residual", None)  # a patched attention computes it in pieces
+        attention_pos = {adapter.attention_pos(): pos}
         if residual is not None:
-            h = residual(x, self.norm1, self.ls1, out=into, **{adapter.pos_name: pos})
+            h = residual(x, self.norm1, self.ls1, out=into, **attention_pos)
         else:
-            h = x + self.ls1(self.attn(self.norm1(x), **{adapter.pos_name: pos}))
+            h = x + self.ls1(self.attn(self.norm1(x), **attention_pos))
         step = max(1, cfg.chunk_tokens // h.shape[0])
         for start in range(0, h.shape[1], step):
             part = h[:, start : start + step]
             part += self.ls2(self.mlp(self.norm2(part)))
         return h
+
+
+class ChunkedFrameBlock(ChunkedBlock):
+    """:class:`ChunkedBlock` for a block of the trunk's per-frame layers (with one frame its
+    layout is the global one): whatever positions it takes go to its own forward."""
+
+    _avggt_per_frame = True
 
 
 def _chunking(state) -> bool:
@@ -384,28 +397,29 @@ class FrameChunkedReader(FrameChunked):
 
 
 class FrameChunkedDenseHead:
-    """A VGGT dense (DPT) head ``forward(tokens_list, images, patch_start_idx, ...)`` run on a
-    chunk of frames at a time, each reading only its frames of the stored trunk outputs
-    (brought back to the device, in the head's dtype, in the storing modes). A caller's
-    ``frames_chunk_size`` is honoured; ``chunk_frames`` otherwise, passed on as it, so that
-    upstream's default of 8 does not split a chunk further."""
+    """A dense (DPT) head ``forward(tokens_list, images, ..., frames_chunk_size=...)`` (VGGT's,
+    VGGT-Omega's) run on a chunk of frames at a time, each reading only its frames of the
+    stored trunk outputs (brought back to the device, in the head's dtype, in the storing
+    modes). A caller's ``frames_chunk_size`` is honoured; ``chunk_frames`` otherwise, passed
+    on as it, so that upstream's default of 8 does not split a chunk further."""
 
-    def forward(self, tokens_list, images, patch_start_idx, frames_chunk_size=None, **kwargs):
+    def forward(self, tokens_list, *args, **kwargs):
         if _runs_plain(self):
-            given = {} if frames_chunk_size is None else {"frames_chunk_size": frames_chunk_size}
-            return super().forward(tokens_list, images, patch_start_idx, **given, **kwargs)
-        size = frames_chunk_size or _config(self).chunk_frames
+            return super().forward(tokens_list, *args, **kwargs)
+        images = args[0] if args else kwargs.pop("images")
+        size = kwargs.pop("frames_chunk_size", None) or _config(self).chunk_frames
         frames = images.shape[1]
         out = Pieces(frames, 1)
         for rows in row_chunks(frames, size):
             part = [None if t is None else restore(t[:, rows], self) for t in tokens_list]
-            out.add(rows, super().forward(part, images[:, rows], patch_start_idx, frames_chunk_size=size, **kwargs))
+            out.add(rows, super().forward(part, images[:, rows], *args[1:], frames_chunk_size=size, **kwargs))
         return out.result()
 
 
-class StoredCameraHead:
-    """VGGT's camera head in the storing modes: it reads only the special tokens of the last
-    trunk output, brought back to the device and widened to its dtype."""
+class StoredSpecialsHead:
+    """A head that reads only the special tokens of the last trunk output (VGGT's camera
+    head; VGGT-Omega's camera and text-alignment heads) in the storing modes: those tokens
+    brought back to the device and widened to its dtype."""
 
     def forward(self, tokens_list, *args, **kwargs):
         if _runs_plain(self) or tokens_list[-1] is None:
@@ -413,6 +427,21 @@ class StoredCameraHead:
         specials = self._avggt_state.adapter.specials()
         last = restore(tokens_list[-1][:, :, :specials], self)
         return super().forward([None] * (len(tokens_list) - 1) + [last], *args, **kwargs)
+
+
+OMEGA_SPECIALS = "camera_and_register_tokens"
+
+
+class StoredSpecialsOutput:
+    """VGGT-Omega's forward in the storing modes: it returns the camera and register tokens
+    of the last trunk output (``camera_and_register_tokens``), read where the mode keeps
+    that output; they come back on the device, in the aggregator's dtype."""
+
+    def forward(self, *args, **kwargs):
+        out = super().forward(*args, **kwargs)
+        if not _runs_plain(self) and isinstance(out.get(OMEGA_SPECIALS), torch.Tensor):
+            out[OMEGA_SPECIALS] = restore(out[OMEGA_SPECIALS], self.aggregator)
+        return out
 
 
 # --- what each family holds where ---------------------------------------------------------
@@ -466,14 +495,93 @@ class VGGTMemory(MemoryPlan):
 
     def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
         agg = self.adapter.entry()
-        swaps = [(b, ChunkedBlock) for b in [*agg.frame_blocks, *agg.global_blocks]]
+        swaps = [(b, ChunkedFrameBlock) for b in agg.frame_blocks] + [(b, ChunkedBlock) for b in agg.global_blocks]
         trunk = {id(m) for m in agg.modules()}
         heads = [m for m in self.adapter.model.modules() if id(m) not in trunk and hasattr(m, "intermediate_layer_idx")]
         swaps += [(h, FrameChunkedDenseHead) for h in heads]
         camera = getattr(self.adapter.model, "camera_head", None)
         if memory in STORING_MODES and isinstance(camera, nn.Module):
-            swaps.append((camera, StoredCameraHead))
+            swaps.append((camera, StoredSpecialsHead))
         return swaps
+
+
+class VGGTOmegaMemory(MemoryPlan):
+    """VGGT-Omega: frame blocks and global inter-frame blocks ("register" ones run on a few
+    special tokens a frame), upstream's aggregator entry (normalisation, its DINOv3 patch
+    embedding, special tokens) per chunk of frames, each moved to the device as it is read,
+    and its block loop run by avggt
+    (:meth:`avggt.adapters.vggt_omega.VGGTOmegaAdapter.run_entry`); the dense heads per
+    chunk of frames; the camera and text-alignment heads, and the forward's own output of
+    them, on the specials of the last output."""
+
+    modes = tuple(MEMORY_MODES)
+
+    def frames_from_host(self, memory: str) -> bool:
+        return memory in CHUNKED_MODES
+
+    def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
+        model, agg = self.adapter.model, self.adapter.entry()
+        swaps = [(b, ChunkedFrameBlock) for b in agg.frame_blocks] + [(b, ChunkedBlock) for b in self.adapter.global_blocks()]
+        trunk = {id(m) for m in agg.modules()}
+        swaps += [(h, FrameChunkedDenseHead) for h in model.modules() if id(h) not in trunk and hasattr(h, "intermediate_layer_idx")]
+        if memory in STORING_MODES:
+            readers = [getattr(model, name, None) for name in ("camera_head", "text_alignment_head")]
+            swaps += [(h, StoredSpecialsHead) for h in readers if isinstance(h, nn.Module)]
+            if model is not agg:
+                swaps.append((model, StoredSpecialsOutput))
+        return swaps
+
+
+class DA3Features:
+    """Depth Anything 3's backbone ``get_intermediate_layers`` in the chunked modes. Upstream's
+    normalises each kept trunk output into a new tensor while the camera tokens it returns,
+    views of the outputs before the norm, keep those alive: every kept output twice, through
+    the heads. Here the camera tokens are copied out (one token a frame) and each output is
+    normalised where it lies (its global half, where it holds both), a chunk of frames at a
+    time: the same operations on the same rows."""
+
+    def get_intermediate_layers(self, x, n=1, export_feat_layers=(), **kwargs):
+        if _runs_plain(self):
+            return super().get_intermediate_layers(x, n, export_feat_layers=export_feat_layers, **kwargs)
+        outputs, extra = self._get_intermediate_layers_not_chunked(x, n, export_feat_layers=export_feat_layers, **kwargs)
+        C, start = self.embed_dim, 1 + self.num_register_tokens
+        feats = []
+        for camera, out in outputs:
+            if out.shape[-1] not in (C, 2 * C):
+                raise ValueError(f"avggt: a kept backbone output is {out.shape[-1]} wide; expected {C} or {2 * C}")
+            camera, normed = camera.clone(), out[..., -C:]
+            for rows in row_chunks(out.shape[1], _config(self).chunk_frames):
+                normed[:, rows] = self.norm(normed[:, rows])
+            feats.append((out[:, :, start:], camera))
+        return tuple(feats), [self.norm(t)[:, :, start:] for t in extra]
+
+
+class DA3Memory(MemoryPlan):
+    """Depth Anything 3: every backbone block (per frame, or global from ``alt_start`` on, odd
+    ones) in pieces, upstream's loop keeping what its heads read; the kept outputs
+    normalised in place (:class:`DA3Features`); its DPT head already takes 8 frames at a time."""
+
+    modes = ("all", "heads", "chunked")
+    why_not = ("DA3's backbone loop (upstream's) makes the outputs its head reads on the device in its dtype "
+               "(not built: a loop run by avggt that keeps them elsewhere)")
+
+    def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
+        vit = self.adapter.entry()
+        global_blocks = {id(b) for b in self.adapter.global_blocks()}
+        blocks = [(b, ChunkedBlock if id(b) in global_blocks else ChunkedFrameBlock) for b in vit.blocks]
+        return blocks + [(vit, DA3Features)]
+
+
+class MapAnythingMemory(MemoryPlan):
+    """MapAnything: its trunk's blocks (even ones global, odd ones per view) in pieces;
+    upstream's loop runs them and makes the outputs its heads read."""
+
+    modes = ("all", "heads", "chunked")
+    why_not = ("MapAnything's trunk loop (UniCeption's) normalises the outputs its heads read into per-view "
+               "tensors as it makes them, on the device in its dtype (not built: a loop run by avggt)")
+
+    def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
+        return [(b, ChunkedFrameBlock if i % 2 else ChunkedBlock) for i, b in enumerate(self.adapter.entry().self_attention_blocks)]
 
 
 PI3_DECODERS = ("point_decoder", "conf_decoder", "camera_decoder")
@@ -552,7 +660,7 @@ class Pi3Memory(MemoryPlan):
 
     def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
         model = self.adapter.model
-        swaps = [(b, ChunkedBlock) for b in model.decoder]
+        swaps = [(b, ChunkedBlock if i % 2 else ChunkedFrameBlock) for i, b in enumerate(model.decoder)]  # odd blocks global
         swaps.append((model.encoder, FrameChunked))
         swaps += [(d, FrameChunkedReader) for d in self.decoders()]
         if isinstance(camera := getattr(model, "camera_head", None), nn.Module):
@@ -582,7 +690,10 @@ class Pi3XMemory(Pi3Memory):
         return []
 
 
-PLANS: dict[str, type[MemoryPlan]] = {"vggt": VGGTMemory, "pi3": Pi3Memory, "pi3x": Pi3XMemory}
+PLANS: dict[str, type[MemoryPlan]] = {
+    "vggt": VGGTMemory, "pi3": Pi3Memory, "pi3x": Pi3XMemory, "vggt_omega": VGGTOmegaMemory, "da3": DA3Memory,
+    "mapanything": MapAnythingMemory,
+}
 
 
 def memory_plan(adapter) -> MemoryPlan:

@@ -37,6 +37,7 @@ class FamilyAdapter:
     block_params: tuple[str, ...]
     attention_params: tuple[str, ...]
     none_params: tuple[str, ...] = ()
+    attention_pos_name: str | None = None  # the keyword that carries positions to an attention, where not ``pos_name``
     lookalikes: dict[str, str] = {}
     layout: str
     frame_parallel_unsupported: tuple[str, ...] = ()  # model keywords the frame-parallel mode refuses
@@ -84,13 +85,21 @@ class FamilyAdapter:
                     )
         return None
 
-    def bind(self, where: Callable[[], str], kind: str, args: tuple, kwargs: dict[str, Any]) -> torch.Tensor | None:
-        """The positions among the arguments a patched ``kind`` ("block" or "attention")
-        received after ``x``; any argument it does not implement is refused by name.
+    def attention_pos(self) -> str:
+        """The keyword that carries positions to the family's attention."""
+        return self.attention_pos_name or self.pos_name
+
+    def bind(self, where: Callable[[], str], kind: str, args: tuple, kwargs: dict[str, Any]) -> Any:
+        """The positions among the arguments a patched ``kind`` received after ``x``: "block"
+        (a global block), "attention" (its attention) or "frame block" (a per-frame trunk
+        block run in pieces, which hands its positions, whatever they are, to its own
+        forward); any argument it does not implement is refused by name.
 
         ``where`` names the layer for those messages; it is called only on an error, so a
         compiled forward never builds (nor guards on) a per-layer name."""
-        params = self.block_params if kind == "block" else self.attention_params
+        params = self.attention_params if kind == "attention" else self.block_params
+        pos_name = self.attention_pos() if kind == "attention" else self.pos_name
+        none_params = [n for n in self.none_params if not (kind == "frame block" and n == pos_name)]
         if len(args) > len(params):
             raise TypeError(f"avggt: {where()} received {len(args)} positional arguments after x; it takes (x, {', '.join(params)})")
         bound = dict(zip(params, args))
@@ -104,13 +113,13 @@ class FamilyAdapter:
                     f"Run the unpatched model (avggt.unpatch_model) for calls that need {name!r}"
                 )
             bound[name] = value
-        for name in self.none_params:
+        for name in none_params:
             if bound.get(name) is not None:
                 raise ValueError(
                     f"avggt: {where()} received {name}={type(bound[name]).__name__}, which it does not implement "
                     f"(only {name}=None); refusing rather than ignoring it"
                 )
-        return bound.get(self.pos_name)
+        return bound.get(pos_name)
 
     images_name = "images"  # the entry method's first parameter, when it takes images
 

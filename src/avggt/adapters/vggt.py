@@ -114,20 +114,29 @@ class VGGTAdapter(FamilyAdapter):
             return method(*args, **kwargs)
         return self._trimmed_forward(method, args, kwargs, self.head_layers(), config)
 
-    def _inputs_in_chunks(self, method, images: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The trunk's tokens and positions from upstream's entry run on ``size`` frames at a
-        time, each chunk moved to the device as it is read, so the images may stay in host
-        memory and only a chunk's normalised copy and patch embedding exist at once. Exact:
-        the entry works on each frame alone but for frame 0's special tokens, which
-        :class:`_TrunkStart` puts right on a chunk that does not start at frame 0."""
+    positions_per_frame = True  # the entry builds the first block's positions a frame at a time, [B*S, P, 2]
+
+    def _inputs_in_chunks(self, method, images: torch.Tensor, size: int) -> tuple[torch.Tensor, Any]:
+        """The trunk's tokens ``[B*S, P, C]`` and positions from upstream's entry run on
+        ``size`` frames at a time, each chunk moved to the device as it is read, so the
+        images may stay in host memory and only a chunk's normalised copy and patch
+        embedding exist at once. Exact: the entry works on each frame alone but for frame
+        0's special tokens, which :class:`_TrunkStart` puts right on a chunk that does not
+        start at frame 0. Positions the entry builds for every frame alike (not
+        ``positions_per_frame``, VGGT-Omega's RoPE tables) are any chunk's."""
         B, S = images.shape[:2]
-        pieces = Pieces(S, 1)
+        pieces, pos = Pieces(S, 1), None
         for rows in row_chunks(S, size):
-            tokens, pos = trunk_inputs(method, (frames_to_device(images[:, rows], self.entry()),), {}, first=rows.start)
+            tokens, part_pos = trunk_inputs(method, (frames_to_device(images[:, rows], self.entry()),), {}, first=rows.start)
+            frames = [tokens, part_pos] if self.positions_per_frame else [tokens]
             n = rows.stop - rows.start
-            pieces.add(rows, [t if t is None else t.reshape(B, n, -1, t.shape[-1]) for t in (tokens, pos)])
-        tokens, pos = pieces.result()
-        return tokens.reshape(B * S, -1, tokens.shape[-1]), None if pos is None else pos.reshape(B * S, -1, pos.shape[-1])
+            pieces.add(rows, [t if t is None else t.reshape(B, n, -1, t.shape[-1]) for t in frames])
+            if not self.positions_per_frame:
+                pos = part_pos  # the same for every chunk
+        tokens, *frame_pos = pieces.result()
+        if frame_pos and frame_pos[0] is not None:
+            pos = frame_pos[0].reshape(B * S, -1, frame_pos[0].shape[-1])
+        return tokens.reshape(B * S, -1, tokens.shape[-1]), pos
 
     def _trimmed_forward(self, method, args, kwargs, keep: set[int], config: AVGGTConfig) -> tuple[list[torch.Tensor | None], int]:
         """Upstream's aggregator, keeping only the outputs in ``keep`` (``None`` elsewhere),

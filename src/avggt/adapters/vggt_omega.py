@@ -10,8 +10,33 @@ import torch
 from torch import nn
 
 from ..config import AVGGTConfig
+from ..memory import CHUNKED_MODES, offered, stored_done
+from ..trunk import TrunkRun
 from .base import CrossFrameAttention, FamilyAdapter
 from .vggt import VGGTAdapter
+
+
+class _RegisterStep:
+    """A "register" inter-frame layer as upstream's aggregator runs it on ``[B, S*P, C]``:
+    the block on the camera and register tokens of every frame, the patches passed by;
+    written into the tensor :class:`avggt.trunk.TrunkRun` offers (its own input, or its
+    half of a kept output) where there is one."""
+
+    def __init__(self, block: nn.Module, batch: int, frames: int, specials: int) -> None:
+        self.block, self.batch, self.frames, self.specials = block, batch, frames, specials
+
+    def __call__(self, tokens: torch.Tensor, **block_kwargs: Any) -> torch.Tensor:
+        B, S, n = self.batch, self.frames, self.specials
+        frames = tokens.view(B, S, -1, tokens.shape[-1])
+        specials = self.block(frames[:, :, :n].reshape(B, S * n, -1), None).view(B, S, n, -1)
+        out = offered(self, tokens)
+        if out is None:
+            out = torch.empty_like(tokens)
+        into = out.view(frames.shape)
+        if out is not tokens:
+            into[:, :, n:] = frames[:, :, n:]
+        into[:, :, :n] = specials
+        return out
 
 
 class VGGTOmegaAdapter(VGGTAdapter):
@@ -27,6 +52,8 @@ class VGGTOmegaAdapter(VGGTAdapter):
     block_params = ("rope_or_rope_list",)
     attention_params = ("attn_bias", "rope")
     none_params = ("rope_or_rope_list", "attn_bias", "rope")
+    attention_pos_name = "rope"
+    positions_per_frame = False  # one RoPE table (sin, cos) for every frame
     lookalikes: dict[str, str] = {}
     aggregator_attributes = ("frame_blocks", "inter_frame_blocks", "inter_frame_attention_types", "patch_token_start", "patch_size")
     layout = "an Aggregator whose inter_frame_attention_types are 'global' (at least one) or 'register'"
@@ -70,4 +97,33 @@ class VGGTOmegaAdapter(VGGTAdapter):
         return None
 
     def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
-        return FamilyAdapter.run_entry(self, method, args, kwargs, config)
+        """Upstream's aggregator, which keeps only the outputs its heads read anyway; in the
+        chunked modes its block loop runs here (:meth:`_trimmed_forward`)."""
+        if config.memory not in CHUNKED_MODES or self.entry().training:
+            return FamilyAdapter.run_entry(self, method, args, kwargs, config)
+        return self._trimmed_forward(method, args, kwargs, set(self.entry().cached_layer_indices), config)
+
+    def _trimmed_forward(self, method, args, kwargs, keep: set[int], config: AVGGTConfig) -> tuple[list[torch.Tensor | None], int]:
+        """Upstream's aggregator loop, each output in ``keep`` (``[frame | inter-frame]``, its
+        ``cached_layer_indices``) written where the memory mode keeps it as its halves are
+        made (:class:`avggt.trunk.TrunkRun`), each block writing over its input otherwise.
+        Upstream's entry builds the tokens and RoPE tables a chunk of frames at a time."""
+        agg = self.entry()
+        images = args[0] if args else kwargs["images"]
+        tokens, rope = self._inputs_in_chunks(method, images, config.chunk_frames)
+        B, S = images.shape[:2]
+        P, C = tokens.shape[1:]
+        trunk = TrunkRun(config.memory)
+        outputs: list[torch.Tensor | None] = []
+        for i, (frame, inter, kind) in enumerate(zip(agg.frame_blocks, agg.inter_frame_blocks, agg.inter_frame_attention_types)):
+            kept = trunk.start() if i in keep else None
+            across = inter if kind == "global" else _RegisterStep(inter, B, S, self.specials())
+            for half, (block, shape, pos) in enumerate(((frame, (B * S, P), rope), (across, (B, S * P), None))):
+                tokens, run = tokens.reshape(*shape, C), {self.pos_name: pos}
+                if kept is None:
+                    tokens = trunk.block(block, tokens, run)
+                else:
+                    tokens, kept = trunk.kept(block, tokens, run, kept, half, (B, S, P, C))
+            outputs.append(None if kept is None else trunk.joined(kept))
+        stored_done(tokens.device)
+        return outputs, agg.patch_token_start

@@ -172,7 +172,7 @@ class DinoVisionTransformer(nn.Module):
         feats = []
         for camera, out in output:
             out = torch.cat([out[..., :C], self.norm(out[..., C:])], dim=-1) if out.shape[-1] == 2 * C else self.norm(out)
-            feats.append((out[:, :, self.patch_start_idx :], camera))
+            feats.append((out[:, :, 1 + self.num_register_tokens :], camera))
         return tuple(feats), aux
 
 

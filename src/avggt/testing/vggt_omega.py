@@ -255,7 +255,8 @@ class VGGTOmega(nn.Module):
         tokens_list, start = self.aggregator(images)
         pose_enc_list = self.camera_head(tokens_list, start)
         points, points_conf, depth, depth_conf = self.dense_head(tokens_list, images, start)
-        out = {"pose_enc": pose_enc_list[-1], "pose_enc_list": pose_enc_list, "world_points": points,
+        out = {"camera_and_register_tokens": tokens_list[-1][:, :, :start].contiguous(),
+               "pose_enc": pose_enc_list[-1], "pose_enc_list": pose_enc_list, "world_points": points,
                "world_points_conf": points_conf, "depth": depth, "depth_conf": depth_conf, "images": images}
         if self.text_alignment_head is not None:
             out.update(self.text_alignment_head(tokens_list, start))
