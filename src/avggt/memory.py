@@ -11,23 +11,27 @@ One name per mode, the same in :func:`avggt.patch_model` (``memory=``), the conf
   the whole block a chunk of frames at a time; global layout: the MLP half a chunk of
   tokens at a time, added in place, and a patched attention's q / k / v, of k only what
   the kernel reads where any key is dropped: :func:`attention_qkv`), each block
-  writing over its input where the trunk's loop runs here (:mod:`avggt.trunk`), and the
-  per-frame modules (VGGT's aggregator entry and DPT heads, pi3's encoder, and pi3's
-  forward after the trunk: its point / confidence / camera decoders and heads) a chunk of
-  frames at a time; where a model reads its images so (:func:`takes_host_images`),
+  writing over its input where the trunk's loop runs here (:mod:`avggt.trunk`: VGGT, pi3,
+  VGGT-Omega), and the per-frame modules (VGGT's and VGGT-Omega's aggregator entry and DPT
+  heads, pi3's encoder, and pi3's forward after the trunk: its point / confidence / camera
+  decoders and heads; DA3's normalisation of its kept outputs, in place) a chunk of frames
+  at a time; where a model reads its images so (:func:`takes_host_images`),
   :func:`avggt.inference.predict` leaves them in host memory and each chunk is moved to
   the device as it is read. Exact: the same operations on the same rows; matrix products
   over fewer rows may sum in another order, so outputs agree to float rounding (measured:
   0 on the float64 stand-ins; 9.5e-7 / 3.0e-7 of the output scale on upstream VGGT / pi3
   in float32, and 8.3e-7 for both with 6 frames, where a global layer takes its keys as a
-  stream);
+  stream; 6.6e-7 / 8.7e-7 on upstream VGGT-Omega / DA3 with 5 frames);
 - ``"offload"``: ``"chunked"``, with what the heads read moved to (pinned) host memory as it
   is produced, on a side stream on CUDA, and streamed back a chunk of frames at a time
   (exact: copies only; on a CPU model the copies stay in the one memory);
 - ``"bf16"``: ``"chunked"``, with what the heads read stored in bfloat16 and widened back a
   chunk at a time. Lossy: the heads' outputs move by about 2e-3 of their scale (relative
-  max; stand-ins with raised layer scales, float64; upstream VGGT 1.9e-3 and pi3 2.3e-3
-  with random weights, float32: README, "Memory: how many frames fit").
+  max; stand-ins with raised layer scales, float64; upstream VGGT 1.9e-3, pi3 2.3e-3 and
+  VGGT-Omega 3.2e-3 with random weights, float32: README, "Memory: how many frames fit").
+
+The storing modes need a family whose heads read the kept outputs a chunk at a time
+(VGGT, pi3, VGGT-Omega); DA3 and MapAnything take ``"all"`` / ``"heads"`` / ``"chunked"``.
 
 The chunked modes are pieces swapped into the model by class (as the AVGGT layers are), so
 parameters and ``state_dict`` keys never change and unpatching restores the model. What a
@@ -558,12 +562,13 @@ class DA3Features:
 
 class DA3Memory(MemoryPlan):
     """Depth Anything 3: every backbone block (per frame, or global from ``alt_start`` on, odd
-    ones) in pieces, upstream's loop keeping what its heads read; the kept outputs
-    normalised in place (:class:`DA3Features`); its DPT head already takes 8 frames at a time."""
+    ones) in pieces, its block loop run by avggt
+    (:meth:`avggt.adapters.da3.DA3Adapter.run_entry`), the kept outputs normalised in place
+    (:class:`DA3Features`); its DPT head already takes 8 frames at a time."""
 
     modes = ("all", "heads", "chunked")
-    why_not = ("DA3's backbone loop (upstream's) makes the outputs its head reads on the device in its dtype "
-               "(not built: a loop run by avggt that keeps them elsewhere)")
+    why_not = ("DA3's DPT head and camera decoder read the kept backbone outputs of every frame as upstream's "
+               "forward hands them over (not built: heads that read them back a chunk at a time)")
 
     def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
         vit = self.adapter.entry()

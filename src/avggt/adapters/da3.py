@@ -3,14 +3,30 @@ as global attention when ``i >= alt_start`` and ``i`` is odd, through ``process_
 
 from __future__ import annotations
 
-from typing import Any
+import sys
+from typing import Any, Callable
 
 import torch
 from torch import nn
 
 from ..config import AVGGTConfig
+from ..memory import CHUNKED_MODES
+from ..trunk import TrunkRun, TrunkStart, trunk_inputs
 from .base import FirstFrameSpecials, SearchedEntryAdapter, first_module_with
 from .rope import VGGT_ROPE, rope_swaps
+
+ENTRY_PARAMS = ("x", "n", "export_feat_layers")  # _get_intermediate_layers_not_chunked(x, n=1, export_feat_layers=[], **kwargs)
+
+
+def _into_views(target: torch.Tensor, frames: torch.Tensor, order: torch.Tensor | None) -> None:
+    """``target[:, order[b, k]] = frames[:, k]`` for each scene ``b``: tokens ``[B, S, N, C]``
+    in the order the reference view leads put back in the views' own order (``order``:
+    the view at each position; ``None``: the same order)."""
+    if order is None:
+        target.copy_(frames)
+        return
+    for b in range(frames.shape[0]):
+        target[b].index_copy_(0, order[b], frames[b])
 
 class DA3Adapter(SearchedEntryAdapter):
     """One camera token per view in the class-token slot (specials 1, before the patches),
@@ -57,7 +73,69 @@ class DA3Adapter(SearchedEntryAdapter):
     def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
         vit = self.entry()
         # the camera tokens are written just before the first global block
-        return [(vit.blocks[vit.alt_start], FirstFrameSpecials), *rope_swaps(vit.rope, VGGT_ROPE)]
+        swaps = [(vit.blocks[vit.alt_start], FirstFrameSpecials), *rope_swaps(vit.rope, VGGT_ROPE)]
+        return swaps + ([(vit.blocks[0], TrunkStart)] if self._runs_blocks(config) else [])  # run_entry's block loop
+
+    def _runs_blocks(self, config: AVGGTConfig) -> bool:
+        """Whether the backbone's block loop runs here (:meth:`run_entry`): in the chunked modes,
+        where its kept outputs join the per-frame and global tokens (``cat_token``)."""
+        return config.memory in CHUNKED_MODES and bool(self.entry().cat_token)
+
+    def _upstream(self, name: str) -> Any:
+        """A name of the module that defines the backbone's class (its reference-view helpers)."""
+        cls = type(self.entry())
+        while "_avggt_parent" in vars(cls):  # a class avggt's patch made of it
+            cls = cls._avggt_parent
+        return getattr(sys.modules[cls.__module__], name)
+
+    def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
+        """The backbone's ``_get_intermediate_layers_not_chunked``; in the chunked modes its block
+        loop runs here. Upstream's holds a block's input and output beside the last per-frame
+        output (which a kept output reads), and at a kept layer both the concatenation of
+        the two and its copy in the views' own order; here each block writes over its input
+        and each kept output is written into one tensor, in the views' own order, as its
+        two halves are made: the same operations on the same rows."""
+        vit = self.entry()
+        if not self._runs_blocks(config) or vit.training:
+            return method(*args, **kwargs)
+        call = dict(zip(ENTRY_PARAMS, args), **kwargs)
+        images, n, export = call["x"], call.get("n", 1), set(call.get("export_feat_layers", ()))
+        B, S, _, H, W = images.shape
+        tokens, _ = trunk_inputs(method, args, kwargs)  # [B*S, N, C], the first block's (a per-frame one)
+        N, C = tokens.shape[1:]
+        pos, pos_nodiff = vit._prepare_rope(B, S, H, W, tokens.device)
+        depth = len(vit.blocks)
+        take = set(range(depth - n, depth)) if isinstance(n, int) else set(n)
+        is_global = lambda i: vit.alt_start != -1 and i >= vit.alt_start and i % 2 == 1  # noqa: E731
+        order = None  # the view at each position, once the reference view leads
+        trunk = TrunkRun(config.memory)
+        outputs, extra, kept = [], [], None
+        for i, block in enumerate(vit.blocks):
+            frames = tokens.view(B, S, N, C)
+            if i == vit.alt_start - 1 and vit.alt_start != -1 and S >= self._upstream("THRESH_FOR_REF_SELECTION") and call.get("cam_token") is None:
+                b_idx = self._upstream("select_reference_view")(frames, strategy=call.get("ref_view_strategy", "saddle_balanced"))
+                order = self._upstream("reorder_by_reference")(torch.arange(S, device=tokens.device).expand(B, S), b_idx)
+                frames = self._upstream("reorder_by_reference")(frames, b_idx)
+            if i == vit.alt_start:
+                cam = call.get("cam_token")
+                if cam is None:
+                    cam = torch.cat([vit.camera_token[:, :1].expand(B, -1, -1), vit.camera_token[:, 1:].expand(B, S - 1, -1)], dim=1)
+                frames[:, :, 0] = cam
+            shape, pos_of = ((B, S * N), pos_nodiff) if is_global(i) else ((B * S, N), pos)
+            run = {"pos": None if pos_of is None or i < vit.rope_start else pos_of.reshape(*shape, 2)}
+            if is_global(i):
+                run["attn_mask"] = call.get("attn_mask")
+            tokens = trunk.block(block, frames.reshape(*shape, C), run)
+            frames = tokens.view(B, S, N, C)
+            if not is_global(i) and (i in take or i + 1 in take):  # the per-frame half of the next kept output
+                kept = tokens.new_empty(B, S, N, 2 * C)
+                _into_views(kept[..., :C], frames, order)
+            if i in take:
+                _into_views(kept[..., C:], frames, order)
+                outputs.append((kept[:, :, 0], kept))
+            if i in export:
+                extra.append(frames.clone())  # its tokens are written over by the next block
+        return outputs, extra
 
     frame_parallel_unsupported = ("infer_gs",)  # the Gaussians of all views come as one set, with no frame axis
 

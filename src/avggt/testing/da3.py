@@ -14,7 +14,7 @@ from torch import nn
 from .layers import LayerScale, Mlp, PatchEmbed, PositionGetter, RoPE2D
 
 REFERENCE_STRATEGIES = ("first", "middle", "saddle_balanced")
-MIN_VIEWS_FOR_REFERENCE = 3
+THRESH_FOR_REF_SELECTION = 3  # views from which a reference view is chosen and moved to the front
 
 
 class Attention(nn.Module):
@@ -76,16 +76,26 @@ def select_reference_view(x: torch.Tensor, strategy: str) -> torch.Tensor:
     raise ValueError(f"ref_view_strategy must be one of {', '.join(map(repr, REFERENCE_STRATEGIES))}; got {strategy!r}")
 
 
-def reference_order(reference: torch.Tensor, S: int) -> torch.Tensor:
-    """``[B, S]`` view order that moves each scene's reference view to the front and shifts
-    the views before it up by one."""
-    views = torch.arange(S, device=reference.device).expand(len(reference), S)
-    ref = reference[:, None]
+def _reference_order(b_idx: torch.Tensor, S: int) -> torch.Tensor:
+    """``[B, S]``: the view at each position once each scene's reference view ``b_idx`` leads
+    and the views before it move up by one."""
+    views = torch.arange(S, device=b_idx.device).expand(len(b_idx), S)
+    ref = b_idx[:, None]
     return torch.where(views == 0, ref, torch.where(views <= ref, views - 1, views))
 
 
-def _reorder(x: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
+def _gather_views(x: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
     return torch.gather(x, 1, order.reshape(*order.shape, *([1] * (x.ndim - 2))).expand(-1, -1, *x.shape[2:]))
+
+
+def reorder_by_reference(x: torch.Tensor, b_idx: torch.Tensor) -> torch.Tensor:
+    """``x [B, S, ...]`` with each scene's reference view first (upstream's name and signature)."""
+    return _gather_views(x, _reference_order(b_idx, x.shape[1]))
+
+
+def restore_original_order(x: torch.Tensor, b_idx: torch.Tensor) -> torch.Tensor:
+    """The inverse of :func:`reorder_by_reference`."""
+    return _gather_views(x, torch.argsort(_reference_order(b_idx, x.shape[1]), dim=1))
 
 
 class DinoVisionTransformer(nn.Module):
@@ -123,7 +133,9 @@ class DinoVisionTransformer(nn.Module):
         tokens = torch.cat([self.cls_token.expand(B * S, -1, -1) + self.pos_embed[:, :1], tokens + grid], dim=1)
         return tokens.reshape(B, S, 1 + h * w, -1)
 
-    def _prepare_rope(self, B: int, S: int, H: int, W: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    def _prepare_rope(self, B: int, S: int, H: int, W: int, device: torch.device) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        if self.rope is None:
+            return None, None
         grid = self.position_getter(B * S, H // 14, W // 14, device).reshape(B, S, -1, 2) + 1
         special = torch.zeros(B, S, 1, 2, dtype=grid.dtype, device=device)
         return torch.cat([special, grid], dim=2), torch.cat([special, torch.ones_like(grid)], dim=2)
@@ -139,15 +151,15 @@ class DinoVisionTransformer(nn.Module):
     def _get_intermediate_layers_not_chunked(self, x: torch.Tensor, n=1, export_feat_layers=(), **kwargs):
         B, S, _, H, W = x.shape
         x = self.prepare_tokens_with_masks(x)
-        pos, pos_nodiff = self._prepare_rope(B, S, H, W, x.device) if self.rope is not None else (None, None)
+        pos, pos_nodiff = self._prepare_rope(B, S, H, W, x.device)
         take = set(range(len(self.blocks) - n, len(self.blocks))) if isinstance(n, int) else set(n)
-        order = None
-        output, local_x = [], x
+        b_idx = None
+        output, aux, local_x = [], [], x
         for i, blk in enumerate(self.blocks):
             g_pos, l_pos = (None, None) if self.rope is None or i < self.rope_start else (pos_nodiff, pos)
-            if i == self.alt_start - 1 and self.alt_start != -1 and S >= MIN_VIEWS_FOR_REFERENCE and kwargs.get("cam_token") is None:
-                order = reference_order(select_reference_view(x, kwargs.get("ref_view_strategy", "saddle_balanced")), S)
-                x, local_x = _reorder(x, order), _reorder(local_x, order)
+            if i == self.alt_start - 1 and self.alt_start != -1 and S >= THRESH_FOR_REF_SELECTION and kwargs.get("cam_token") is None:
+                b_idx = select_reference_view(x, kwargs.get("ref_view_strategy", "saddle_balanced"))
+                x, local_x = reorder_by_reference(x, b_idx), reorder_by_reference(local_x, b_idx)
             if i == self.alt_start:
                 cam = kwargs.get("cam_token")
                 if cam is None:
@@ -161,10 +173,12 @@ class DinoVisionTransformer(nn.Module):
                 local_x = x
             if i in take:
                 out_x = torch.cat([local_x, x], dim=-1) if self.cat_token else x
-                if order is not None:
-                    out_x = _reorder(out_x, torch.argsort(order, dim=1))
+                if b_idx is not None:
+                    out_x = restore_original_order(out_x, b_idx)
                 output.append((out_x[:, :, 0], out_x))
-        return output, []
+            if i in export_feat_layers:
+                aux.append(x)
+        return output, aux
 
     def get_intermediate_layers(self, x: torch.Tensor, n=1, export_feat_layers=(), **kwargs):
         output, aux = self._get_intermediate_layers_not_chunked(x, n, export_feat_layers, **kwargs)
@@ -173,7 +187,7 @@ class DinoVisionTransformer(nn.Module):
         for camera, out in output:
             out = torch.cat([out[..., :C], self.norm(out[..., C:])], dim=-1) if out.shape[-1] == 2 * C else self.norm(out)
             feats.append((out[:, :, 1 + self.num_register_tokens :], camera))
-        return tuple(feats), aux
+        return tuple(feats), [self.norm(t)[:, :, 1 + self.num_register_tokens :] for t in aux]
 
 
 class DinoV2(nn.Module):
