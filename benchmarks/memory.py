@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 import subprocess
 import sys
 from pathlib import Path
@@ -28,7 +29,8 @@ import torch
 
 import avggt
 from avggt.bench import PeakMemory, format_table, measure_in_turns, peak_rss_bytes, write_rows
-from avggt.memory import MEMORY_MODES
+from avggt.adapters import detect
+from avggt.memory import MEMORY_MODES, memory_plan
 from avggt.testing import build, random_images
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -36,6 +38,36 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import setting_panels  # noqa: E402
 
 SETTINGS = {"original": dict(sigma=1, t_early=0), "AVGGT(4)": dict(sigma=4)}
+FAMILIES = ("vggt", "pi3", "vggt_omega", "da3")
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A family's facts for the floor: special tokens and patch size (a frame's tokens), how
+    many trunk outputs ``2C`` wide its heads read (with ``"all"``: how many it keeps), and
+    its outputs' numbers a pixel."""
+
+    specials: int
+    patch: int
+    read: int
+    kept_in_all: int
+    outputs: int
+
+
+FRAMES = {
+    "vggt": Frame(5, 14, 4, 24, 6),  # depth, its confidence, points, theirs
+    "pi3": Frame(5, 14, 1, 1, 7),  # the last two layers side by side; points, local points, confidence
+    "vggt_omega": Frame(17, 16, 4, 4, 6),  # upstream keeps only the 4 its heads read
+    "da3": Frame(1, 14, 4, 4, 2),  # depth, confidence
+}
+
+
+def image_size(family: str, height: int, width_px: int) -> tuple[int, int]:
+    """The images of ``family`` with the patch grid that ``height x width_px`` gives at patch 14."""
+    p = FRAMES[family].patch
+    return height // 14 * p, width_px // 14 * p
+
+
 COLUMNS = ["family", "setting", "memory", "exact", "frames", "peak RSS MB", "peak tensors MB", "RSS MB / frame",
            "tensors MB / frame", "floor MB / frame", "slope / floor", "time vs all"]
 
@@ -54,7 +86,7 @@ def worker(spec: dict) -> None:
     model = _model(spec)
     found = []
     for frames in sorted(spec["frames"]):
-        images = random_images(1, frames, spec["height"], spec["width_px"])
+        images = random_images(1, frames, *image_size(spec["family"], spec["height"], spec["width_px"]))
         with torch.no_grad(), PeakMemory() as meter:
             model(images)
         found.append({"frames": frames, "peak RSS MB": peak_rss_bytes() / 1e6, "peak tensors MB": meter.peak / 1e6})
@@ -72,14 +104,12 @@ def _run_worker(spec: dict) -> list[dict]:
 def floor_bytes(family: str, memory: str, width: int, height: int, width_px: int) -> float:
     """Bytes one frame must hold at the peak: its image and what the heads read throughout,
     plus the residual stream during the trunk or the outputs during the heads (fp32)."""
-    tokens = 5 + (height // 14) * (width_px // 14)
-    pixels = height * width_px
-    read = 4 if family == "vggt" else 1  # VGGT's DPT heads read 4 outputs 2C wide; pi3's heads the last two layers side by side
+    frame = FRAMES[family]
+    H, W = image_size(family, height, width_px)
+    tokens, pixels = frame.specials + (H // frame.patch) * (W // frame.patch), H * W
+    read = frame.kept_in_all if memory == "all" else frame.read
     head_inputs = read * tokens * 2 * width * (2 if memory == "bf16" else 4)
-    if memory == "all" and family == "vggt":
-        head_inputs = 24 * tokens * 2 * width * 4  # every aggregator output kept
-    outputs = (6 if family == "vggt" else 7) * pixels * 4  # depth, its confidence, points, theirs / points, local points, conf
-    return 3 * pixels * 4 + head_inputs + max(tokens * width * 4, outputs)
+    return 3 * pixels * 4 + head_inputs + max(tokens * width * 4, frame.outputs * pixels * 4)
 
 
 def _slope(xs: list[int], ys: list[float]) -> float:
@@ -93,11 +123,17 @@ def time_ratios(args, family: str, setting: str) -> dict[str, float]:
     spec = dict(family=family, setting=setting, memory="all", width=args.width, heads=args.heads,
                 chunk_tokens=args.chunk_tokens, chunk_frames=args.chunk_frames)
     model = _model(spec)
-    images = random_images(1, args.time_frames, args.height, args.width_px)
+    images = random_images(1, args.time_frames, *image_size(family, args.height, args.width_px))
     settings = dict(chunk_tokens=args.chunk_tokens, chunk_frames=args.chunk_frames, **SETTINGS[setting])
-    setups = {m: (lambda m=m: avggt.patch_model(model, memory=m, **settings)) for m in args.modes}
+    modes = [m for m in args.modes if m in modes_of(family)]
+    setups = {m: (lambda m=m: avggt.patch_model(model, memory=m, **settings)) for m in modes}
     found = measure_in_turns(setups, lambda: model(images), repeats=args.repeats)
-    return {m: found[m].seconds / found["all"].seconds for m in args.modes}
+    return {m: found[m].seconds / found["all"].seconds for m in modes}
+
+
+def modes_of(family: str) -> tuple[str, ...]:
+    """The memory modes ``family`` takes."""
+    return memory_plan(detect(build(family))).modes
 
 
 def measure(args) -> list[dict]:
@@ -105,7 +141,7 @@ def measure(args) -> list[dict]:
     for family in args.families:
         for setting in args.settings:
             ratios = time_ratios(args, family, setting)
-            for memory in args.modes:
+            for memory in [m for m in args.modes if m in modes_of(family)]:
                 spec = dict(family=family, setting=setting, memory=memory, frames=args.frames, width=args.width, heads=args.heads,
                             height=args.height, width_px=args.width_px, chunk_tokens=args.chunk_tokens,
                             chunk_frames=args.chunk_frames, threads=args.threads)
@@ -130,6 +166,8 @@ def plot(rows: list[dict], path: Path) -> bool:
     for ax, (family, setting) in panels:
         for memory in dict.fromkeys(r["memory"] for r in rows):
             sel = [r for r in rows if (r["family"], r["setting"], r["memory"]) == (family, setting, memory)]
+            if not sel:  # a mode this family does not take
+                continue
             ax.plot([r["frames"] for r in sel], [r["peak tensors MB"] for r in sel], marker="o",
                     label=f"{memory} ({sel[0]['tensors MB / frame']:.2f} MB/frame)")
         ax.set(title=f"{family} {setting}", xlabel="frames", ylabel="peak activations MB (CPU, measured)")
@@ -141,7 +179,7 @@ def plot(rows: list[dict], path: Path) -> bool:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--families", nargs="+", default=["vggt", "pi3"], choices=["vggt", "pi3"])
+    p.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
     p.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     p.add_argument("--modes", nargs="+", default=list(MEMORY_MODES), choices=list(MEMORY_MODES))
     p.add_argument("--frames", type=int, nargs="+", default=[8, 16, 32])

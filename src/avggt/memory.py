@@ -5,8 +5,8 @@ One name per mode, the same in :func:`avggt.patch_model` (``memory=``), the conf
 ``avggt.planning.MEMORY_MODES``, maps each name to whether its outputs are exact):
 
 - ``"all"``: upstream's forward, every trunk output kept (exact);
-- ``"heads"``: only the trunk outputs the heads read are kept (VGGT; pi3 keeps only those
-  anyway) (exact);
+- ``"heads"``: only the trunk outputs the heads read are kept (VGGT; the other families
+  keep only those anyway) (exact);
 - ``"chunked"``: ``"heads"``, plus the per-token work of every trunk block (frame layout:
   the whole block a chunk of frames at a time; global layout: the MLP half a chunk of
   tokens at a time, added in place, and a patched attention's q / k / v, of k only what
