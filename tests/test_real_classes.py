@@ -137,3 +137,24 @@ def test_the_chunked_memory_mode_equals_all_on_the_real_class(family):
         trunk, heads = trunk_outputs(model, inputs)
     assert rel(trunk, want_trunk) < 1e-10 and rel(heads, want_heads) < 1e-10
     avggt.unpatch_model(model)
+
+
+def test_da3s_dpt_head_takes_chunk_frames_frames_at_a_time():
+    """In the chunked modes ``chunk_frames`` sets the frames DualDPT runs at once (its own
+    ``chunk_size``, 8 by default, otherwise)."""
+    model = real_da3()
+    impl = type(model.head)._forward_impl
+    rows = []
+
+    def counted(self, feats, *args, **kwargs):
+        rows.append(feats[0].shape[0])
+        return impl(self, feats, *args, **kwargs)
+
+    images = da3_images(frames=5)
+    with torch.no_grad(), pytest.MonkeyPatch.context() as patch:
+        patch.setattr(type(model.head), "_forward_impl", counted)
+        for memory, want in (("all", [5]), ("chunked", [2, 2, 1])):
+            rows.clear()
+            avggt.patch_model(model, memory=memory, chunk_frames=2)
+            model(images)
+            assert rows == want, memory

@@ -43,6 +43,7 @@ so the planner can trace it.
 from __future__ import annotations
 
 import contextlib
+import inspect
 from typing import TYPE_CHECKING, Any, Iterator
 
 import torch
@@ -560,11 +561,21 @@ class DA3Features:
         return tuple(feats), [self.norm(t)[:, :, start:] for t in extra]
 
 
+class ChunkSizedHead:
+    """A per-frame head that takes its frame chunk as ``chunk_size`` (DA3's DualDPT, 8 by
+    default): in the chunked modes ``chunk_frames``, unless the caller gives one."""
+
+    def forward(self, *args, **kwargs):
+        if not _runs_plain(self) and "chunk_size" not in inspect.signature(super().forward).bind_partial(*args, **kwargs).arguments:
+            kwargs["chunk_size"] = _config(self).chunk_frames
+        return super().forward(*args, **kwargs)
+
+
 class DA3Memory(MemoryPlan):
     """Depth Anything 3: every backbone block (per frame, or global from ``alt_start`` on, odd
     ones) in pieces, its block loop run by avggt
     (:meth:`avggt.adapters.da3.DA3Adapter.run_entry`), the kept outputs normalised in place
-    (:class:`DA3Features`); its DPT head already takes 8 frames at a time."""
+    (:class:`DA3Features`); its DPT heads ``chunk_frames`` frames at a time (:class:`ChunkSizedHead`)."""
 
     modes = ("all", "heads", "chunked")
     why_not = ("DA3's DPT head and camera decoder read the kept backbone outputs of every frame as upstream's "
@@ -574,7 +585,10 @@ class DA3Memory(MemoryPlan):
         vit = self.adapter.entry()
         global_blocks = {id(b) for b in self.adapter.global_blocks()}
         blocks = [(b, ChunkedBlock if id(b) in global_blocks else ChunkedFrameBlock) for b in vit.blocks]
-        return blocks + [(vit, DA3Features)]
+        trunk = {id(m) for m in vit.modules()}
+        heads = [m for m in self.adapter.model.modules()
+                 if id(m) not in trunk and "chunk_size" in inspect.signature(type(m).forward).parameters]
+        return blocks + [(vit, DA3Features)] + [(h, ChunkSizedHead) for h in heads]
 
 
 class MapAnythingMemory(MemoryPlan):
