@@ -81,6 +81,20 @@ def test_exact_modes_equal_the_plain_path_in_float64(family, setting, shape):
         avggt.unpatch_model(model)
 
 
+@pytest.mark.parametrize("out_layers", [(4, 5, 8, 11), (2, 3, 6, 7)])
+def test_da3_keeping_per_frame_layers_equals_the_plain_path_in_float64(out_layers):
+    """DA3's kept outputs are ``[last per-frame output | this layer's]``: a per-frame layer
+    kept gives its own tokens twice, and a kept global layer right after a kept per-frame
+    one starts from that layer's tokens; before (2, 3) and after ``alt_start`` (4, 8), the
+    reference view moved (4 frames)."""
+    torch.manual_seed(0)
+    model = make_sensitive(build("da3", out_layers=out_layers)).requires_grad_(False).to(torch.float64)
+    images = random_images(2, 4, 42, 70, seed=1, dtype=torch.float64)
+    ref = plain(model, images, SETTINGS["avggt"])
+    avggt.patch_model(model, memory="chunked", **SETTINGS["avggt"], **CHUNKS)
+    assert deviation(outputs(model, images), ref) <= TOL[torch.float64]
+
+
 @pytest.mark.parametrize("family", FAMILIES)
 def test_keys_streamed_a_chunk_at_a_time_equal_the_plain_path_in_float64(family, monkeypatch):
     """With sigma 9 over 6 frames of 5 x 7 patches most keys are dropped (95 of 240 kept), so the chunked modes never hold the

@@ -28,6 +28,7 @@ def _into_views(target: torch.Tensor, frames: torch.Tensor, order: torch.Tensor 
     for b in range(frames.shape[0]):
         target[b].index_copy_(0, order[b], frames[b])
 
+
 class DA3Adapter(SearchedEntryAdapter):
     """One camera token per view in the class-token slot (specials 1, before the patches),
     patch 14; global layers see ``pos_nodiff`` positions (every patch at (1, 1)), which G2F
@@ -109,7 +110,7 @@ class DA3Adapter(SearchedEntryAdapter):
         is_global = lambda i: vit.alt_start != -1 and i >= vit.alt_start and i % 2 == 1  # noqa: E731
         order = None  # the view at each position, once the reference view leads
         trunk = TrunkRun(config.memory)
-        outputs, extra, kept = [], [], None
+        outputs, extra, pending = [], [], None
         for i, block in enumerate(vit.blocks):
             frames = tokens.view(B, S, N, C)
             if i == vit.alt_start - 1 and vit.alt_start != -1 and S >= self._upstream("THRESH_FOR_REF_SELECTION") and call.get("cam_token") is None:
@@ -127,10 +128,13 @@ class DA3Adapter(SearchedEntryAdapter):
                 run["attn_mask"] = call.get("attn_mask")
             tokens = trunk.block(block, frames.reshape(*shape, C), run)
             frames = tokens.view(B, S, N, C)
-            if not is_global(i) and (i in take or i + 1 in take):  # the per-frame half of the next kept output
-                kept = tokens.new_empty(B, S, N, 2 * C)
-                _into_views(kept[..., :C], frames, order)
-            if i in take:
+            if not is_global(i) and i + 1 in take and is_global(i + 1):  # the per-frame half of the next layer's output
+                pending = tokens.new_empty(B, S, N, 2 * C)
+                _into_views(pending[..., :C], frames, order)
+            if i in take:  # [the last per-frame output | this one]
+                kept = pending if is_global(i) else tokens.new_empty(B, S, N, 2 * C)
+                if not is_global(i):
+                    _into_views(kept[..., :C], frames, order)
                 _into_views(kept[..., C:], frames, order)
                 outputs.append((kept[:, :, 0], kept))
             if i in export:
