@@ -452,6 +452,24 @@ class StoredSpecialsOutput:
 # --- what each family holds where ---------------------------------------------------------
 
 
+def heads_outside(model: nn.Module, trunk: nn.Module, has) -> list[nn.Module]:
+    """The modules of ``model`` outside ``trunk`` for which ``has(module)`` holds (its heads of a kind)."""
+    inside = {id(m) for m in trunk.modules()}
+    return [m for m in model.modules() if id(m) not in inside and has(m)]
+
+
+def reads_layers(module: nn.Module) -> bool:
+    """A dense (DPT) head: it names the trunk layers it reads (``intermediate_layer_idx``)."""
+    return hasattr(module, "intermediate_layer_idx")
+
+
+def block_swaps(adapter, blocks) -> list[tuple[nn.Module, type]]:
+    """Each of the trunk's ``blocks`` swapped for pieces: :class:`ChunkedBlock` where the
+    family's adapter names it a global block, :class:`ChunkedFrameBlock` otherwise."""
+    global_blocks = {id(b) for b in adapter.global_blocks()}
+    return [(b, ChunkedBlock if id(b) in global_blocks else ChunkedFrameBlock) for b in blocks]
+
+
 class MemoryPlan:
     """A family's facts for the memory modes: its trunk blocks, the modules that run per
     frame, and the heads that read stored trunk outputs. ``swaps`` lists the class swaps a
@@ -500,10 +518,8 @@ class VGGTMemory(MemoryPlan):
 
     def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
         agg = self.adapter.entry()
-        swaps = [(b, ChunkedFrameBlock) for b in agg.frame_blocks] + [(b, ChunkedBlock) for b in agg.global_blocks]
-        trunk = {id(m) for m in agg.modules()}
-        heads = [m for m in self.adapter.model.modules() if id(m) not in trunk and hasattr(m, "intermediate_layer_idx")]
-        swaps += [(h, FrameChunkedDenseHead) for h in heads]
+        swaps = block_swaps(self.adapter, [*agg.frame_blocks, *agg.global_blocks])
+        swaps += [(h, FrameChunkedDenseHead) for h in heads_outside(self.adapter.model, agg, reads_layers)]
         camera = getattr(self.adapter.model, "camera_head", None)
         if memory in STORING_MODES and isinstance(camera, nn.Module):
             swaps.append((camera, StoredSpecialsHead))
@@ -526,9 +542,8 @@ class VGGTOmegaMemory(MemoryPlan):
 
     def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
         model, agg = self.adapter.model, self.adapter.entry()
-        swaps = [(b, ChunkedFrameBlock) for b in agg.frame_blocks] + [(b, ChunkedBlock) for b in self.adapter.global_blocks()]
-        trunk = {id(m) for m in agg.modules()}
-        swaps += [(h, FrameChunkedDenseHead) for h in model.modules() if id(h) not in trunk and hasattr(h, "intermediate_layer_idx")]
+        swaps = block_swaps(self.adapter, [*agg.frame_blocks, *self.adapter.global_blocks()])  # "register" layers stay
+        swaps += [(h, FrameChunkedDenseHead) for h in heads_outside(model, agg, reads_layers)]
         if memory in STORING_MODES:
             readers = [getattr(model, name, None) for name in ("camera_head", "text_alignment_head")]
             swaps += [(h, StoredSpecialsHead) for h in readers if isinstance(h, nn.Module)]
@@ -583,12 +598,8 @@ class DA3Memory(MemoryPlan):
 
     def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
         vit = self.adapter.entry()
-        global_blocks = {id(b) for b in self.adapter.global_blocks()}
-        blocks = [(b, ChunkedBlock if id(b) in global_blocks else ChunkedFrameBlock) for b in vit.blocks]
-        trunk = {id(m) for m in vit.modules()}
-        heads = [m for m in self.adapter.model.modules()
-                 if id(m) not in trunk and "chunk_size" in inspect.signature(type(m).forward).parameters]
-        return blocks + [(vit, DA3Features)] + [(h, ChunkSizedHead) for h in heads]
+        heads = heads_outside(self.adapter.model, vit, lambda m: "chunk_size" in inspect.signature(type(m).forward).parameters)
+        return block_swaps(self.adapter, vit.blocks) + [(vit, DA3Features)] + [(h, ChunkSizedHead) for h in heads]
 
 
 class MapAnythingMemory(MemoryPlan):
@@ -600,7 +611,7 @@ class MapAnythingMemory(MemoryPlan):
                "tensors as it makes them, on the device in its dtype (not built: a loop run by avggt)")
 
     def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
-        return [(b, ChunkedFrameBlock if i % 2 else ChunkedBlock) for i, b in enumerate(self.adapter.entry().self_attention_blocks)]
+        return block_swaps(self.adapter, self.adapter.entry().self_attention_blocks)
 
 
 PI3_DECODERS = ("point_decoder", "conf_decoder", "camera_decoder")
@@ -679,7 +690,7 @@ class Pi3Memory(MemoryPlan):
 
     def chunked_swaps(self, memory: str) -> list[tuple[nn.Module, type]]:
         model = self.adapter.model
-        swaps = [(b, ChunkedBlock if i % 2 else ChunkedFrameBlock) for i, b in enumerate(model.decoder)]  # odd blocks global
+        swaps = block_swaps(self.adapter, model.decoder)
         swaps.append((model.encoder, FrameChunked))
         swaps += [(d, FrameChunkedReader) for d in self.decoders()]
         if isinstance(camera := getattr(model, "camera_head", None), nn.Module):

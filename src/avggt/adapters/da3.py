@@ -56,9 +56,13 @@ class DA3Adapter(SearchedEntryAdapter):
         mono = tuple(a for a in cls.entry_attributes if a != "camera_token")
         return super().find_entry(model) or first_module_with(model, mono, lambda m: m.alt_start == -1)
 
-    def global_blocks(self) -> list[nn.Module]:
+    def is_global(self, i: int) -> bool:
+        """Whether backbone block ``i`` is a global one."""
         vit = self.entry()
-        return [b for i, b in enumerate(vit.blocks) if vit.alt_start != -1 and i >= vit.alt_start and i % 2 == 1]
+        return vit.alt_start != -1 and i >= vit.alt_start and i % 2 == 1
+
+    def global_blocks(self) -> list[nn.Module]:
+        return [b for i, b in enumerate(self.entry().blocks) if self.is_global(i)]
 
     def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
         B, N, C = x.shape
@@ -107,7 +111,7 @@ class DA3Adapter(SearchedEntryAdapter):
         pos, pos_nodiff = vit._prepare_rope(B, S, H, W, tokens.device)
         depth = len(vit.blocks)
         take = set(range(depth - n, depth)) if isinstance(n, int) else set(n)
-        is_global = lambda i: vit.alt_start != -1 and i >= vit.alt_start and i % 2 == 1  # noqa: E731
+        is_global = self.is_global
         order = None  # the view at each position, once the reference view leads
         trunk = TrunkRun(config.memory)
         outputs, extra, pending = [], [], None

@@ -9,7 +9,7 @@ from torch import nn
 
 from ..config import AVGGTConfig
 from ..context import STATE
-from ..memory import CHUNKED_MODES, Pieces, frames_to_device, row_chunks, stored_done
+from ..memory import CHUNKED_MODES, Pieces, frames_to_device, heads_outside, reads_layers, row_chunks, stored_done
 from ..trunk import TrunkRun, TrunkStart, trunk_inputs
 from .base import FamilyAdapter, FirstFrameSpecials
 from .rope import VGGT_ROPE, rope_swaps
@@ -89,8 +89,7 @@ class VGGTAdapter(FamilyAdapter):
         """Aggregator outputs the heads read: each DPT head's ``intermediate_layer_idx``
         (upstream's default 4, 11, 17, 23 when no head says) and the last (camera head)."""
         entry = self.entry()
-        trunk = {id(m) for m in entry.modules()}
-        read = [set(m.intermediate_layer_idx) for m in self.model.modules() if id(m) not in trunk and hasattr(m, "intermediate_layer_idx")]
+        read = [set(m.intermediate_layer_idx) for m in heads_outside(self.model, entry, reads_layers)]
         return (set().union(*read) if read else set(DPT_LAYERS)) | {len(entry.global_blocks) - 1}
 
     def later_frame_specials(self) -> torch.Tensor:
