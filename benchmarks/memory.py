@@ -1,6 +1,6 @@
 """Memory modes on CPU: measured peak memory against frame count, MB per frame, time cost.
 
-For each family, setting and memory mode (:data:`avggt.memory.MEMORY_MODES`), a fresh
+For each family, setting and memory mode (:data:`avggt.modes.MEMORY_MODES`), a fresh
 process (``python benchmarks/memory.py --worker ...``) runs one forward of the stand-in
 model per frame count, in ascending order, and reports after each the peak bytes of tensors
 alive at once (``avggt.bench.PeakMemory``: activations, inputs and outputs made in the
@@ -29,8 +29,8 @@ import torch
 
 import avggt
 from avggt.bench import PeakMemory, format_table, measure_in_turns, peak_rss_bytes, write_rows
-from avggt.adapters import detect
-from avggt.memory import MEMORY_MODES, memory_plan
+from avggt.adapters.registry import detect, memory_plan
+from avggt.modes import MEMORY_MODES
 from avggt.testing import build, random_images
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

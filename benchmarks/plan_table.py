@@ -24,7 +24,7 @@ SIZES = {"vggt_omega": "512x384"}
 def modes_of(family: str) -> list[str]:
     """The memory modes the family's stand-in accepts (patch_model refuses the others by name)."""
     import avggt
-    from avggt.memory import MEMORY_MODES
+    from avggt.modes import MEMORY_MODES
 
     ok = []
     for memory in MEMORY_MODES:

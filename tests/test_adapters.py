@@ -4,7 +4,9 @@ import pytest
 import torch
 
 import avggt
-from avggt.adapters import Pi3Adapter, VGGTAdapter, detect
+from avggt.adapters.pi3.adapter import Pi3Adapter
+from avggt.adapters.registry import detect
+from avggt.adapters.vggt.adapter import VGGTAdapter
 from avggt.testing import build, make_sensitive, random_images
 
 

@@ -12,11 +12,11 @@ from PIL import Image
 from safetensors.torch import load_file, save_file
 
 import avggt
-import avggt.io
+import avggt.weights
 from avggt.cli import main
 from avggt.demo import run_demo
 from avggt.inference import predict
-from avggt.io import load_images
+from avggt.images import load_images
 from avggt.testing import build
 
 
@@ -142,7 +142,7 @@ def test_hub_id_downloads_safetensors_else_pt(scene, monkeypatch):
     import huggingface_hub
     from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
 
-    from avggt.io import load_state_dict
+    from avggt.weights import load_state_dict
 
     asked = []
 
@@ -155,7 +155,7 @@ def test_hub_id_downloads_safetensors_else_pt(scene, monkeypatch):
         return str(scene / "pi3.pt")
 
     monkeypatch.setattr(huggingface_hub, "hf_hub_download", fake_download)
-    monkeypatch.setattr(avggt.io, "_hub_reachable", lambda: None)
+    monkeypatch.setattr(avggt.weights, "_hub_reachable", lambda: None)
     state = load_state_dict("someone/Pi3")
     assert asked == [("someone/Pi3", "model.safetensors", True), ("someone/Pi3", "model.pt", True),
                      ("someone/Pi3", "model.safetensors", False), ("someone/Pi3", "model.pt", False)]
@@ -318,7 +318,7 @@ def test_hub_offline_says_so_quickly(monkeypatch, tmp_path):
     """HF_HUB_OFFLINE set and nothing cached: no retries, advice instead."""
     from huggingface_hub import constants
 
-    from avggt.io import HubUnreachable, load_state_dict
+    from avggt.weights import HubUnreachable, load_state_dict
 
     monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path))
@@ -331,7 +331,7 @@ def test_hub_unreachable_is_found_in_seconds(monkeypatch, tmp_path):
     """A hub endpoint nobody answers (a closed local port): refused at once, no 50 s of retries."""
     from huggingface_hub import constants
 
-    from avggt.io import HubUnreachable, load_state_dict
+    from avggt.weights import HubUnreachable, load_state_dict
 
     monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path))
     monkeypatch.setattr(constants, "ENDPOINT", "http://127.0.0.1:9")

@@ -148,7 +148,7 @@ def test_layers_share_their_compiled_frames_where_upstreams_rope_still_breaks(fa
     """With a RoPE avggt cannot size (the swap turned off), upstream's break splits every
     layer into frames of its own; those frames must not guard on the layer (its name for
     error messages, say), or the 24 / 18 global layers recompile them past the limit."""
-    monkeypatch.setattr(f"avggt.adapters.{family}.rope_swaps", lambda *args: [])
+    monkeypatch.setattr("avggt.adapters.parts.rope.rope_swaps", lambda *args: [])
     model, inputs = full_depth(family)
     outputs, frames = compile_twice(model, inputs, recompile_limit=8)
     assert frames[1] == frames[0] > 1  # the breaks are there, and a second call compiles nothing

@@ -6,6 +6,7 @@ import pytest
 
 import avggt
 from avggt import AVGGTConfig, get_preset, sigma_to_strides
+from avggt.adapters.registry import resolve_config
 
 
 def test_paper_sigma_mapping():
@@ -61,14 +62,14 @@ def test_round_trip_and_resolve(tmp_path):
     path = tmp_path / "c.json"
     path.write_text(json.dumps(cfg.to_dict()))
     assert AVGGTConfig.from_file(path) == cfg
-    resolved = cfg.resolve("vggt", 24)
+    resolved = resolve_config(cfg, "vggt", 24)
     assert (resolved.t_early, resolved.keep_first_frame, resolved.family) == (9, True, "vggt")
     with pytest.raises(ValueError, match=r"t_early must be in 0..24"):
-        cfg.replace(t_early=25).resolve("vggt", 24)
+        resolve_config(cfg.replace(t_early=25), "vggt", 24)
     with pytest.raises(ValueError, match=r"t_end must be in 0..17"):
-        cfg.replace(t_end=18).resolve("pi3", 18)
+        resolve_config(cfg.replace(t_end=18), "pi3", 18)
     with pytest.raises(ValueError, match="config is for family 'vggt' but the model is 'pi3'"):
-        get_preset("vggt").resolve("pi3", 18)
+        resolve_config(get_preset("vggt"), "pi3", 18)
 
 
 @pytest.mark.parametrize(
@@ -76,7 +77,7 @@ def test_round_trip_and_resolve(tmp_path):
     [("mean_weight", "sum", "mean_weight must be one of 'single', 'count'"),
      ("backend", "cuda", "backend must be one of 'auto', 'reference', 'sdpa', 'flash_attn'"),
      ("t_early", -1, "t_early must be a non-negative int"), ("diagonal", 1, "diagonal must be True or False"),
-     ("family", "dust3r", "family must be one of 'vggt', 'pi3', 'pi3x'")],
+     ("family", "", "family must be a family name or None")],
 )
 def test_bad_fields_are_named(field, value, message):
     with pytest.raises(ValueError, match=message):
@@ -96,3 +97,8 @@ def test_memory_mode_is_one_field_checked_by_name(tmp_path):
     assert AVGGTConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ValueError, match="unknown config keys \\['keep_intermediates'\\]"):
         AVGGTConfig.from_dict({"keep_intermediates": "heads"})
+
+
+def test_a_config_for_an_unknown_family_is_refused_by_name():
+    with pytest.raises(ValueError, match="config family must be one of 'vggt', 'pi3', 'pi3x'"):
+        resolve_config(AVGGTConfig(family="dust3r"), "vggt", 24)

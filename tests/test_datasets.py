@@ -8,7 +8,8 @@ import pytest
 import torch
 from PIL import Image
 
-from avggt.datasets import load_depth, load_scenes, sample_frames
+from avggt.datasets import load_depth, load_scenes
+from avggt.images import sample_frames
 
 
 def c2w_for(i):

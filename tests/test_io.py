@@ -1,4 +1,4 @@
-"""What ``avggt.io`` and ``avggt.inference`` make of a user's files: videos and sampling,
+"""What ``avggt.images``, ``avggt.weights`` and ``avggt.inference`` make of a user's files: videos and sampling,
 checkpoints (their family, their format), and each family's outputs in the common names."""
 
 import sys
@@ -11,7 +11,9 @@ from safetensors.torch import save_file
 
 from avggt.geometry import quaternion_to_matrix
 from avggt.inference import model_inputs, standardize
-from avggt.io import checkpoint_family, checkpoint_keys, find_images, load_inputs, load_state_dict, read_video
+from avggt.adapters.registry import checkpoint_family
+from avggt.images import find_images, load_inputs, read_video
+from avggt.weights import checkpoint_keys, load_state_dict
 from avggt.testing import build
 
 
@@ -183,7 +185,7 @@ def test_random_vggt_omega_gets_upstreams_init_for_what_its_init_leaves_empty(tm
         "    if isinstance(module, LayerScale):\n"
         "        module.gamma.data.fill_(1e-5)\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    from avggt.io import build_model
+    from avggt.weights import build_model
 
     try:
         model, what = build_model("vggt_omega", "random")

@@ -11,8 +11,9 @@ from torch.utils._python_dispatch import TorchDispatchMode
 import avggt
 from avggt.bench import PeakMemory
 from avggt.inference import predict
-from avggt.adapters import detect
-from avggt.memory import MEMORY_MODES, memory_plan, takes_host_images
+from avggt.adapters.registry import detect, memory_plan
+from avggt.modes import MEMORY_MODES
+from avggt.patch import takes_host_images
 from avggt.planning import PositionBound
 from avggt.testing import build, make_sensitive, random_images
 
@@ -261,7 +262,7 @@ def test_pi3s_trunk_frees_only_the_encoder_output_its_own_forward_handed_over(mo
     """The chunked trunk empties the encoder output pi3's forward made (its memory is then
     free while the trunk runs), never a tensor a caller passes to ``decode`` itself, and
     writes over no caller's tensor."""
-    import avggt.adapters.pi3 as pi3_adapter
+    import avggt.adapters.pi3.adapter as pi3_adapter
 
     model = model_of("pi3", torch.float32)
     avggt.patch_model(model, sigma=4, t_early=1, memory="chunked", **CHUNKS)
@@ -315,7 +316,8 @@ def test_images_in_host_memory_reach_the_device_a_chunk_of_frames_at_a_time(fami
         if memory not in memory_plan(detect(model)).modes:
             continue
         avggt.patch_model(model, sigma=4, memory=memory, chunk_frames=2)
-        assert takes_host_images(model) == chunked, memory
+        with torch.no_grad():  # as predict asks: with gradients the chunked modes run as "heads"
+            assert takes_host_images(model) == chunked, memory
         with PositionBound(W), _ImageCopies(H, W) as copies:
             out = predict(model, family, images)
         assert copies.frames == ([2, 2, 1] if chunked else [5]), memory

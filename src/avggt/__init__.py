@@ -1,14 +1,15 @@
-"""avggt: training-free AVGGT acceleration of VGGT and pi3, patched in place.
+"""avggt: training-free AVGGT acceleration of VGGT, pi3 and the models built the same way, patched in place.
 
 >>> import avggt
 >>> avggt.patch_model(model, sigma=4)   # doctest: +SKIP
 """
 
 from . import analysis, datasets, distributed, metrics
-from .config import AVGGTConfig, available_configs, get_preset, sigma_to_strides
+from .adapters.registry import get_preset
+from .config import AVGGTConfig, available_configs, sigma_to_strides
 from .eval import compare
 from .kernels import BackendUnavailable, available_backends, subsampled_attention
-from .memory import MEMORY_MODES
+from .modes import MEMORY_MODES
 from .patch import is_patched, patch_config, patch_model, unpatch_model
 from .planning import plan
 from .selection import Layout, Selection, register_selection, select_tokens

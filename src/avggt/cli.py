@@ -22,7 +22,9 @@ import torch
 from . import results
 from .bench import describe_deviation, format_table
 from .config import AVGGTConfig, available_configs, sigma_to_strides
-from .io import FAMILIES, RANDOM, Family
+from .adapters.family import Family
+from .adapters.registry import FAMILIES, configs_for, same_group
+from .weights import RANDOM
 from .viewer import MAX_POINTS as VIEW_MAX_POINTS
 
 FAMILY_NAMES = list(FAMILIES)
@@ -132,7 +134,7 @@ def _family(args: argparse.Namespace) -> Family:
     fam = FAMILIES[args.model]
     if args.width is None:
         args.width = fam.width
-    from .io import check_width
+    from .images import check_width
 
     check_width(args.width, fam.patch)
     return fam
@@ -141,16 +143,15 @@ def _family(args: argparse.Namespace) -> Family:
 def _check_config(name: str, family_name: str) -> AVGGTConfig:
     """The config ``name`` (file or preset name), refused when it is for another family."""
     config = AVGGTConfig.from_file(name)
-    group = {"pi3x": "pi3"}
-    if config.family is not None and group.get(config.family, config.family) != group.get(family_name, family_name):
-        fitting = [c for c in available_configs() if c.startswith(group.get(family_name, family_name))]
+    if config.family is not None and not same_group(config.family, family_name):
+        fitting = configs_for(family_name, available_configs())
         raise ValueError(f"config {name!r} is for {config.family}, but --model is {family_name}; "
                          f"configs for {family_name}: {', '.join(fitting) or 'its preset (no --config)'}")
     return config
 
 
 def _check_sampling(args: argparse.Namespace) -> None:
-    from .datasets import sample_frames
+    from .images import sample_frames
 
     try:
         sample_frames(1, args.every, args.max_frames)
@@ -159,7 +160,7 @@ def _check_sampling(args: argparse.Namespace) -> None:
 
 
 def _load_model(args: argparse.Namespace, fam: Family, feedback: Feedback) -> tuple[torch.nn.Module, str, float]:
-    from .io import build_model
+    from .weights import build_model
 
     feedback.step(f"loading {fam.name} weights ({args.weights})")
     start = time.perf_counter()
@@ -173,7 +174,7 @@ def _eval(args: argparse.Namespace) -> int:
     from .bench import write_rows
     from .datasets import load_scenes
     from .eval import compare, evaluate
-    from .io import load_images
+    from .images import load_images
 
     _check_device(args.device)
     fam = _family(args)
@@ -206,8 +207,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 def _analyze(args: argparse.Namespace) -> int:
     from . import analysis
-    from .inference import model_inputs
-    from .io import load_inputs
+    from .images import load_inputs
 
     _check_device(args.device)
     fam = _family(args)
@@ -217,9 +217,9 @@ def _analyze(args: argparse.Namespace) -> int:
     if args.plots:
         _check_output("--plots", args.plots, folder=True)
     sweeps = [analysis.parse_sweep(spec) for spec in args.sweep]
-    if args.rotation and fam.name == "mapanything":
-        raise ValueError("--rotation rotates an image tensor, and MapAnything takes a list of views; "
-                         "run it on vggt, pi3, pi3x, vggt_omega or da3")
+    if args.rotation and not fam.image_tensor:
+        tensor_families = ", ".join(f.name for f in FAMILIES.values() if f.image_tensor)
+        raise ValueError(f"--rotation rotates an image tensor, and {fam.name} takes a list of views; run it on {tensor_families}")
     images, names, available = load_inputs(args.images, args.width, fam.patch, args.every, args.max_frames)
     images = images.to(args.device)
     if len(names) < available:
@@ -230,7 +230,7 @@ def _analyze(args: argparse.Namespace) -> int:
 
     patches = len(names) * (images.shape[-2] // fam.patch) * (images.shape[-1] // fam.patch)
     feedback.step("per-layer attention statistics")
-    (inputs,) = model_inputs(fam.name, images)  # the family's own input convention (DA3 normalised, MapAnything's views)
+    (inputs,) = fam.inputs(images)  # the family's own input convention (DA3 normalised, MapAnything's views)
     stats = analysis.capture(model, inputs, args.layers, args.topk, full=bool(args.plots) and patches <= analysis.MAX_FULL_TOKENS)
     plan = analysis.suggest_schedule(stats)
     fields = ["layer", "peak", "entropy", "self_share", "same_position_share", "same_row_share", "other_share", "distinct_keys"]
@@ -329,7 +329,7 @@ def _run(args: argparse.Namespace) -> int:
 def _write_outputs(arrays: dict[str, np.ndarray], outputs: dict[str, Path], names: list[str]) -> list[str]:
     """Write every output that can be written; return a line for each that could not."""
     def ply() -> str:
-        from .io import write_ply
+        from .results import write_ply
 
         keep = results.confident(arrays)
         write_ply(outputs["ply"], arrays["points"][keep], results.colors(arrays)[keep])
@@ -371,7 +371,8 @@ def _settings(model: torch.nn.Module) -> str:
 def _run_model(args: argparse.Namespace, parallel: bool, fam: Family, config: AVGGTConfig | None,
                outputs: dict[str, Path]) -> int:
     from .inference import predict
-    from .io import load_inputs, to_numpy
+    from .images import load_inputs
+    from .results import to_numpy
     from .patch import patch_model
 
     lead = not parallel or torch.distributed.get_rank() == 0
@@ -463,7 +464,8 @@ def _view(args: argparse.Namespace) -> int:
 def _random_result(args: argparse.Namespace) -> tuple[dict[str, np.ndarray], str]:
     """``avggt view --weights random``: a run of the random-weight model on random images."""
     from .inference import predict
-    from .io import build_model, to_numpy
+    from .results import to_numpy
+    from .weights import build_model
     from .testing import random_images
 
     fam = FAMILIES[args.model]
@@ -588,7 +590,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _memory(p: argparse.ArgumentParser) -> None:
-    from .memory import MEMORY_MODES
+    from .modes import MEMORY_MODES
 
     modes = ", ".join(f"{k} ({'exact' if exact else 'lossy'})" for k, exact in MEMORY_MODES.items())
     p.add_argument("--memory", default=None, choices=list(MEMORY_MODES),

@@ -1,8 +1,8 @@
-"""AVGGT settings: the config dataclass, sigma-to-stride mapping and the per-family presets.
+"""AVGGT settings: the config dataclass, the sigma-to-stride mapping and the config files.
 
 Presets and the paper's ablation rows live as JSON files in ``configs/`` (shipped inside the
-wheel as ``avggt/configs``); :func:`get_preset` reads them, so the files are the one source
-of truth.
+wheel as ``avggt/configs``); a family's preset is the file named after it
+(:func:`avggt.adapters.registry.get_preset`), so the files are the one source of truth.
 """
 
 from __future__ import annotations
@@ -14,15 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Union
 
-from .memory import check_memory
+from .kernels import BACKENDS, MEAN_WEIGHTS
+from .modes import check_memory
 from .selection import selection_rules
 
-FAMILIES = ("vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything")
-# Families without a calibrated t_early convert VGGT's share of its global layers (9 of 24),
-# rounded half up: a starting point; `avggt analyze` calibrates it on real weights.
-T_EARLY_SHARE = 9 / 24
-MEAN_WEIGHTS = ("single", "count")
-BACKENDS = ("auto", "reference", "sdpa", "flash_attn")
 EARLY_MODES = ("frame", "mean")
 
 Sigma = Union[int, tuple[int, int]]
@@ -59,9 +54,9 @@ class AVGGTConfig:
     """Everything that decides what a patched model computes.
 
     ``t_early`` and ``keep_first_frame`` may stay ``None``: :meth:`resolve` fills them from
-    the model family's preset (a preset without ``t_early`` takes :data:`T_EARLY_SHARE` of
-    the model's global layers). ``t_end=None`` converts no late layers.
-    ``memory`` is a memory mode of :data:`avggt.memory.MEMORY_MODES` (``"heads"`` keeps only
+    the model family's preset. ``t_end=None`` converts no late layers. ``family`` names the
+    family the config is for (checked against the model by the registry).
+    ``memory`` is a memory mode of :data:`avggt.modes.MEMORY_MODES` (``"heads"`` keeps only
     the trunk outputs the heads read; ``"chunked"`` and the modes after it also compute in
     pieces of ``chunk_tokens`` tokens and ``chunk_frames`` frames).
     ``early="mean"`` runs the converted layers as G2M (one mean key/value for the whole
@@ -106,8 +101,8 @@ class AVGGTConfig:
         _check_choice("early", self.early, EARLY_MODES)
         if not isinstance(self.selection_seed, int) or isinstance(self.selection_seed, bool):
             raise ValueError(f"selection_seed must be an int; got {self.selection_seed!r}")
-        if self.family is not None:
-            _check_choice("family", self.family, FAMILIES)
+        if self.family is not None and not (isinstance(self.family, str) and self.family):
+            raise ValueError(f"family must be a family name or None; got {self.family!r}")
 
     @property
     def strides(self) -> tuple[int, int]:
@@ -116,15 +111,12 @@ class AVGGTConfig:
     def replace(self, **changes: Any) -> "AVGGTConfig":
         return dataclasses.replace(self, **changes)
 
-    def resolve(self, family: str, num_global: int) -> "AVGGTConfig":
-        """Fill unset fields from ``family``'s preset and check layer indices against the model."""
-        if self.family is not None and _family_group(self.family) != _family_group(family):
-            raise ValueError(f"config is for family {self.family!r} but the model is {family!r}")
-        preset = get_preset(family)
-        t_early = preset.t_early if preset.t_early is not None else math.floor(T_EARLY_SHARE * num_global + 0.5)
+    def resolve(self, family: str, num_global: int, preset: "AVGGTConfig") -> "AVGGTConfig":
+        """For a model of ``family`` with ``num_global`` global layers: unset fields filled from
+        the family's ``preset`` (its ``t_early`` set), layer indices checked against the model."""
         cfg = self.replace(
             family=family,
-            t_early=t_early if self.t_early is None else self.t_early,
+            t_early=preset.t_early if self.t_early is None else self.t_early,
             keep_first_frame=preset.keep_first_frame if self.keep_first_frame is None else self.keep_first_frame,
         )
         if cfg.t_early > num_global:
@@ -159,10 +151,6 @@ class AVGGTConfig:
         return cls.from_dict(data)
 
 
-def _family_group(family: str) -> str:
-    return "pi3" if family in ("pi3", "pi3x") else family
-
-
 def configs_dir() -> Path:
     """The folder of shipped config files (inside the wheel, or ``configs/`` of a checkout)."""
     here = Path(__file__).resolve().parent
@@ -184,9 +172,3 @@ def config_path(path_or_name: str | Path) -> Path:
     if path.suffix in ("", ".json") and path.parent == Path(".") and named.is_file():
         return named
     raise FileNotFoundError(f"config {str(path_or_name)!r} is neither a file nor one of {available_configs()}")
-
-
-def get_preset(family: str) -> AVGGTConfig:
-    """The paper's default setting for ``family`` ("vggt", "pi3" or "pi3x")."""
-    _check_choice("family", family, FAMILIES)
-    return AVGGTConfig.from_file(family)

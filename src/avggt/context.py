@@ -20,6 +20,7 @@ class _ThreadState(threading.local):
         self.trunk_input: Any = None  # (the trimmed trunk's call, what it wants from its first block)
         self.block_output: Any = None  # (a trunk block, the tensor its caller wants its output written into)
         self.disposable: Any = None  # (a model, a tensor its forward made for its trunk, which the trunk may free)
+        self.store: Any = None  # (a model, the store maker avggt.memory.storage.using_store installed for it)
 
     def shard_of(self, entry: Any) -> Any:
         """The frame-parallel shard if ``avggt.distributed.run`` is running the model whose

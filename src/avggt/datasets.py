@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from .geometry import quaternion_to_matrix
-from .io import IMAGE_SUFFIXES
+from .images import IMAGE_SUFFIXES, sample_frames
 
 FORMATS = ("7scenes", "tum", "colmap", "images")
 SEVEN_SCENES_INTRINSICS = (585.0, 585.0, 320.0, 240.0)  # fx, fy, cx, cy of the dataset's Kinect
@@ -35,14 +35,6 @@ class Scene:
 
     def __len__(self) -> int:
         return len(self.images)
-
-
-def sample_frames(count: int, stride: int = 1, max_frames: int | None = None) -> list[int]:
-    """Indices ``0, stride, 2*stride, ...``, at most ``max_frames`` of them (the paper takes
-    333 of 1000 frames with stride 3)."""
-    if stride < 1 or (max_frames is not None and max_frames < 1):
-        raise ValueError(f"stride and max_frames must be positive; got {stride}, {max_frames}")
-    return list(range(0, count, stride))[:max_frames]
 
 
 def _intrinsic(fx: float, fy: float, cx: float, cy: float) -> torch.Tensor:

@@ -23,12 +23,12 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
-from .adapters import detect
+from .adapters.registry import detect
 from .context import STATE
 from .kernels import KeySet
 from .kernels.terms import accumulation_dtype
-from .memory import model_device
-from .patch import is_patched, patch_model, patched_model, unpatch_model
+from .memory.devices import model_device
+from .patch import is_patched, patch_lock, patch_model, patched_model, unpatch_model
 from .selection import Layout
 
 GATHER = ("rank0", "all", "none")
@@ -237,8 +237,12 @@ def run(
     ``images``: ``[S, 3, H, W]`` or ``[B, S, 3, H, W]``, the whole sequence on every process
     (each runs its contiguous shard, the remainder of ``S / world`` to the lowest ranks), or
     with ``sharded=True`` this process's own shard (any sizes, in rank order). An unpatched
-    model runs as the original (every global layer dense); a patched one as patched. With
-    one process this is ``model(images)``. ``stats`` receives the bytes of each collective;
+    model runs as the original (every global layer dense): it is patched with ``sigma=1,
+    t_early=0`` for the call and unpatched after (the patched layers are what gathers keys
+    over the shards; one call of a model at a time), so patch it once yourself to keep
+    compiled graphs across calls; a patched one runs as patched. With one process this is
+    ``model(images)``. An error keeps its type (a refusal is the ``ValueError`` /
+    ``TypeError`` it is), with a note naming the rank. ``stats`` receives the bytes of each collective;
     other keywords go to the model.
     """
     if not (dist.is_available() and dist.is_initialized()):
@@ -269,23 +273,25 @@ def run(
     world, rank = dist.get_world_size(group), dist.get_rank(group)
     if world == 1:
         return model(images, **model_kwargs)
-    device = model_device(model, images.device)  # the images may be in host memory (avggt.memory.takes_host_images)
+    device = model_device(model, images.device)  # the images may be in host memory (avggt.patch.takes_host_images)
     sizes = _agree_on_sizes(images, group, world, rank, sharded, device)
     local = images if sharded else images[:, sum(sizes[:rank]) : sum(sizes[: rank + 1])]
     shard = Shard(group, sizes, device, stats, entry=adapter.entry())
-    patched = is_patched(model)
-    if not patched:
-        patch_model(model, sigma=1, t_early=0)
-    previous, STATE.shard = STATE.shard, shard
-    try:
-        outputs = model(local, **model_kwargs)
-        return shard.gather_outputs(outputs, gather)
-    except Exception as err:
-        raise RuntimeError(f"avggt.distributed: rank {rank} of {world} failed: {type(err).__name__}: {err}") from err
-    finally:
-        STATE.shard = previous
-        if not patched:
-            unpatch_model(model)
+    with patch_lock(model):
+        patched = is_patched(model)
+        if not patched:  # the patched layers are what gathers over the shards: the original maths, patched for this call
+            patch_model(model, sigma=1, t_early=0)
+        previous, STATE.shard = STATE.shard, shard
+        try:
+            outputs = model(local, **model_kwargs)
+            return shard.gather_outputs(outputs, gather)
+        except Exception as err:
+            err.add_note(f"avggt.distributed: on rank {rank} of {world}")
+            raise
+        finally:
+            STATE.shard = previous
+            if not patched:
+                unpatch_model(model)
 
 
 def _agree_on_sizes(images: torch.Tensor, group: Any, world: int, rank: int, sharded: bool, device: torch.device) -> list[int]:

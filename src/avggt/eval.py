@@ -11,12 +11,12 @@ import torch
 from torch import nn
 
 from . import metrics
-from .adapters import detect
+from .adapters.registry import detect
 from .bench import format_table, measure
 from .config import AVGGTConfig
 from .datasets import Scene, load_depth
 from .inference import predict
-from .io import load_images, resize_plan
+from .images import load_images, resize_plan
 from .patch import patch_model, unpatch_model
 
 ConfigLike = AVGGTConfig | str | Path
@@ -104,7 +104,7 @@ def pose_metrics(pred_c2w: torch.Tensor, gt_c2w: torch.Tensor, thresholds: Itera
 
 def ground_truth_points(scene: Scene, width: int, patch: int = 14) -> tuple[torch.Tensor, torch.Tensor]:
     """World points ``[S, H, W, 3]`` and validity ``[S, H, W]`` from the scene's depth maps,
-    mapped to the model's input pixels as :func:`avggt.io.load_images` maps the images
+    mapped to the model's input pixels as :func:`avggt.images.load_images` maps the images
     (sides multiples of ``patch``: 16 for VGGT-Omega)."""
     points, valid = [], []
     for depth_file, K, c2w in zip(scene.depths, scene.intrinsics, scene.c2w):

@@ -14,206 +14,25 @@ restores the original classes exactly. Three kinds of module are swapped:
   softmax of :func:`avggt.kernels.subsampled_attention`.
 
 Every patched forward takes exactly the arguments its family's adapter lists and refuses
-any other (a mask, a bias, a cache) by name, since it would otherwise ignore it.
+any other (a mask, a bias, a cache) by name, since it would otherwise ignore it. What
+the swapped layers compute is in :mod:`avggt.layers`; the family facts in :mod:`avggt.adapters`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import contextlib
+import threading
+import weakref
 from pathlib import Path
-from typing import Any
+from typing import Iterator
 
-import torch
 from torch import nn
 
-from .adapters import FamilyAdapter, detect
-from .config import AVGGTConfig, Sigma, get_preset
-from .context import STATE
-from .kernels import attention_dtype, subsampled_attention, subsampled_attention_chunks
-from .memory import attention_qkv as memory_qkv
-from .memory import memory_plan, row_chunks
-from .memory import query_rows as memory_query_rows
-from .selection import Layout, Selection, is_data_rule, prepare_tokens, select_tokens
-
-_STATE = "_avggt_state"
-_INDEX = "_avggt_global_index"
-_NAME = "_avggt_name"
-
-
-@dataclass
-class PatchState:
-    """One patch of one model: its resolved config, adapter and the classes it replaced."""
-
-    config: AVGGTConfig
-    adapter: FamilyAdapter
-    swapped: list[tuple[nn.Module, type]] = field(default_factory=list)
-
-    @property
-    def whole_frames(self) -> tuple[int, ...]:
-        return (0,) if self.config.keep_first_frame else ()
-
-
-@dataclass(frozen=True)
-class _Call:
-    state: PatchState
-    layout: Layout
-    selection: Selection
-    shard: Any = None
-
-
-def _where(module: nn.Module) -> str:
-    return f"global layer {getattr(module, _INDEX)} ({getattr(module, _NAME)})"
-
-
-def _current_call(module: nn.Module) -> _Call:
-    call = STATE.call
-    if call is None or call.state is not getattr(module, _STATE):
-        raise RuntimeError(
-            f"avggt: {_where(module)} was called outside a forward of the model it was "
-            f"patched in, so its token layout is unknown; call the model (or its "
-            f"'{getattr(module, _STATE).adapter.entry_method}' method) instead"
-        )
-    return call
-
-
-def _check_tokens(module: nn.Module, x: Any, layout: Layout) -> None:
-    if x.ndim != 3 or x.shape[0] != layout.batch or x.shape[1] != layout.num_tokens:
-        raise ValueError(
-            f"avggt: {_where(module)} received tokens of shape {tuple(x.shape)}, but this "
-            f"call's layout is {layout.describe()}, so it expects [{layout.batch}, {layout.num_tokens}, C]"
-        )
-
-
-class _FrameBlock:
-    """G2F: the block's own forward, run on the per-frame layout ``(B*S, P, C)``; a scene's
-    extra tokens pass by, as they pass by the family's own per-frame layers."""
-
-    def forward(self, x, *args, **kwargs):
-        call = _current_call(self)
-        adapter = call.state.adapter
-        pos = adapter.bind(lambda: f"{_where(self)}, patched as frame attention (G2F),", "block", args, kwargs)
-        layout = call.layout
-        _check_tokens(self, x, layout)
-        frames, per_frame = layout.batch * layout.frames, layout.tokens_per_frame
-        in_frames = layout.frames * per_frame
-        frame_pos = None if pos is None else pos[:, :in_frames].reshape(frames, per_frame, pos.shape[-1])
-        out = super().forward(x[:, :in_frames].reshape(frames, per_frame, x.shape[-1]), **{adapter.pos_name: frame_pos})
-        out = out.reshape(layout.batch, in_frames, x.shape[-1])
-        return torch.cat([out, x[:, in_frames:]], dim=1) if layout.extra else out
-
-
-class _PatchedAttention:
-    """The attention's own q/k/v and output projection around a replaced softmax."""
-
-    _avggt_label = ""
-
-    def _avggt_begin(self, x, args: tuple, kwargs: dict) -> tuple[_Call, Any]:
-        call = _current_call(self)
-        where = lambda: f"{_where(self)}, patched as {self._avggt_label},"  # noqa: E731
-        pos = call.state.adapter.bind(where, "attention", args, kwargs)
-        if self.training and getattr(getattr(self, "attn_drop", None), "p", 0.0) > 0:
-            raise ValueError(f"avggt: {where()} runs in training mode with attention dropout, which it does not implement; call model.eval()")
-        _check_tokens(self, x, call.layout)
-        return call, pos
-
-    def _avggt_streamed_split(self, call: _Call) -> Selection | None:
-        """The split by which q / k / v computed in pieces hand k over as a stream; none: k whole."""
-        return None
-
-    def _avggt_project(self, out: torch.Tensor) -> torch.Tensor:
-        B, H, rows, D = out.shape
-        return self.proj_drop(self.proj(out.transpose(1, 2).reshape(B, rows, H * D)))
-
-    def forward(self, x, *args, **kwargs):
-        call, pos = self._avggt_begin(x, args, kwargs)
-        q, k, v = memory_qkv(call.state, self, x, pos, dtype=self._avggt_dtype(x))  # in token chunks in the chunked memory modes
-        ((_, out),) = self._avggt_pieces(call, q, k, v, x.shape[1])
-        return self._avggt_project(out)
-
-    def _avggt_residual(self, x, norm: nn.Module, layer_scale: nn.Module, *args, out: torch.Tensor | None = None, **kwargs):
-        """``x + layer_scale(self(norm(x)))``, a block's attention half, in pieces (the chunked
-        memory modes): the norm and q / k / v a chunk of tokens at a time, the softmax,
-        projection and residual add a chunk of queries at a time, written into ``out``
-        where it is given and of the result's dtype (and returned)."""
-        call, pos = self._avggt_begin(x, args, kwargs)
-        q, k, v = memory_qkv(call.state, self, x, pos, norm=norm, dtype=self._avggt_dtype(x), selection=self._avggt_streamed_split(call))
-        h = None
-        for rows, piece in self._avggt_pieces(call, q, k, v, memory_query_rows(call.state, x.shape[1], x.shape[0])):
-            piece = x[:, rows] + layer_scale(self._avggt_project(piece))
-            if h is None:
-                whole = rows.stop is None or rows.stop - rows.start == x.shape[1]
-                if out is not None and out.dtype == piece.dtype and out.shape == (*x.shape[:2], *piece.shape[2:]):
-                    h = out
-                elif whole:
-                    return piece
-                else:
-                    h = piece.new_empty((*x.shape[:2], *piece.shape[2:]))
-            h[:, rows] = piece
-        return h
-
-
-class _SubsampledAttention(_PatchedAttention):
-    """SGA: the subsampled softmax of :func:`avggt.kernels.subsampled_attention`."""
-
-    _avggt_label = "subsampled global attention (SGA)"
-
-    def _avggt_dtype(self, x: torch.Tensor) -> torch.dtype | None:
-        return attention_dtype(x.device)  # the kernel casts to it: storing q / k / v in it saves the copies
-
-    def _avggt_streamed_split(self, call: _Call) -> Selection | None:
-        """The kept / dropped split by which q / k / v computed in pieces hand k over as a
-        stream (the keys of every token never held); none for a data-dependent rule, which
-        rearranges the tokens first."""
-        return None if is_data_rule(call.state.config.selection) else call.selection
-
-    def _avggt_pieces(self, call: _Call, q, k, v, chunk: int):
-        cfg = call.state.config
-        options = dict(
-            diagonal=cfg.diagonal, mean=cfg.mean, mean_weight=cfg.mean_weight, scale=self.scale, backend=cfg.backend,
-            combine=None if call.shard is None else call.shard.combine_keys,
-        )
-        if is_data_rule(cfg.selection):  # tokens rearranged: the output is put back in order whole
-            q, k, v, restore = prepare_tokens(cfg.selection, q, k, v, call.layout, cfg.strides, call.state.whole_frames)
-            yield slice(None), restore(subsampled_attention(q, k, v, call.selection.kept, call.selection.dropped, **options))
-            return
-        yield from subsampled_attention_chunks(q, k, v, call.selection.kept, call.selection.dropped, chunk=chunk, **options)
-
-
-class _MeanAttention(_PatchedAttention):
-    """G2M: every query attends to one key, the sequence's mean, so it receives the mean value."""
-
-    _avggt_label = "mean attention (G2M)"
-
-    def _avggt_dtype(self, x: torch.Tensor) -> None:
-        return None
-
-    def _avggt_pieces(self, call: _Call, q, k, v, chunk: int):
-        mean = v.mean(dim=2, keepdim=True) if call.shard is None else call.shard.sequence_mean(v)
-        for rows in row_chunks(v.shape[2], chunk):
-            yield rows, mean.expand(-1, -1, rows.stop - rows.start, -1)
-
-
-def _entry_mixin(method: str) -> type:
-    def run(self, *args, **kwargs):
-        state: PatchState = getattr(self, _STATE)
-        layout, device = state.adapter.call_layout(args, kwargs)
-        cfg = state.config
-        shard = None if (own := STATE.shard_of(self)) is None else own.begin(layout)
-        if shard is not None:
-            state.adapter.check_frame_parallel(args, kwargs, sum(shard.shard.sizes))
-            layout = shard.layout
-        selection = select_tokens(layout, cfg.strides, state.whole_frames, cfg.selection, device, cfg.selection_seed)
-        previous = STATE.call
-        STATE.call = _Call(state, layout, selection, shard)
-        try:
-            return state.adapter.run_entry(getattr(super(mixin, self), method), args, kwargs, cfg)
-        finally:
-            STATE.call = previous
-
-    run.__name__ = method
-    mixin = type(f"Entry_{method}", (), {method: run})
-    return mixin
-
+from .adapters.registry import detect, family, get_preset, resolve_config
+from .config import AVGGTConfig, Sigma
+from .layers import _INDEX, _NAME, _STATE, FrameBlock, MeanAttention, PatchState, SubsampledAttention, entry_mixin
+from .memory.fallback import effective_memory
+from .modes import CHUNKED_MODES, check_memory
 
 _CLASSES: dict[tuple[type, type], type] = {}
 _ENTRY_MIXINS: dict[str, type] = {}
@@ -262,15 +81,16 @@ def patch_model(
     chunk_frames: int | None = None,
     keep_intermediates: str | None = None,
 ) -> nn.Module:
-    """Make ``model`` (VGGT or its Aggregator, Pi3, Pi3X) an AVGGT model in place and return it.
+    """Make ``model`` (VGGT or its Aggregator, VGGT-Omega, Pi3, Pi3X, Depth Anything 3,
+    MapAnything: :data:`avggt.adapters.FAMILIES`) an AVGGT model in place and return it.
 
     Settings come from ``config`` (an :class:`AVGGTConfig`, a JSON path or a name in
     ``configs/``; by default the family's preset), then from the keywords that are not
-    ``None``. ``memory`` picks a memory mode of :data:`avggt.memory.MEMORY_MODES` ("all",
+    ``None``. ``memory`` picks a memory mode of :data:`avggt.modes.MEMORY_MODES` ("all",
     "heads", "chunked", "offload", "bf16"); ``sigma=1, t_early=0`` with a memory mode runs
     the original maths with its savings. ``keep_intermediates`` is the older name of
-    ``memory`` ("all" / "heads"). A model patched before is unpatched first; bad settings
-    raise before anything changes.
+    ``memory`` ("all" / "heads"). A model patched before is unpatched first, so its family
+    and plan are read from its own classes; bad settings raise and leave the earlier patch.
     """
     if keep_intermediates is not None:
         if memory is not None and memory != keep_intermediates:
@@ -278,34 +98,43 @@ def patch_model(
         if keep_intermediates not in ("all", "heads"):
             raise ValueError(f"keep_intermediates must be one of 'all', 'heads' (or pass memory=); got {keep_intermediates!r}")
         memory = keep_intermediates
-    adapter = detect(model)
-    family = adapter.family_of()
-    blocks = adapter.global_blocks()
-    overrides = dict(
-        sigma=sigma, t_early=t_early, t_end=t_end, keep_first_frame=keep_first_frame, diagonal=diagonal,
-        mean=mean, mean_weight=mean_weight, backend=backend, selection=selection, early=early,
-        memory=memory, chunk_tokens=chunk_tokens, chunk_frames=chunk_frames,
-    )
-    cfg = _base_config(config, family).replace(**{k: v for k, v in overrides.items() if v is not None})
-    cfg = cfg.resolve(family, len(blocks))
-    memory_swaps = memory_plan(adapter).swaps(cfg.memory)
+    if not isinstance(model, nn.Module):
+        detect(model)  # the TypeError that names what is accepted
+    before, target = patch_config(model), patched_model(model)
+    unpatch_model(model)  # before anything is looked at: an earlier patch's swapped classes would mislead detection and plans
+    try:
+        adapter = detect(model)
+        fam = family(adapter.family_of())
+        blocks = adapter.global_blocks()
+        overrides = dict(
+            sigma=sigma, t_early=t_early, t_end=t_end, keep_first_frame=keep_first_frame, diagonal=diagonal,
+            mean=mean, mean_weight=mean_weight, backend=backend, selection=selection, early=early,
+            memory=memory, chunk_tokens=chunk_tokens, chunk_frames=chunk_frames,
+        )
+        cfg = _base_config(config, fam.name).replace(**{k: v for k, v in overrides.items() if v is not None})
+        cfg = resolve_config(cfg, fam.name, len(blocks))
+        plan = fam.memory(adapter)
+        memory_swaps = plan.swaps(cfg.memory)
+    except Exception:
+        if before is not None:  # refused: the earlier patch stays as it was
+            patch_model(target, config=before)
+        raise
 
-    unpatch_model(model)
     names = {id(m): name for name, m in model.named_modules()}
-    state = PatchState(cfg, adapter)
+    state = PatchState(cfg, adapter, plan)
     for module, mixin in memory_swaps:  # first, so the AVGGT layers wrap the chunked blocks
         _swap(module, mixin, state)
     entry = adapter.entry()
     method = adapter.entry_method
-    _swap(entry, _ENTRY_MIXINS.setdefault(method, _entry_mixin(method)), state)
+    _swap(entry, _ENTRY_MIXINS.setdefault(method, entry_mixin(method)), state)
     for g, block in enumerate(blocks):
         converted = g < cfg.t_early or (cfg.t_end is not None and g > cfg.t_end)
         if converted and cfg.early == "mean":
-            _swap(block.attn, _MeanAttention, state, g, names[id(block.attn)])
+            _swap(block.attn, MeanAttention, state, g, names[id(block.attn)])
         elif converted:
-            _swap(block, _FrameBlock, state, g, names[id(block)])
+            _swap(block, FrameBlock, state, g, names[id(block)])
         else:
-            _swap(block.attn, _SubsampledAttention, state, g, names[id(block.attn)])
+            _swap(block.attn, SubsampledAttention, state, g, names[id(block.attn)])
     for module, mixin in adapter.extra_swaps(cfg):
         _swap(module, mixin, state)
     return model
@@ -342,3 +171,52 @@ def patch_config(model: nn.Module) -> AVGGTConfig | None:
         if (state := getattr(m, _STATE, None)) is not None:
             return state.config
     return None
+
+
+def takes_host_images(model: nn.Module) -> bool:
+    """Whether ``model``, as patched, reads its input images a chunk of frames at a time and
+    moves each chunk to its device itself, so that a caller may leave them in host memory:
+    in the chunked modes (as :func:`avggt.memory.fallback.effective_memory` runs them now),
+    where the family's memory plan reads them so and the patch covers the whole model."""
+    state = next((s for m in model.modules() if (s := getattr(m, _STATE, None)) is not None), None)
+    if state is None or state.adapter.model is not model:
+        return False
+    memory = effective_memory(model, state.config.memory)
+    return memory in CHUNKED_MODES and state.plan.frames_from_host(memory)
+
+
+_MODE_LOCKS: "weakref.WeakKeyDictionary[nn.Module, threading.RLock]" = weakref.WeakKeyDictionary()
+_LOCKS_LOCK = threading.Lock()
+
+
+def patch_lock(model: nn.Module) -> threading.RLock:
+    """The lock of ``model``'s patch for callers that patch it for one call and back
+    (:func:`memory_mode`, :func:`avggt.distributed.run`): one such call at a time."""
+    with _LOCKS_LOCK:
+        return _MODE_LOCKS.setdefault(model, threading.RLock())
+
+
+@contextlib.contextmanager
+def memory_mode(model: nn.Module, memory: str) -> Iterator[nn.Module]:
+    """Run ``model`` under ``memory`` for the duration of the block, then put back how it was
+    patched (or unpatched): an unpatched model runs its original maths (``sigma=1,
+    t_early=0``), a patched one keeps its settings. A model already in ``memory`` is left
+    as it is. Otherwise the model is patched anew and back after: a mode is the set of
+    classes swapped into the model, so a compiled graph of it is not reused, and one model
+    runs one such block at a time (a lock per model makes a second thread wait)."""
+    check_memory(memory)
+    before = patch_config(model)
+    if before is not None and before.memory == memory:
+        yield model
+        return
+    with patch_lock(model):
+        target = patched_model(model) or model
+        before = patch_config(model)
+        settings = dict(config=before) if before is not None else dict(sigma=1, t_early=0)
+        patch_model(target, memory=memory, **settings)
+        try:
+            yield model
+        finally:
+            unpatch_model(target)
+            if before is not None:
+                patch_model(target, config=before)

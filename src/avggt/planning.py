@@ -15,7 +15,6 @@ CPU-only build of torch can only emulate.
 from __future__ import annotations
 
 import contextlib
-import sys
 import warnings
 import weakref
 from dataclasses import dataclass
@@ -29,12 +28,15 @@ from torch.utils._device import _device_constructors
 from torch.utils._pytree import tree_leaves, tree_map
 from torch.utils.flop_counter import FlopCounterMode
 
-from .adapters import detect
+from . import testing
+from .adapters import registry
 from .bench import PeakMemory
 from .config import sigma_to_strides
-from .inference import DTYPES, model_inputs
-from .memory import MEMORY_MODES, check_memory, takes_host_images
-from .patch import patch_model, unpatch_model
+from .inference import DTYPES
+from .memory.storage import Store, default_store, using_store
+from .modes import MEMORY_MODES, check_memory
+from .patch import patch_config, patch_model, patched_model, takes_host_images, unpatch_model
+from .weights import construct, model_class
 
 
 @dataclass(frozen=True)
@@ -57,32 +59,6 @@ GPUS = {
 # VGGT-1B's size: 69.9e15 / (312e12 * 397) = 0.56.
 EFFICIENCY = 0.56
 CUDA_OVERHEAD_GB = 1.0  # CUDA context, cuBLAS / cuDNN workspaces and allocator slack
-
-# The stand-ins at the released models' sizes. VGGT-1B: DINOv2 ViT-L encoder, 24 + 24
-# blocks of 1024 wide, 16 heads, DPT heads of 256 features, a 4-block camera trunk. pi3 /
-# Pi3X: the same encoder, 36 decoder blocks of 1024, three head decoders of 5 blocks.
-# VGGT-Omega: 24 + 24 blocks of 1024 (its encoder is a conv patch embedding here). DA3:
-# DA3-Large (its configs/da3-large.yaml: ViT-L, out_layers 11, 15, 19, 23, alt_start 8).
-# MapAnything V1.1: a 16-layer trunk of 1024 wide, heads read layers 7 and 11.
-STAND_IN_SIZES: dict[str, dict[str, Any]] = {
-    "vggt": dict(embed_dim=1024, num_heads=16, encoder_depth=24, head_features=256,
-                 head_channels=(256, 512, 1024, 1024), head_hidden=32, camera_depth=4, camera_heads=16),
-    "pi3": dict(embed_dim=1024, num_heads=16, enc_depth=24, head_depth=5),
-    "pi3x": dict(embed_dim=1024, num_heads=16, enc_depth=24, head_depth=5),
-    "vggt_omega": dict(embed_dim=1024, num_heads=16),
-    "da3": dict(embed_dim=1024, depth=24, num_heads=16, alt_start=8, out_layers=(11, 15, 19, 23)),
-    "mapanything": dict(dim=1024, depth=16, num_heads=16, indices=(7, 11)),
-}
-STAND_IN_PARTS = {  # what the stand-in at the released size has besides the trunk
-    "vggt": "a DINOv2-L-sized encoder, DPT heads and a camera head of upstream's structure and size",
-    "pi3": "a DINOv2-L-sized encoder, pi3's point / confidence / camera decoders and camera head, with its linear point and confidence heads",
-    "pi3x": "a DINOv2-L-sized encoder, pi3's point / confidence / camera decoders and camera head, with its linear point and confidence heads",
-    "vggt_omega": "a conv patch embedding and linear heads",
-    "da3": "its DINOv2-L backbone and a linear head in place of its DualDPT head",
-    "mapanything": "a conv patch encoder and a linear head in place of DINOv2 and its DPT head",
-}
-PATCH_SIZES = {"vggt_omega": 16}  # 14 for the others
-
 
 def parse_size(size: str | tuple[int, int], patch: int = 14) -> tuple[int, int]:
     """``"518x392"`` (width x height) or ``(width, height)`` -> ``(width, height)``, both multiples of ``patch``."""
@@ -139,21 +115,20 @@ def build_fake(make: Callable[[], nn.Module], fake: FakeTensorMode) -> nn.Module
 
 
 def planned_model(family: str, fake: FakeTensorMode) -> tuple[nn.Module, str]:
-    """The installed upstream class of ``family`` built on fake tensors, else the stand-in at
-    the released model's size; and a sentence saying which."""
-    from . import testing
-    from .io import _construct, model_class
-
-    try:
-        cls = model_class(family)
-    except ImportError as err:
-        why = str(err).split(";")[0]
-    else:
-        if family != "mapanything":  # built from its hub configuration only
-            return build_fake(lambda: _construct(family, cls, None), fake), f"upstream {cls.__module__}.{cls.__name__}, built on fake tensors"
-        why = "upstream MapAnything is built from its hub configuration"
-    model = build_fake(lambda: testing.build(family, **STAND_IN_SIZES[family]), fake)
-    return model, f"avggt's stand-in {family} at the released model's size ({why}): the trunk as upstream's, {STAND_IN_PARTS[family]}"
+    """The installed upstream class of ``family`` built on fake tensors, else its stand-in at
+    the released model's size (:attr:`avggt.adapters.Family.stand_in_sizes`); and a sentence saying which."""
+    fam = registry.family(family)
+    why = fam.random_stand_in
+    if not why:
+        try:
+            cls = model_class(family)
+        except ImportError as err:
+            why = str(err).split(";")[0]
+        else:
+            return build_fake(lambda: construct(family, cls, None), fake), f"upstream {cls.__module__}.{cls.__name__}, built on fake tensors"
+    model = build_fake(lambda: testing.build(fam.stand_in, **fam.stand_in_sizes), fake)
+    return model, (f"avggt's stand-in {family} at the released model's size ({why}): the trunk as upstream's, "
+                   f"{fam.stand_in_parts}")
 
 
 def _target(gpu: str | None, tflops: float | None, mem_gb: float | None, dtype: str) -> tuple[str, float, float]:
@@ -284,40 +259,43 @@ class PositionBound(TorchFunctionMode):
         return out
 
 
-@contextlib.contextmanager
-def _host_memory(model: nn.Module, memory: PeakMemory, images_on_host: bool) -> Iterator[None]:
+class CountingStore(Store):
     """A CUDA run keeps some tensors in host memory and brings them to the device a chunk at
     a time: the input images where the model moves them itself (``images_on_host``:
-    :func:`avggt.memory.takes_host_images`), and with ``memory="offload"`` what the heads
-    read. A trace on CPU tensors cannot tell host from device, so here the host copies are
-    made outside the count (the images by :func:`forward_cost`) and each chunk brought to
-    the device is a new, counted copy, as it is on the device."""
-    from . import memory as modes
-    from .patch import patch_config
+    :func:`avggt.patch.takes_host_images`), and with ``memory="offload"`` what the heads
+    read. A trace on CPU tensors cannot tell host from device, so this store, in the place
+    of the mode's own (:func:`avggt.memory.storage.using_store`), makes the host copies
+    outside the count (the images are made so by :func:`forward_cost`) and each chunk
+    brought to the device a new, counted copy, as it is on the device."""
 
+    def __init__(self, memory: str, meter: PeakMemory, images_on_host: bool) -> None:
+        self.base, self.meter, self.images_on_host = default_store(memory), meter, images_on_host
+        self.on_host = memory == "offload"
+
+    def empty(self, t: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+        if not self.on_host:
+            return self.base.empty(t, shape)
+        with self.meter.excluding():
+            return self.base.empty(t, shape)
+
+    def put(self, target: torch.Tensor, source: torch.Tensor) -> None:
+        self.base.put(target, source)
+
+    def restore(self, t: torch.Tensor | None, like: nn.Module) -> torch.Tensor | None:
+        out = self.base.restore(t, like)
+        return out.clone() if self.on_host and out is not None else out
+
+    def to_device(self, frames: torch.Tensor, like: nn.Module) -> torch.Tensor:
+        out = self.base.to_device(frames, like)
+        return out.clone() if self.images_on_host else out
+
+
+def _host_memory(model: nn.Module, meter: PeakMemory, images_on_host: bool) -> contextlib.AbstractContextManager:
+    """The planner's :class:`CountingStore` for ``model``'s traced forward."""
     config = patch_config(model)
-    to_device, stored_like, restore = modes.frames_to_device, modes.stored_like, modes.restore
-    replaced = {}
-    if images_on_host:
-        replaced[to_device] = lambda t, like: to_device(t, like).clone()
-    if config is not None and config.memory == "offload":
-        def on_host(*args, **kwargs):
-            with memory.excluding():
-                return stored_like(*args, **kwargs)
-
-        replaced[stored_like] = on_host
-        replaced[restore] = lambda t, like: None if t is None else restore(t, like).clone()
-    # every avggt module that imported them by name
-    by_id = {id(fn): new for fn, new in replaced.items()}
-    swapped = [(m, name, fn) for m in list(sys.modules.values()) if getattr(m, "__name__", "").startswith("avggt")
-               for name, fn in list(vars(m).items()) if id(fn) in by_id]
-    for m, name, fn in swapped:
-        setattr(m, name, by_id[id(fn)])
-    try:
-        yield
-    finally:
-        for m, name, fn in swapped:
-            setattr(m, name, fn)
+    if config is None:
+        return contextlib.nullcontext()
+    return using_store(patched_model(model), lambda memory: CountingStore(memory, meter, images_on_host))
 
 
 class PhasePeaks(PeakMemory):
@@ -363,20 +341,20 @@ def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int
     ``frames`` fake ``width x height`` images, under the autocast rules of ``device`` for
     bf16 / fp16. The peak counts what is alive at once from the input images on: images
     (on a CUDA target not where the model moves them to the device a chunk of frames at a
-    time, :func:`avggt.memory.takes_host_images`: then each chunk), activations, what the
+    time, :func:`avggt.patch.takes_host_images`: then each chunk), activations, what the
     heads read and the outputs (weights are not counted here).
     ``flops=False`` skips the FLOP counter (0 FLOPs; about a third faster). A ``phases``
     dict is filled with :class:`PhasePeaks`' peak of each module."""
-    family = detect(model).family_of()
+    fam = registry.family(registry.detect(model).family_of())
     with fake, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*CUDA is not available.*")
         warnings.filterwarnings("ignore", message=".*torch.cuda.amp.autocast.*deprecated.*", category=FutureWarning)
         counter = FlopCounterMode(display=False) if flops else contextlib.nullcontext()
         meter = PeakMemory() if phases is None else PhasePeaks(model)
-        on_host = device == "cuda" and takes_host_images(model)
         with torch.no_grad(), PositionBound(max(width, height)), counter, meter as memory:
+            on_host = device == "cuda" and takes_host_images(model)
             with memory.excluding() if on_host else contextlib.nullcontext():
-                args = model_inputs(family, torch.empty(frames, 3, height, width))
+                args = fam.inputs(torch.empty(frames, 3, height, width))
             with autocast_rules(device, dtype), _host_memory(model, memory, on_host) if device == "cuda" else contextlib.nullcontext():
                 out = model(*args)
             del out, args
@@ -405,8 +383,7 @@ def plan(
     counts, checked by planning around it). ``gpu`` names a card of :data:`GPUS`; ``tflops``
     / ``mem_gb`` override its throughput and memory. Weights stay in float32 and ``dtype``
     runs under CUDA autocast's rules, as the upstream demos and ``avggt run`` run."""
-    if model not in STAND_IN_SIZES:
-        raise ValueError(f"model must be one of {', '.join(STAND_IN_SIZES)}; got {model!r}")
+    registry.family(model)
     frames = sorted(set(frames))
     if not frames or any(not isinstance(f, int) or f < 1 for f in frames):
         raise ValueError(f"frames must be positive integers; got {frames!r}")
@@ -418,7 +395,7 @@ def plan(
     sigmas = list(sigmas)
     for sigma in sigmas:
         sigma_to_strides(sigma)
-    width, height = parse_size(size, PATCH_SIZES.get(model, 14))
+    width, height = parse_size(size, registry.family(model).patch)
     card, peak_tflops, memory_gb = _target(gpu, tflops, mem_gb, dtype)
 
     fake = FakeTensorMode()
@@ -459,7 +436,7 @@ def frames_that_fit(
     counts, and the memory at a count the largest of them (:func:`plan` checks its largest
     count by planning it)."""
     check_memory(memory)
-    width, height = parse_size(size, PATCH_SIZES.get(model, 14))
+    width, height = parse_size(size, registry.family(model).patch)
     fake = FakeTensorMode()
     net, source = planned_model(model, fake)
     fixed = sum(t.numel() * t.element_size() for t in (*net.parameters(), *net.buffers())) + CUDA_OVERHEAD_GB * 1e9

@@ -69,3 +69,31 @@ def check_cameras(K: np.ndarray) -> None:
         i = int(np.flatnonzero(bad)[0])
         raise ValueError(f"{int(bad.sum())} of {len(K)} frames have unusable focal lengths (frame {i}: fx={focal[i, 0]:.4g}, "
                          f"fy={focal[i, 1]:.4g}); cameras need finite positive focals (random weights give such cameras)")
+
+
+def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray) -> None:
+    """A binary little-endian PLY of ``points [N, 3]`` with ``colors [N, 3]`` in [0, 1].
+
+    The format is a short header and one packed record per point, so no PLY library is needed.
+    """
+    points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    colors = (np.clip(np.asarray(colors, dtype=np.float32).reshape(-1, 3), 0, 1) * 255).round().astype(np.uint8)
+    record = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    data = np.empty(len(points), dtype=record)
+    for i, axis in enumerate("xyz"):
+        data[axis] = points[:, i]
+    for i, channel in enumerate(("red", "green", "blue")):
+        data[channel] = colors[:, i]
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(points)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    with open(path, "wb") as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(data.tobytes())
+
+
+def to_numpy(outputs: dict[str, Any]) -> dict[str, np.ndarray]:
+    return {k: v.detach().float().cpu().numpy() for k, v in outputs.items() if torch.is_tensor(v)}

@@ -9,13 +9,17 @@ through a :class:`TrunkRun`.
 
 from __future__ import annotations
 
-from typing import Any, Callable
+import contextlib
+from collections import OrderedDict
+from typing import Any, Callable, Iterator
 
 import torch
 from torch import nn
 
 from .context import STATE
-from .memory import STORING_MODES, output_into, store_into, stored_done, stored_like
+from .memory.offers import output_into
+from .memory.storage import Store
+from .modes import STORING_MODES
 
 
 class _Captured(Exception):
@@ -42,16 +46,34 @@ class TrunkStart:
         raise _Captured
 
 
+_HOOKS = ("_forward_pre_hooks", "_forward_hooks")
+
+
+@contextlib.contextmanager
+def _hooks_aside(block: nn.Module) -> Iterator[None]:
+    """``block``'s own forward hooks set aside: the call that only takes its inputs is not
+    one of its runs (the trunk loop runs it once after), so they fire once a forward."""
+    saved = {name: getattr(block, name) for name in _HOOKS if getattr(block, name)}
+    for name in saved:
+        setattr(block, name, OrderedDict())
+    try:
+        yield
+    finally:
+        for name, hooks in saved.items():
+            setattr(block, name, hooks)
+
+
 def trunk_inputs(
-    method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], first: int = 0
+    method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], start: nn.Module, first: int = 0
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The tokens and positions upstream's entry ``method`` gives its first trunk block
-    (a :class:`TrunkStart`), without running the blocks. ``first``: the index in the call's
-    frames of the first frame in ``args`` (upstream's entry run on a chunk of them)."""
+    ``start`` (a :class:`TrunkStart`), without running the blocks. ``first``: the index in
+    the call's frames of the first frame in ``args`` (upstream's entry run on a chunk of them)."""
     captured: dict[str, Any] = {"first": first}
     previous, STATE.trunk_input = STATE.trunk_input, (STATE.call, captured)
     try:
-        method(*args, **kwargs)
+        with _hooks_aside(start):
+            method(*args, **kwargs)
     except _Captured:
         pass
     finally:
@@ -63,7 +85,7 @@ def trunk_inputs(
 
 class TrunkRun:
     """A trimmed trunk's blocks, run in order, each offered a tensor for its output
-    (:func:`avggt.memory.output_into`; a chunked block writes there, any other ignores it):
+    (:func:`avggt.memory.offers.output_into`; a chunked block writes there, any other ignores it):
 
     - a block whose output the heads read (:meth:`kept`) its half of the kept head input,
       where the memory mode keeps that on the device, so no output is held twice;
@@ -77,8 +99,8 @@ class TrunkRun:
     Under autograd nothing is offered (in-place writes would break the graph) and a kept
     output's halves are joined by a differentiable ``cat``."""
 
-    def __init__(self, memory: str) -> None:
-        self.memory = memory
+    def __init__(self, memory: str, store: Store) -> None:
+        self.memory, self.store = memory, store
         self.grad = torch.is_grad_enabled()
         self.own = True  # the tokens the next block reads are this run's to overwrite
 
@@ -86,7 +108,7 @@ class TrunkRun:
         if self.grad or not self.own:
             return None
         if self.memory in STORING_MODES:
-            stored_done(tokens.device)  # a host copy of it may still be reading it
+            self.store.device_ready(tokens.device)  # a host copy of it may still be reading it
         return tokens
 
     def block(self, block: nn.Module, tokens: torch.Tensor, block_kwargs: dict[str, Any]) -> torch.Tensor:
@@ -107,7 +129,7 @@ class TrunkRun:
         next) of a kept head input of ``shape`` with ``2 C`` channels and put it there as it
         is made; return the tokens the next block reads and ``kept``: :meth:`start` before
         either half exists, then the tensor (allocated where the mode keeps head inputs,
-        :func:`avggt.memory.stored_like`), or a dict of halves under autograd (see :meth:`joined`)."""
+        :meth:`avggt.memory.storage.Store.empty`), or a dict of halves under autograd (see :meth:`joined`)."""
         C, memory = shape[-1], self.memory
         half_of = (lambda t: t[..., :C]) if half == 0 else (lambda t: t[..., C:])  # noqa: E731
         on_device = isinstance(kept, torch.Tensor) and memory not in STORING_MODES
@@ -119,16 +141,23 @@ class TrunkRun:
             kept[half] = out.reshape(shape)
             return out, kept
         if kept is True:
-            kept = stored_like(out, (*shape[:-1], 2 * C), memory)
+            kept = self.store.empty(out, (*shape[:-1], 2 * C))
         if on_device and out is into:
             self.own = False
             return out, kept
         part = half_of(kept)
-        store_into(part, out.reshape(shape))
+        self.store.put(part, out.reshape(shape))
         if memory in STORING_MODES:
             return out, kept
         self.own = False
         return part.view(out.shape), kept
+
+    def finish(self, device: torch.device) -> None:
+        """After the last block: the device's stream, and the host, wait for the copies of
+        what the heads read still in flight (the outputs may go straight to host code: a
+        bare aggregator's caller reads them)."""
+        self.store.device_ready(device)
+        self.store.host_ready()
 
     @staticmethod
     def joined(kept: Any) -> Any:

@@ -7,13 +7,10 @@ import operator
 from typing import Any, Callable
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from ..config import AVGGTConfig
-from ..context import STATE
-from ..kernels import KeySet
-from ..memory import model_device
+from ..memory.devices import model_device
 from ..selection import Layout
 
 
@@ -126,27 +123,26 @@ class FamilyAdapter:
     def call_layout(self, args: tuple, kwargs: dict[str, Any]) -> tuple[Layout, torch.device]:
         """The layout and device of one call of the entry method; by default one on images
         ``[B, S, 3, H, W]``, its first argument, on the entry's device (the images may be in
-        host memory: :func:`avggt.memory.takes_host_images`)."""
+        host memory: :func:`avggt.patch.takes_host_images`)."""
         images = args[0] if args else kwargs[self.images_name]
         if images.ndim != 5:
             raise ValueError(f"images must be [B, S, 3, H, W] at the {type(self.entry()).__name__}; got shape {tuple(images.shape)}")
         return self.image_layout(images), model_device(self.entry(), images.device)
 
-    def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
-        """Further modules to class-swap (with these mixins) for ``config``, beyond the global layers."""
-        return []
+    parts: tuple[Any, ...] = ()  # capabilities composed in (:mod:`avggt.adapters.parts`): each names its own swaps
 
-    def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
-        """Run the entry method; a family may run a leaner equivalent (see ``keep_intermediates``)."""
+    def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
+        """Further modules to class-swap (with these mixins) for ``config``, beyond the global
+        layers: those of the family's :attr:`parts`."""
+        return [swap for part in self.parts for swap in part.swaps(self, config)]
+
+    def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig, memory: str) -> Any:
+        """Run the entry method under the memory mode ``memory`` (never ``"all"``, which runs
+        upstream's method itself); a family may run a leaner equivalent."""
         return method(*args, **kwargs)
 
     def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
         """``q, k, v`` as ``[B, heads, N, head_dim]``, exactly as the family's attention feeds its softmax."""
-        raise NotImplementedError
-
-    def later_frame_specials(self) -> torch.Tensor:
-        """``[1, n, C]``: the first ``n`` special tokens of every frame but frame 0, for
-        families that give frame 0 its own (see :class:`FirstFrameSpecials`)."""
         raise NotImplementedError
 
     def frame_parallel_refusal(self) -> str | None:
@@ -212,45 +208,6 @@ class SearchedEntryAdapter(FamilyAdapter):
 
     def entry(self) -> nn.Module:
         return self._entry
-
-
-class FirstFrameSpecials:
-    """On the block where a family's frame-0 special tokens first take effect: where upstream
-    ran on frames that do not start at the sequence's first frame (a shard of the frames,
-    or a chunk of them, ``first`` frames into the call's), give the first of them the
-    special tokens of the later frames (``adapter.later_frame_specials()``), as upstream
-    gives them to every frame but frame 0."""
-
-    def _avggt_first_frame(self, x: torch.Tensor, first: int = 0) -> torch.Tensor:
-        call = STATE.call
-        if call is None or call.layout.frame_offset + first == 0:
-            return x
-        layout = call.layout
-        B, P = layout.batch, layout.tokens_per_frame
-        frames = x.reshape(B, -1, P, x.shape[-1])
-        later = call.state.adapter.later_frame_specials().to(x.dtype)
-        opening = torch.cat([later.expand(B, -1, -1)[:, None], frames[:, :1, later.shape[1] :]], dim=2)
-        return torch.cat([opening, frames[:, 1:]], dim=1).reshape(x.shape)
-
-    def forward(self, x, *args, **kwargs):
-        return super().forward(self._avggt_first_frame(x), *args, **kwargs)
-
-
-class CrossFrameAttention:
-    """An attention across frames that avggt leaves as it is (VGGT-Omega's register layers,
-    where only special tokens attend across frames): unchanged in one process; in the
-    frame-parallel mode its queries attend to the keys and values of every shard."""
-
-    def forward(self, x, *args, **kwargs):
-        call = STATE.call
-        if call is None or call.shard is None or call.state is not self._avggt_state:
-            return super().forward(x, *args, **kwargs)
-        adapter = call.state.adapter
-        pos = adapter.bind(lambda: f"cross-frame layer ({type(self).__name__})", "attention", args, kwargs)
-        q, k, v = adapter.attention_qkv(self, x, pos)
-        keys = call.shard.combine_keys(KeySet(k, v, 0))
-        out = F.scaled_dot_product_attention(q, keys.keys, keys.values, scale=self.scale)
-        return self.proj_drop(self.proj(out.transpose(1, 2).reshape(x.shape[0], x.shape[1], -1)))
 
 
 def _named_parameters(function: Callable[..., Any]) -> list[str]:

@@ -47,7 +47,7 @@ def stay_shares(original: TopK, rotated: TopK, layout: Layout) -> tuple[float, f
 def rotation_test(model: nn.Module, images: torch.Tensor, layers: Iterable[int] | None = None, topk: int = 50) -> list[RotationResult]:
     """Capture the top-k pairs on ``images`` and on the images rotated by 180 degrees, and
     report per layer how many keep their place once mapped back."""
-    from ..adapters import detect
+    from ..adapters.registry import detect
 
     if not torch.is_tensor(images):
         raise ValueError(f"rotation_test rotates images: it needs an image tensor [S, 3, H, W]; got {type(images).__name__}")

@@ -10,7 +10,8 @@ from typing import Iterable, Iterator
 import torch
 from torch import nn
 
-from ..adapters import FamilyAdapter, detect
+from ..adapters.base import FamilyAdapter
+from ..adapters.registry import detect
 from ..selection import Layout
 
 MAX_FULL_TOKENS = 4096  # patch tokens up to which a full matrix may be kept (64 MiB in float32)

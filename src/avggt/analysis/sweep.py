@@ -7,8 +7,8 @@ from typing import Any, Iterable
 import torch
 from torch import nn
 
-from ..adapters import detect
-from ..config import AVGGTConfig, get_preset
+from ..adapters.registry import detect, get_preset
+from ..config import AVGGTConfig
 from ..eval import compare
 
 

@@ -13,16 +13,18 @@ from typing import Callable, Iterator
 import torch
 import torch.nn.functional as F
 
-from ..config import BACKENDS, MEAN_WEIGHTS
 from .lse import BackendUnavailable, flash_attn_support, flash_attn_with_lse, sdpa_support, sdpa_with_lse
 from .merged import merged_attention
 from .reference import reference_attention
 from .terms import KeySet, KeyStream, local_keys, own_key_dots, rowwise_dot
 
 __all__ = [
-    "BackendUnavailable", "KeySet", "KeyStream", "attention_dtype", "available_backends", "resolve_backend",
+    "BACKENDS", "MEAN_WEIGHTS", "BackendUnavailable", "KeySet", "KeyStream", "attention_dtype", "available_backends", "resolve_backend",
     "subsampled_attention", "subsampled_attention_chunks",
 ]
+
+BACKENDS = ("auto", "reference", "sdpa", "flash_attn")
+MEAN_WEIGHTS = ("single", "count")  # the mean column's logit as it is, or plus log|D|
 
 _SUPPORT = {"sdpa": sdpa_support, "flash_attn": flash_attn_support}
 _ATTEND = {"sdpa": sdpa_with_lse, "flash_attn": flash_attn_with_lse}

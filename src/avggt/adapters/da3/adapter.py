@@ -9,11 +9,14 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from ..config import AVGGTConfig
-from ..memory import CHUNKED_MODES
-from ..trunk import TrunkRun, TrunkStart, trunk_inputs
-from .base import FirstFrameSpecials, SearchedEntryAdapter, first_module_with
-from .rope import VGGT_ROPE, rope_swaps
+from ...config import AVGGTConfig
+from ...memory.storage import store_for
+from ...modes import CHUNKED_MODES
+from ...trunk import TrunkRun, TrunkStart, trunk_inputs
+from ..base import SearchedEntryAdapter, first_module_with
+from ..parts import Swap
+from ..parts.first_frame import FirstFrameSpecials
+from ..parts.rope import VGGT_ROPE, LayoutSizedRope
 
 ENTRY_PARAMS = ("x", "n", "export_feat_layers")  # _get_intermediate_layers_not_chunked(x, n=1, export_feat_layers=[], **kwargs)
 
@@ -75,16 +78,17 @@ class DA3Adapter(SearchedEntryAdapter):
     def later_frame_specials(self) -> torch.Tensor:
         return self.entry().camera_token[:, 1:]
 
-    def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
-        vit = self.entry()
-        # the camera tokens are written just before the first global block
-        swaps = [(vit.blocks[vit.alt_start], FirstFrameSpecials), *rope_swaps(vit.rope, VGGT_ROPE)]
-        return swaps + ([(vit.blocks[0], TrunkStart)] if self._runs_blocks(config) else [])  # run_entry's block loop
-
-    def _runs_blocks(self, config: AVGGTConfig) -> bool:
+    def _runs_blocks(self, memory: str) -> bool:
         """Whether the backbone's block loop runs here (:meth:`run_entry`): in the chunked modes,
         where its kept outputs join the per-frame and global tokens (``cat_token``)."""
-        return config.memory in CHUNKED_MODES and bool(self.entry().cat_token)
+        return memory in CHUNKED_MODES and bool(self.entry().cat_token)
+
+    parts = (
+        Swap(FirstFrameSpecials, lambda a: [a.entry().blocks[a.entry().alt_start]]),  # the camera tokens are written just before it
+        LayoutSizedRope(VGGT_ROPE, lambda a: a.entry().rope),
+        Swap(TrunkStart, lambda a: [a.entry().blocks[0]] if a.entry().cat_token else [],
+             when=lambda config: config.memory in CHUNKED_MODES),  # run_entry's block loop
+    )
 
     def _upstream(self, name: str) -> Any:
         """A name of the module that defines the backbone's class (its reference-view helpers)."""
@@ -93,7 +97,7 @@ class DA3Adapter(SearchedEntryAdapter):
             cls = cls._avggt_parent
         return getattr(sys.modules[cls.__module__], name)
 
-    def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
+    def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig, memory: str) -> Any:
         """The backbone's ``_get_intermediate_layers_not_chunked``; in the chunked modes its block
         loop runs here. Upstream's holds a block's input and output beside the last per-frame
         output (which a kept output reads), and at a kept layer both the concatenation of
@@ -101,19 +105,19 @@ class DA3Adapter(SearchedEntryAdapter):
         and each kept output is written into one tensor, in the views' own order, as its
         two halves are made: the same operations on the same rows."""
         vit = self.entry()
-        if not self._runs_blocks(config) or vit.training:
+        if not self._runs_blocks(memory):
             return method(*args, **kwargs)
         call = dict(zip(ENTRY_PARAMS, args), **kwargs)
         images, n, export = call["x"], call.get("n", 1), set(call.get("export_feat_layers", ()))
         B, S, _, H, W = images.shape
-        tokens, _ = trunk_inputs(method, args, kwargs)  # [B*S, N, C], the first block's (a per-frame one)
+        tokens, _ = trunk_inputs(method, args, kwargs, vit.blocks[0])  # [B*S, N, C], the first block's (a per-frame one)
         N, C = tokens.shape[1:]
         pos, pos_nodiff = vit._prepare_rope(B, S, H, W, tokens.device)
         depth = len(vit.blocks)
         take = set(range(depth - n, depth)) if isinstance(n, int) else set(n)
         is_global = self.is_global
         order = None  # the view at each position, once the reference view leads
-        trunk = TrunkRun(config.memory)
+        trunk = TrunkRun(memory, store_for(self.model, memory))
         outputs, extra, pending = [], [], None
         for i, block in enumerate(vit.blocks):
             frames = tokens.view(B, S, N, C)

@@ -8,8 +8,8 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from ..selection import Layout
-from .base import SearchedEntryAdapter
+from ...selection import Layout
+from ..base import SearchedEntryAdapter
 
 ALTERNATING = "MultiViewAlternatingAttentionTransformer"  # the trunk class (and its IFR subclass) MapAnything builds
 

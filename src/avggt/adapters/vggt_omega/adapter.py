@@ -9,11 +9,15 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from ..config import AVGGTConfig
-from ..memory import CHUNKED_MODES, offered, stored_done
-from ..trunk import TrunkRun
-from .base import CrossFrameAttention, FamilyAdapter
-from .vggt import VGGTAdapter
+from ...config import AVGGTConfig
+from ...memory.offers import offered
+from ...memory.storage import store_for
+from ...modes import CHUNKED_MODES
+from ...trunk import TrunkRun
+from ..parts import Swap
+from ..parts.aggregator import AggregatorAdapter
+from ..parts.cross_frame import CrossFrameAttention, GatheredSpecialsHead
+from ..parts.first_frame import FirstFrameTrunkStart
 
 
 class _RegisterStep:
@@ -39,9 +43,9 @@ class _RegisterStep:
         return out
 
 
-class VGGTOmegaAdapter(VGGTAdapter):
-    """As VGGT (an aggregator entry, frame 0's own camera and register tokens, a camera head
-    across frames) but for its blocks: ``SelfAttentionBlock.forward(x_or_x_list,
+class VGGTOmegaAdapter(AggregatorAdapter):
+    """VGGT's sibling (an aggregator entry, frame 0's own camera and register tokens, a
+    camera head across frames) with its own blocks: ``SelfAttentionBlock.forward(x_or_x_list,
     rope_or_rope_list=None)`` and ``SelfAttention.forward(x, attn_bias=None, rope=None)``,
     called with no positions at all in inter-frame layers; a key projection without bias
     (its ``qkv`` applies that, so q/k/v come from calling it); no RoPE there; patch size 16;
@@ -54,10 +58,14 @@ class VGGTOmegaAdapter(VGGTAdapter):
     none_params = ("rope_or_rope_list", "attn_bias", "rope")
     attention_pos_name = "rope"
     positions_per_frame = False  # one RoPE table (sin, cos) for every frame
-    lookalikes: dict[str, str] = {}
     aggregator_attributes = ("frame_blocks", "inter_frame_blocks", "inter_frame_attention_types", "patch_token_start", "patch_size")
     layout = "an Aggregator whose inter_frame_attention_types are 'global' (at least one) or 'register'"
     inter_frame_types = ("global", "register")
+    parts = (
+        Swap(FirstFrameTrunkStart, lambda a: [a.first_block()]),
+        Swap(GatheredSpecialsHead, lambda a: [getattr(a.model, "camera_head", None)]),  # the camera head reads every frame
+        Swap(CrossFrameAttention, lambda a: [b.attn for b in a.register_blocks()]),  # only special tokens attend across frames
+    )
 
     def refusal(self) -> str | None:
         unknown = sorted(set(self.entry().inter_frame_attention_types) - set(self.inter_frame_types))
@@ -86,9 +94,6 @@ class VGGTOmegaAdapter(VGGTAdapter):
             q, k = attn.q_norm(q), attn.k_norm(k)
         return q, k.to(q.dtype), v.to(q.dtype)
 
-    def extra_swaps(self, config: AVGGTConfig) -> list[tuple[nn.Module, type]]:
-        return super().extra_swaps(config) + [(b.attn, CrossFrameAttention) for b in self.register_blocks()]
-
     def frame_parallel_refusal(self) -> str | None:
         if isinstance(getattr(self.model, "text_alignment_head", None), nn.Module):
             return ("its text-alignment head (enable_alignment=True) attends across the camera and register tokens of "
@@ -96,24 +101,21 @@ class VGGTOmegaAdapter(VGGTAdapter):
                     "without that head (enable_alignment=False, or model.text_alignment_head = None), or in one process")
         return None
 
-    def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig) -> Any:
+    def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig, memory: str) -> Any:
         """Upstream's aggregator, which keeps only the outputs its heads read anyway; in the
-        chunked modes its block loop runs here (:meth:`_trimmed_forward`)."""
-        if config.memory not in CHUNKED_MODES or self.entry().training:
-            return FamilyAdapter.run_entry(self, method, args, kwargs, config)
-        return self._trimmed_forward(method, args, kwargs, set(self.entry().cached_layer_indices), config)
-
-    def _trimmed_forward(self, method, args, kwargs, keep: set[int], config: AVGGTConfig) -> tuple[list[torch.Tensor | None], int]:
-        """Upstream's aggregator loop, each output in ``keep`` (``[frame | inter-frame]``, its
-        ``cached_layer_indices``) written where the memory mode keeps it as its halves are
-        made (:class:`avggt.trunk.TrunkRun`), each block writing over its input otherwise.
-        Upstream's entry builds the tokens and RoPE tables a chunk of frames at a time."""
+        chunked modes its loop runs here, each output its heads read (``[frame |
+        inter-frame]``, its ``cached_layer_indices``) written where the memory mode keeps it
+        as its halves are made (:class:`avggt.trunk.TrunkRun`), each block writing over its
+        input otherwise. Upstream's entry builds the tokens and RoPE tables a chunk of frames at a time."""
+        if memory not in CHUNKED_MODES:
+            return method(*args, **kwargs)
         agg = self.entry()
+        keep = set(agg.cached_layer_indices)
         images = args[0] if args else kwargs["images"]
-        tokens, rope = self._inputs_in_chunks(method, images, config.chunk_frames)
+        tokens, rope = self.inputs_in_chunks(method, images, config.chunk_frames, memory)
         B, S = images.shape[:2]
         P, C = tokens.shape[1:]
-        trunk = TrunkRun(config.memory)
+        trunk = TrunkRun(memory, store_for(self.model, memory))
         outputs: list[torch.Tensor | None] = []
         for i, (frame, inter, kind) in enumerate(zip(agg.frame_blocks, agg.inter_frame_blocks, agg.inter_frame_attention_types)):
             kept = trunk.start() if i in keep else None
@@ -125,5 +127,5 @@ class VGGTOmegaAdapter(VGGTAdapter):
                 else:
                     tokens, kept = trunk.kept(block, tokens, run, kept, half, (B, S, P, C))
             outputs.append(None if kept is None else trunk.joined(kept))
-        stored_done(tokens.device)
+        trunk.finish(tokens.device)
         return outputs, agg.patch_token_start

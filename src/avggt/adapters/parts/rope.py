@@ -15,11 +15,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cache
+from typing import Any, Callable
 
 import torch
 from torch import nn
 
-from ..context import STATE
+from ...context import STATE
 
 
 @dataclass(frozen=True)
@@ -81,3 +82,14 @@ def rope_swaps(rope: object, parts: RopeTable) -> list[tuple[nn.Module, type]]:
     """The swap that makes ``rope`` layout-sized, if it has ``parts``; none otherwise (a
     compiled CUDA RoPE, say, which has no host sync to remove)."""
     return [(rope, layout_sized(parts))] if parts.fits(rope) else []
+
+
+@dataclass(frozen=True)
+class LayoutSizedRope:
+    """The part that makes the RoPE module ``where(adapter)`` names layout-sized, where it has ``parts``."""
+
+    parts: RopeTable
+    where: Callable[[Any], object]
+
+    def swaps(self, adapter: Any, config: Any) -> list[tuple[nn.Module, type]]:
+        return rope_swaps(self.where(adapter), self.parts)

@@ -1,0 +1,38 @@
+"""Input and output conventions several families share: ImageNet normalisation, cameras
+from world-to-camera matrices, depth maps unprojected to world points."""
+
+from __future__ import annotations
+
+import torch
+
+from ...geometry import extrinsic_to_c2w
+
+IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+
+
+def imagenet_normalized(images: torch.Tensor) -> torch.Tensor:
+    """Images ``[..., 3, H, W]`` in [0, 1] normalised with ImageNet's mean and std."""
+    mean = images.new_tensor(IMAGENET_MEAN)[:, None, None]
+    std = images.new_tensor(IMAGENET_STD)[:, None, None]
+    return (images - mean) / std
+
+
+def depth_to_world(depth: torch.Tensor, extrinsic: torch.Tensor, intrinsic: torch.Tensor) -> torch.Tensor:
+    """World points ``[S, H, W, 3]`` of z-depth maps ``[S, H, W]`` seen by world-to-camera
+    ``extrinsic [S, 3, 4]`` pinhole cameras ``intrinsic [S, 3, 3]`` (pixel ``(v, u)`` at ``(u, v)``)."""
+    S, H, W = depth.shape
+    v, u = torch.meshgrid(torch.arange(H, dtype=depth.dtype, device=depth.device),
+                          torch.arange(W, dtype=depth.dtype, device=depth.device), indexing="ij")
+    fx, fy = intrinsic[:, 0, 0, None, None], intrinsic[:, 1, 1, None, None]
+    cx, cy = intrinsic[:, 0, 2, None, None], intrinsic[:, 1, 2, None, None]
+    camera = torch.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, depth], dim=-1)
+    c2w = extrinsic_to_c2w(extrinsic)
+    return camera @ c2w[:, None, :3, :3].transpose(-1, -2) + c2w[:, None, None, :3, 3]
+
+
+def cameras(extrinsic: torch.Tensor, intrinsic: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """``extrinsic`` (world-to-camera), its ``camera_to_world`` and, where given, ``intrinsic``."""
+    out = {"extrinsic": extrinsic, "camera_to_world": extrinsic_to_c2w(extrinsic)}
+    if intrinsic is not None:
+        out["intrinsic"] = intrinsic
+    return out

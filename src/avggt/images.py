@@ -1,0 +1,136 @@
+"""Reading a user's images and videos: finding the files, choosing frames, resizing to the
+model's patch grid."""
+
+from __future__ import annotations
+
+import glob
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
+VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
+
+
+def sample_frames(count: int, stride: int = 1, max_frames: int | None = None) -> list[int]:
+    """Indices ``0, stride, 2*stride, ...``, at most ``max_frames`` of them (the paper takes
+    333 of 1000 frames with stride 3)."""
+    if stride < 1 or (max_frames is not None and max_frames < 1):
+        raise ValueError(f"stride and max_frames must be positive; got {stride}, {max_frames}")
+    return list(range(0, count, stride))[:max_frames]
+
+
+def find_images(spec: str | Path | list[str | Path]) -> list[Path]:
+    """Image files of a folder (sorted by name), of a glob pattern, or of a list of files and
+    patterns (what a shell makes of an unquoted glob); a video file is returned as itself."""
+    specs = list(spec) if isinstance(spec, (list, tuple)) else [spec]
+    files: list[Path] = []
+    for item in specs:
+        path = Path(item)
+        if path.is_dir():
+            files += sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        elif path.is_file():
+            files.append(path)
+        else:
+            files += sorted(Path(p) for p in glob.glob(str(item)) if Path(p).suffix.lower() in IMAGE_SUFFIXES)
+    videos = [f for f in files if f.suffix.lower() in VIDEO_SUFFIXES]
+    if videos and len(files) > 1:
+        raise ValueError(f"give one video or images, not both / several videos; got {len(files)} inputs including {videos[0]}")
+    if not files:
+        shown = ", ".join(map(str, specs)) if len(specs) > 1 else repr(str(specs[0]))
+        raise FileNotFoundError(f"no images ({', '.join(IMAGE_SUFFIXES)}) or video ({', '.join(VIDEO_SUFFIXES)}) found at {shown}")
+    return files
+
+
+def is_video(files: list[Path]) -> bool:
+    return len(files) == 1 and files[0].suffix.lower() in VIDEO_SUFFIXES
+
+
+def read_video(path: str | Path, every: int = 1, max_frames: int | None = None) -> list[Any]:
+    """Every ``every``-th frame of a video (at most ``max_frames``) as RGB PIL images, decoded
+    with PyAV (the ``video`` extra: FFmpeg's decoders in a wheel, no system FFmpeg needed)."""
+    sample_frames(1, every, max_frames)  # checks every and max_frames
+    try:
+        import av
+    except ImportError:
+        raise ImportError("reading a video needs PyAV: pip install 'avggt[video]'") from None
+    frames = []
+    try:
+        with av.open(str(path)) as container:
+            for i, frame in enumerate(container.decode(video=0)):
+                if i % every == 0:
+                    frames.append(frame.to_image())
+                    if max_frames is not None and len(frames) >= max_frames:
+                        break
+    except (av.error.FFmpegError, ValueError, IndexError) as err:
+        raise ValueError(f"cannot read video {path}: {err}") from None
+    if not frames:
+        raise ValueError(f"video {path} has no frames")
+    return frames
+
+
+def load_inputs(
+    spec: str | Path | list[str | Path], width: int = 518, patch: int = 14, every: int = 1, max_frames: int | None = None
+) -> tuple[torch.Tensor, list[str], int]:
+    """``[S, 3, H, W]`` images of a folder, glob, list of files or one video, taking every
+    ``every``-th frame / image and at most ``max_frames``; also the frames' names (a video's
+    frames are ``<video>_<index>.png``) and how many frames or images there were to choose from
+    (a video's: those decoded)."""
+    files = find_images(spec)
+    if is_video(files):
+        opened = read_video(files[0], every, max_frames)
+        names = [f"{files[0].stem}_{i * every:06d}.png" for i in range(len(opened))]
+        return images_to_tensor(opened, names, width, patch), names, len(opened)
+    chosen = [files[i] for i in sample_frames(len(files), every, max_frames)]
+    return load_images(chosen, width, patch), [f.name for f in chosen], len(files)
+
+
+def load_images(files: list[Path], width: int = 518, patch: int = 14) -> torch.Tensor:
+    """``[S, 3, H, W]`` in [0, 1]: each image resized to ``width`` with the height scaled
+    to keep its aspect and rounded to a multiple of ``patch``, then centre-cropped to at most
+    ``width`` rows (the upstream demos' "crop" preprocessing). All inputs must share one size."""
+    try:
+        from PIL import Image
+    except ImportError:
+        raise ImportError("reading images needs Pillow: pip install pillow") from None
+    check_width(width, patch)
+    opened = []
+    for f in files:
+        try:
+            opened.append(Image.open(f).convert("RGB"))
+        except Exception as err:  # noqa: BLE001 - PIL raises many kinds
+            raise ValueError(f"cannot read image {f}: {err}") from None
+    return images_to_tensor(opened, [Path(f).name for f in files], width, patch)
+
+
+def check_width(width: int, patch: int = 14) -> None:
+    if width <= 0 or width % patch:
+        raise ValueError(f"width must be a positive multiple of {patch} (the model's patch size); got {width}")
+
+
+def images_to_tensor(opened: list[Any], names: list[str], width: int = 518, patch: int = 14) -> torch.Tensor:
+    """PIL images of one size -> ``[S, 3, H, W]`` as :func:`load_images` describes."""
+    from PIL import Image
+
+    check_width(width, patch)
+    sizes = {im.size for im in opened}
+    if len(sizes) > 1:
+        listing = ", ".join(f"{n} {im.size[0]}x{im.size[1]}" for n, im in zip(names, opened))
+        raise ValueError(f"images must all have one size; got {len(sizes)} sizes: {listing}")
+    (w0, h0), = sizes
+    height, top, rows = resize_plan(w0, h0, width, patch)
+    frames = []
+    for im in opened:
+        arr = np.asarray(im.resize((width, height), Image.Resampling.BICUBIC), dtype=np.float32) / 255.0
+        frames.append(torch.from_numpy(arr).permute(2, 0, 1))
+    return torch.stack(frames).clamp(0, 1)[:, :, top : top + rows]
+
+
+def resize_plan(w0: int, h0: int, width: int = 518, patch: int = 14) -> tuple[int, int, int]:
+    """How :func:`load_images` maps a ``w0 x h0`` image: resized height, first kept row and
+    number of kept rows (so ground truth can be mapped the same way)."""
+    height = max(patch, round(h0 * width / w0 / patch) * patch)
+    rows = min(height, width)
+    return height, (height - rows) // 2, rows

@@ -1,0 +1,159 @@
+"""Where a memory mode keeps what the heads read, as one small interface with one
+implementation per place (in the manner of ``torch.autograd.graph.save_on_cpu``):
+
+- :class:`DeviceStore` (``"all"``, ``"heads"``, ``"chunked"``): on the device, as made;
+- :class:`HostStore` (``"offload"``): in pinned host memory, copied there on a side stream
+  on CUDA, with an event that readers wait on;
+- :class:`Bf16Store` (``"bf16"``): on the device in bfloat16, widened back when read.
+
+Every piece that keeps, reads or moves such a tensor asks :func:`store_for` for the store
+of its model and mode; the planner puts a counting store in its place for one model's
+traced forward (:func:`using_store`), so nothing is rebound process-wide. A store also
+brings input frames held in host memory to the device (:meth:`Store.to_device`).
+Everything here runs on meta and fake tensors (no pinning then), so the planner can trace it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Any, Callable, Iterator
+
+import torch
+from torch import nn
+from torch._subclasses.fake_tensor import is_fake
+
+from ..context import STATE
+from .devices import model_device
+
+
+def is_real_accelerator(t: torch.Tensor) -> bool:
+    """A tensor in CUDA memory (not a fake one of the planner's)."""
+    return t.device.type == "cuda" and not is_fake(t)
+
+
+class Store:
+    """Where one memory mode keeps a kept head input: :meth:`empty` allocates it like a
+    tensor ``t`` the trunk makes, :meth:`put` copies a piece in, :meth:`restore` brings a
+    piece back for the module that reads it; :meth:`device_ready` makes device readers wait
+    for copies still in flight, :meth:`host_ready` makes the host wait for them."""
+
+    def empty(self, t: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+        return t.new_empty(shape)
+
+    def put(self, target: torch.Tensor, source: torch.Tensor) -> None:
+        target.copy_(source)
+
+    def restore(self, t: torch.Tensor | None, like: nn.Module) -> torch.Tensor | None:
+        """``t`` where ``like`` reads it: unchanged here (it never left the device)."""
+        return t
+
+    def device_ready(self, device: torch.device) -> None:
+        """Make the device's current stream wait for this store's copies."""
+
+    def host_ready(self) -> None:
+        """Make the host wait for this store's copies (before host code reads them)."""
+
+    def to_device(self, frames: torch.Tensor, like: nn.Module) -> torch.Tensor:
+        """A chunk of input frames on the device of the module ``like`` that reads them: a
+        copy where they are in host memory (asynchronous where that memory is pinned)."""
+        return frames.to(model_device(like, frames.device), non_blocking=True)
+
+
+class DeviceStore(Store):
+    """``"all"`` / ``"heads"`` / ``"chunked"``: kept on the device, as made."""
+
+
+class Bf16Store(Store):
+    """``"bf16"``: floating-point head inputs kept in bfloat16, widened back to the dtype of
+    the module that reads them, a chunk at a time (lossy)."""
+
+    def empty(self, t: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+        return t.new_empty(shape, dtype=torch.bfloat16) if t.is_floating_point() else t.new_empty(shape)
+
+    def restore(self, t: torch.Tensor | None, like: nn.Module) -> torch.Tensor | None:
+        param = None if t is None else next(like.parameters(), None)
+        if param is None or not t.is_floating_point():
+            return t
+        return t.to(dtype=param.dtype)
+
+
+class HostStore(Store):
+    """``"offload"``: kept in host memory, pinned where the trunk runs on CUDA (host memory
+    unpinned for fake tensors; the device itself on CPU and meta, where nothing moves).
+    A device-to-host copy runs on a side stream, so the next layers compute while it
+    moves, and records an event: device readers make their stream wait for the side
+    stream, host readers wait on the event. ``streams`` is ``torch.cuda`` (a test passes a
+    fake with its ``Stream``, ``Event``, ``stream`` and ``current_stream``)."""
+
+    def __init__(self, streams: Any = None, accelerated: Callable[[torch.Tensor], bool] = is_real_accelerator) -> None:
+        self.streams = torch.cuda if streams is None else streams
+        self.accelerated = accelerated
+        self.side: dict[torch.device, Any] = {}
+        self.pending: list[Any] = []  # events of copies the host has not waited for
+
+    def _side(self, device: torch.device) -> Any:
+        if device not in self.side:
+            self.side[device] = self.streams.Stream(device)
+        return self.side[device]
+
+    def empty(self, t: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+        if t.device.type in ("cpu", "meta"):
+            return t.new_empty(shape)
+        return torch.empty(shape, dtype=t.dtype, device="cpu", pin_memory=self.accelerated(t))
+
+    def put(self, target: torch.Tensor, source: torch.Tensor) -> None:
+        if target.device.type != "cpu" or not self.accelerated(source):
+            target.copy_(source)
+            return
+        stream = self._side(source.device)
+        stream.wait_stream(self.streams.current_stream(source.device))
+        with self.streams.stream(stream):
+            target.copy_(source, non_blocking=True)
+            event = self.streams.Event()
+            event.record(stream)
+        source.record_stream(stream)  # kept alive until the side stream has read it
+        self.pending.append(event)
+
+    def restore(self, t: torch.Tensor | None, like: nn.Module) -> torch.Tensor | None:
+        param = None if t is None else next(like.parameters(), None)
+        return t if param is None else t.to(device=param.device, non_blocking=True)
+
+    def device_ready(self, device: torch.device) -> None:
+        if device in self.side:
+            self.streams.current_stream(device).wait_stream(self.side[device])
+
+    def host_ready(self) -> None:
+        for event in self.pending:
+            event.synchronize()
+        self.pending.clear()
+
+
+_DEFAULTS: dict[str, Callable[[], Store]] = {"offload": HostStore, "bf16": Bf16Store}
+_SHARED: dict[str, Store] = {}  # one store a mode: a HostStore keeps its side streams across calls
+
+
+def default_store(memory: str) -> Store:
+    """The store ``memory`` keeps its head inputs in when nothing overrides it."""
+    if memory not in _SHARED:
+        _SHARED[memory] = _DEFAULTS.get(memory, DeviceStore)()
+    return _SHARED[memory]
+
+
+def store_for(model: nn.Module, memory: str) -> Store:
+    """The store of ``model`` (the module ``patch_model`` was given) under ``memory``: the one
+    :func:`using_store` installed for it on this thread, else the mode's own."""
+    override = STATE.store
+    if override is not None and override[0] is model:
+        return override[1](memory)
+    return default_store(memory)
+
+
+@contextlib.contextmanager
+def using_store(model: nn.Module, make: Callable[[str], Store]) -> Iterator[None]:
+    """While active, ``model``'s pieces on this thread keep, read and move tensors through
+    ``make(memory)`` (the planner's counting store); any other model keeps its own."""
+    previous, STATE.store = STATE.store, (model, make)
+    try:
+        yield
+    finally:
+        STATE.store = previous
