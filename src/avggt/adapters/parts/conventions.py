@@ -3,11 +3,18 @@ from world-to-camera matrices, depth maps unprojected to world points."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
-from ...geometry import extrinsic_to_c2w
+from ...geometry import extrinsic_to_c2w, vggt_pose_to_cameras
 
 IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+
+
+def one_scene(images: torch.Tensor) -> tuple[Any, ...]:
+    """One scene ``[S, 3, H, W]`` in [0, 1] as the forward's one argument ``[1, S, 3, H, W]``."""
+    return (images[None],)
 
 
 def imagenet_normalized(images: torch.Tensor) -> torch.Tensor:
@@ -36,3 +43,11 @@ def cameras(extrinsic: torch.Tensor, intrinsic: torch.Tensor | None = None) -> d
     if intrinsic is not None:
         out["intrinsic"] = intrinsic
     return out
+
+
+def vggt_pose_and_depth(raw: Any, height: int, width: int) -> dict[str, torch.Tensor]:
+    """The cameras of a VGGT-style last pose encoding (``pose_enc``), and the depth with its
+    confidence (VGGT's and VGGT-Omega's heads)."""
+    pose = raw["pose_enc"][-1] if isinstance(raw["pose_enc"], (list, tuple)) else raw["pose_enc"]
+    extrinsic, intrinsic = vggt_pose_to_cameras(pose[0].float(), height, width)
+    return {**cameras(extrinsic, intrinsic), "depth": raw["depth"][0, ..., 0].float(), "depth_conf": raw["depth_conf"][0].float()}

@@ -7,6 +7,7 @@ from typing import Any
 import torch
 
 from ..family import Family, Upstream
+from ..parts.conventions import one_scene
 from .adapter import Pi3Adapter, Pi3XAdapter
 from .memory import Pi3Memory, Pi3XMemory
 
@@ -15,11 +16,6 @@ INSTALL = "pip install git+https://github.com/yyfz/Pi3"
 SIZES = dict(embed_dim=1024, num_heads=16, enc_depth=24, head_depth=5)
 PARTS = ("a DINOv2-L-sized encoder, pi3's point / confidence / camera decoders and camera head, with its linear "
          "point and confidence heads")
-
-
-def inputs(images: torch.Tensor) -> tuple[Any, ...]:
-    """One scene ``[S, 3, H, W]`` in [0, 1] as ``[1, S, 3, H, W]``."""
-    return (images[None],)
 
 
 def outputs(raw: Any, height: int, width: int) -> dict[str, torch.Tensor]:
@@ -36,11 +32,11 @@ def outputs(raw: Any, height: int, width: int) -> dict[str, torch.Tensor]:
 
 PI3 = Family(
     name="pi3", adapter=Pi3Adapter, memory=Pi3Memory, upstream=Upstream("pi3.models.pi3", "Pi3", INSTALL, "yyfz233/Pi3"),
-    key_marks=("decoder.", "register_token"), inputs=inputs, outputs=outputs, stand_in="pi3",
+    key_marks=("decoder.", "register_token"), inputs=one_scene, outputs=outputs, stand_in="pi3",
     stand_in_sizes=SIZES, stand_in_parts=PARTS, group="pi3",
 )
 PI3X = Family(
     name="pi3x", adapter=Pi3XAdapter, memory=Pi3XMemory, upstream=Upstream("pi3.models.pi3x", "Pi3X", INSTALL, "yyfz233/Pi3X"),
-    key_marks=("decoder.", "register_token", "metric_token"), inputs=inputs, outputs=outputs, stand_in="pi3x",
+    key_marks=("decoder.", "register_token", "metric_token"), inputs=one_scene, outputs=outputs, stand_in="pi3x",
     stand_in_sizes=SIZES, stand_in_parts=PARTS, group="pi3",
 )

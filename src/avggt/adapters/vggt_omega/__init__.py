@@ -8,8 +8,7 @@ import torch
 from torch import nn
 
 from ..family import Family, Upstream
-from ..parts.conventions import depth_to_world
-from ..vggt import inputs, pose_and_depth
+from ..parts.conventions import depth_to_world, one_scene, vggt_pose_and_depth
 from .adapter import VGGTOmegaAdapter
 from .memory import VGGTOmegaMemory
 
@@ -17,7 +16,7 @@ from .memory import VGGTOmegaMemory
 def outputs(raw: Any, height: int, width: int) -> dict[str, torch.Tensor]:
     """VGGT's pose encoding and depth; no point head, so ``points`` are its depth
     unprojected by its cameras, with the depth confidence."""
-    out = pose_and_depth(raw, height, width)
+    out = vggt_pose_and_depth(raw, height, width)
     return {**out, "points": depth_to_world(out["depth"], out["extrinsic"], out["intrinsic"]), "conf": out["depth_conf"]}
 
 
@@ -37,7 +36,7 @@ FAMILY = Family(
     name="vggt_omega", adapter=VGGTOmegaAdapter, memory=VGGTOmegaMemory,
     upstream=Upstream("vggt_omega.models", "VGGTOmega", "pip install git+https://github.com/facebookresearch/vggt-omega",
                       "facebook/VGGT-Omega"),
-    key_marks=("aggregator.inter_frame_blocks.",), inputs=inputs, outputs=outputs, stand_in="vggt_omega",
+    key_marks=("aggregator.inter_frame_blocks.",), inputs=one_scene, outputs=outputs, stand_in="vggt_omega",
     stand_in_sizes=dict(embed_dim=1024, num_heads=16),  # 24 + 24 blocks of 1024 (its encoder a conv patch embedding here)
     stand_in_parts="a conv patch embedding and linear heads", patch=16, width=512, construct=construct,
 )
