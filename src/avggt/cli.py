@@ -23,7 +23,7 @@ from . import results
 from .bench import describe_deviation, format_table
 from .config import AVGGTConfig, available_configs, sigma_to_strides
 from .adapters.family import Family
-from .adapters.registry import FAMILIES, configs_for, same_group
+from .adapters.registry import DEFAULT_FAMILY, FAMILIES, configs_for, same_group
 from .weights import RANDOM
 from .viewer import MAX_POINTS as VIEW_MAX_POINTS
 
@@ -552,7 +552,7 @@ def parser() -> argparse.ArgumentParser:
     from .planning import EFFICIENCY, GPUS
 
     pl = _sub(sub, "plan", "FLOPs, peak memory, time and the largest frame count that fits, before a run (no weights, no GPU)")
-    pl.add_argument("--model", default="vggt", choices=FAMILY_NAMES, help="model family")
+    pl.add_argument("--model", default=DEFAULT_FAMILY, choices=FAMILY_NAMES, help="model family")
     pl.add_argument("--frames", type=int, nargs="+", default=[300, 800, 2000], help="frame counts")
     pl.add_argument("--size", default=None,
                     help="image WIDTHxHEIGHT, multiples of the patch size (default: 518x392; VGGT-Omega, 16-pixel patches: 512x384)")
@@ -581,7 +581,7 @@ def parser() -> argparse.ArgumentParser:
     view = _sub(sub, "view", "an interactive web viewer of a 'run' result (needs avggt[view])")
     view.add_argument("result", nargs="?", default=None, help="the .npz that 'avggt run' wrote (or --weights random)")
     view.add_argument("--weights", choices=[RANDOM], default=None, help="show a random-weight model's result on random images instead")
-    view.add_argument("--model", default="vggt", choices=FAMILY_NAMES, help="with --weights random: the family")
+    view.add_argument("--model", default=DEFAULT_FAMILY, choices=FAMILY_NAMES, help="with --weights random: the family")
     view.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1: this machine only)")
     view.add_argument("--port", type=int, default=8080, help="port")
     view.add_argument("--max-points", type=int, default=VIEW_MAX_POINTS, help="draw at most this many points")

@@ -364,7 +364,7 @@ def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int
 
 
 def plan(
-    model: str = "vggt",
+    model: str = registry.DEFAULT_FAMILY,
     frames: Iterable[int] = (300, 800, 2000),
     size: str | tuple[int, int] = "518x392",
     sigmas: Iterable[Any] = (2, 4, 9),

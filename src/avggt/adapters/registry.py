@@ -20,6 +20,7 @@ from .vggt_omega import FAMILY as VGGT_OMEGA
 
 FAMILIES: dict[str, Family] = {f.name: f for f in (VGGT, PI3, PI3X, VGGT_OMEGA, DA3, MAPANYTHING)}
 ADAPTERS: tuple[type[FamilyAdapter], ...] = tuple(f.adapter for f in FAMILIES.values())
+DEFAULT_FAMILY = VGGT.name  # what the command line and the planner run when no family is named
 SUPPORTED = "a VGGT (or its Aggregator), VGGT-Omega, Pi3, Pi3X, Depth Anything 3 or MapAnything model"
 # Families without a calibrated t_early convert VGGT's share of its global layers (9 of 24),
 # rounded half up: a starting point; `avggt analyze` calibrates it on real weights.
