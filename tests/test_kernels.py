@@ -190,3 +190,27 @@ def test_unavailable_backend_is_refused_with_the_reason():
     q, k, v, sel, _ = make_case(batch=1, frames=2, grid=(4, 4), sigma=4)
     with pytest.raises(BackendUnavailable, match="backend 'flash_attn' cannot run on cpu torch.float64"):
         subsampled_attention(q, k, v, sel.kept, sel.dropped, backend="flash_attn")
+
+
+class _Cats(torch.overrides.TorchFunctionMode):
+    """Counts ``torch.cat`` calls."""
+
+    def __init__(self):
+        super().__init__()
+        self.count = 0
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        self.count += func is torch.cat
+        return func(*args, **(kwargs or {}))
+
+
+def test_the_mean_column_joins_the_kept_keys_once_a_call():
+    """Each chunk of queries attends to the same fused keys: the unweighted mean key and
+    value are appended to the kept ones once a call, not once a chunk."""
+    layout = Layout(batch=1, frames=3, grid=(4, 6), specials=2)
+    sel = select_tokens(layout, (2, 2), (), "grid", "cpu")
+    q, k, v = (torch.randn(1, 2, layout.num_tokens, 8) for _ in range(3))
+    for chunk, calls in ((layout.num_tokens, 1), (7, -(-layout.num_tokens // 7))):
+        with _Cats() as cats:
+            pieces = list(subsampled_attention_chunks(q, k, v, sel.kept, sel.dropped, chunk=chunk, backend="sdpa"))
+        assert len(pieces) == calls and cats.count == 2, (chunk, cats.count)

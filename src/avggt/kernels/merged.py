@@ -12,12 +12,24 @@ from .terms import KeySet, accumulation_dtype, diagonal_logits, mean_logits
 AttentionWithLSE = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, float], tuple[torch.Tensor, torch.Tensor]]
 
 
+def fused_keys(keys: KeySet, dtype: torch.dtype, *, mean: bool, count: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """The keys and values of the one fused call, made once a call (every chunk of queries
+    attends to them): the kept ones and, an unweighted mean column being just one more key,
+    the dropped tokens' mean key and value after them."""
+    if not (mean and not count and keys.num_dropped > 0):
+        return keys.keys, keys.values
+    k_mean, v_mean = keys.means()
+    return (torch.cat([keys.keys, k_mean.to(dtype).unsqueeze(2)], dim=2),
+            torch.cat([keys.values, v_mean.to(dtype).unsqueeze(2)], dim=2))
+
+
 def merged_attention(
     q: torch.Tensor,
     v: torch.Tensor,
     own_dots: torch.Tensor | None,
     dropped: torch.Tensor,
     keys: KeySet,
+    fused: tuple[torch.Tensor, torch.Tensor],
     *,
     diagonal: bool,
     mean: bool,
@@ -25,16 +37,13 @@ def merged_attention(
     scale: float,
     attend: AttentionWithLSE,
 ) -> torch.Tensor:
+    """The queries ``q`` over the ``fused`` keys and values (:func:`fused_keys` of ``keys``)
+    in one call, the diagonal and (count-weighted) mean columns merged in closed form."""
     diagonal = diagonal and keys.num_dropped > 0
     mean = mean and keys.num_dropped > 0
-    k_kept, v_kept = keys.keys, keys.values
     if mean:
         k_mean, v_mean = keys.means()
-    if mean and not count:
-        # An unweighted mean column is just one more key of the fused call.
-        k_kept = torch.cat([k_kept, k_mean.to(q.dtype).unsqueeze(2)], dim=2)
-        v_kept = torch.cat([v_kept, v_mean.to(v.dtype).unsqueeze(2)], dim=2)
-    out_kept, lse = attend(q, k_kept, v_kept, scale)
+    out_kept, lse = attend(q, *fused, scale)
     extra: list[tuple[torch.Tensor, torch.Tensor]] = []  # (logit [B,H,T], value [B,H,T|1,D])
     if diagonal:
         extra.append((diagonal_logits(own_dots, dropped, scale), v))
