@@ -17,7 +17,9 @@ from avggt.patch import takes_host_images
 from avggt.planning import PositionBound
 from avggt.testing import build, make_sensitive, random_images
 
-EXACT = [m for m, exact in MEMORY_MODES.items() if exact]
+# On CPU "offload" keeps what the heads read in the one memory; its own code (side-stream
+# copies, the waits) is tested with fake streams in test_storage.py, exactness included.
+EXACT = [m for m, exact in MEMORY_MODES.items() if exact and m != "offload"]
 # float64: rounding (1e-16) amplified through the sensitive stand-ins' blocks, by up to 2e5 in one
 # VGGT-Omega block (measured); five orders below the smallest effect of a term gone wrong (1e-4)
 TOL = {torch.float64: 1e-9, torch.float32: 2e-6}
@@ -149,7 +151,7 @@ def test_a_vggt_whose_stages_start_with_the_global_block_equals_plain():
     model = make_sensitive(build("vggt", aa_order=("global", "frame"))).requires_grad_(False).to(torch.float64)
     images = random_images(2, 3, 42, 70, seed=4, dtype=torch.float64)
     ref = plain(model, images, SETTINGS["avggt"])
-    for memory in ("heads", "chunked", "offload"):
+    for memory in ("heads", "chunked"):
         avggt.patch_model(model, memory=memory, **SETTINGS["avggt"], **CHUNKS)
         assert deviation(outputs(model, images), ref) <= TOL[torch.float64], memory
 
@@ -342,3 +344,73 @@ def test_vggt_dense_heads_take_chunk_frames_frames_at_a_time():
         tokens, start = model.aggregator(images)
         model.depth_head(tokens, images=images, patch_start_idx=start, frames_chunk_size=3)
     assert rows == [3, 3, 3, 1]
+
+
+@pytest.mark.parametrize("memory", ["heads", "chunked"])
+def test_hooks_fire_once_a_layer_on_the_whole_layer_as_upstreams_do(memory):
+    """A forward hook on a patched attention (subsampled, or converted to frame attention)
+    fires once a forward with the layer's whole input, as under "all"; the first block's
+    pre-hook fires once, though the trunk's inputs are taken from it first."""
+    model = model_of("vggt", torch.float32)
+    images = random_images(1, 5, 42, 70, seed=2)
+    blocks = detect(model).global_blocks()
+
+    def run(memory):
+        avggt.patch_model(model, sigma=4, t_early=2, memory=memory, **CHUNKS)
+        seen: dict[str, list] = {}
+        hooks = [blocks[g].attn.register_forward_hook(lambda m, a, o, g=g: seen.setdefault(f"attn{g}", []).append(a[0].shape))
+                 for g in (0, 1, 2, 3, 23)]
+        first = model.aggregator.frame_blocks[0]
+        hooks.append(first.register_forward_pre_hook(lambda m, a: seen.setdefault("first", []).append(a[0].shape)))
+        with torch.no_grad():
+            model(images)
+        for h in hooks:
+            h.remove()
+        return seen
+
+    want, got = run("all"), run(memory)
+    assert got == want and all(len(shapes) == 1 for shapes in got.values()), got
+
+
+def test_a_mode_that_falls_back_says_so_once_and_takes_no_host_images():
+    """In training mode (or with gradients) the chunked modes run upstream's forward: predict
+    then moves the images to the device itself, and a warning says why."""
+    model = model_of("vggt", torch.float32)
+    avggt.patch_model(model, sigma=4, memory="chunked", **CHUNKS)
+    model.train()
+    with torch.no_grad():
+        assert not takes_host_images(model)
+        with pytest.warns(UserWarning, match="memory='chunked' runs as 'all' because the model is in training mode"):
+            predict(model, "vggt", random_images(1, 3, 42, 70)[0])
+    model.eval()
+    with torch.no_grad():
+        assert takes_host_images(model)
+    assert not takes_host_images(model)  # with gradients: as "heads"
+
+
+@pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything", "vggt_aggregator", "vggt_omega_aggregator"])
+@pytest.mark.parametrize("amp", [False, True])
+def test_exact_modes_return_the_dtypes_all_returns(family, amp):
+    """Every output of an exact mode has the dtype (and device) "all" gives it, in float32
+    and under bf16 autocast: no mode casts what it kept to the reading module's dtype."""
+    torch.manual_seed(0)
+    model = build(family).requires_grad_(False)
+    base = family.split("_aggregator")[0]
+    images = random_images(1, 3, 48, 80)[0] if base == "vggt_omega" else random_images(1, 3, 42, 70)[0]
+    (args,) = [avggt.inference.model_inputs(base, images)]
+
+    def dtypes(memory):
+        avggt.patch_model(model, sigma=4, memory=memory, **CHUNKS)
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+            out = model(*args)
+        leaves = torch.utils._pytree.tree_flatten_with_path(out)[0]
+        return {torch.utils._pytree.keystr(k): (v.dtype, v.device) for k, v in leaves if torch.is_tensor(v)}
+
+    want = dtypes("all")
+    for memory in [m for m, exact in MEMORY_MODES.items() if exact][1:]:
+        try:
+            memory_plan(detect(model)).check(memory)
+        except ValueError:  # a mode this model does not take (pi3 without its head decoders: "offload")
+            continue
+        got = dtypes(memory)
+        assert {k: v for k, v in got.items() if k in want} == {k: want[k] for k in got if k in want}, memory

@@ -77,24 +77,39 @@ class Bf16Store(Store):
         return t.to(dtype=param.dtype)
 
 
+class CudaStreams:
+    """The CUDA stream operations a :class:`HostStore` makes (a test passes a fake with the
+    same methods, so the waits can be checked without a GPU)."""
+
+    def new(self, device: torch.device) -> Any:
+        return torch.cuda.Stream(device)
+
+    def current(self, device: torch.device) -> Any:
+        return torch.cuda.current_stream(device)
+
+    def on(self, stream: Any) -> contextlib.AbstractContextManager:
+        return torch.cuda.stream(stream)
+
+    def event(self) -> Any:
+        return torch.cuda.Event()
+
+    def keep_alive(self, t: torch.Tensor, stream: Any) -> None:
+        """Keep ``t``'s memory from reuse until ``stream`` has read it."""
+        t.record_stream(stream)
+
+
 class HostStore(Store):
     """``"offload"``: kept in host memory, pinned where the trunk runs on CUDA (host memory
     unpinned for fake tensors; the device itself on CPU and meta, where nothing moves).
     A device-to-host copy runs on a side stream, so the next layers compute while it
     moves, and records an event: device readers make their stream wait for the side
-    stream, host readers wait on the event. ``streams`` is ``torch.cuda`` (a test passes a
-    fake with its ``Stream``, ``Event``, ``stream`` and ``current_stream``)."""
+    stream, host readers wait on the events (:meth:`host_ready`)."""
 
     def __init__(self, streams: Any = None, accelerated: Callable[[torch.Tensor], bool] = is_real_accelerator) -> None:
-        self.streams = torch.cuda if streams is None else streams
+        self.streams = CudaStreams() if streams is None else streams
         self.accelerated = accelerated
         self.side: dict[torch.device, Any] = {}
         self.pending: list[Any] = []  # events of copies the host has not waited for
-
-    def _side(self, device: torch.device) -> Any:
-        if device not in self.side:
-            self.side[device] = self.streams.Stream(device)
-        return self.side[device]
 
     def empty(self, t: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
         if t.device.type in ("cpu", "meta"):
@@ -105,13 +120,15 @@ class HostStore(Store):
         if target.device.type != "cpu" or not self.accelerated(source):
             target.copy_(source)
             return
-        stream = self._side(source.device)
-        stream.wait_stream(self.streams.current_stream(source.device))
-        with self.streams.stream(stream):
+        if source.device not in self.side:
+            self.side[source.device] = self.streams.new(source.device)
+        stream = self.side[source.device]
+        stream.wait_stream(self.streams.current(source.device))
+        with self.streams.on(stream):
             target.copy_(source, non_blocking=True)
-            event = self.streams.Event()
+            event = self.streams.event()
             event.record(stream)
-        source.record_stream(stream)  # kept alive until the side stream has read it
+        self.streams.keep_alive(source, stream)
         self.pending.append(event)
 
     def restore(self, t: torch.Tensor | None, like: nn.Module) -> torch.Tensor | None:
@@ -120,7 +137,7 @@ class HostStore(Store):
 
     def device_ready(self, device: torch.device) -> None:
         if device in self.side:
-            self.streams.current_stream(device).wait_stream(self.side[device])
+            self.streams.current(device).wait_stream(self.side[device])
 
     def host_ready(self) -> None:
         for event in self.pending:
