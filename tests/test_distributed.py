@@ -120,16 +120,6 @@ def test_the_refused_steps_differ_between_shards_and_one_process():
             assert ((apart - whole).norm() / whole.norm()).item() > 100 * TOL
 
 
-def test_the_frame_parallel_mode_keeps_what_it_supports(group_of_one):
-    """The same families without those steps still run (here as one process: the model's own output)."""
-    for family, kwargs in (("da3", dict(ref_view_strategy="first", infer_gs=False)), ("vggt_omega", {})):
-        model = model_for(family, None)
-        images = images_for(family, 2)
-        with torch.no_grad():
-            assert all(torch.equal(a, b) for a, b in zip(flat(avggt.distributed.run(model, images, **kwargs)).values(),
-                                                        flat(model(images, **kwargs)).values()))
-
-
 # ---- real process groups ------------------------------------------------------------------
 
 FAMILIES = ["vggt", "pi3", "pi3x", "vggt_omega", "da3"]
@@ -139,6 +129,8 @@ NORM = dict(sigma=9, selection="norm_high")  # chosen by key norms: run in float
 FRAMES = 5
 SIZES = {"vggt_omega": (64, 96)}  # VGGT-Omega's patches are 16 pixels; the others' 14
 CALL = {"da3": dict(ref_view_strategy="first")}  # DA3's reference view must be the first one across shards
+# The families whose refused steps (CROSS_VIEW) are left out: what the frame-parallel mode still runs
+KEPT = {"da3": dict(ref_view_strategy="first", infer_gs=False), "vggt_omega": {}}
 
 
 def images_for(family, frames=FRAMES):
@@ -204,6 +196,11 @@ def worker(rank, world, init, out_dir, shard_plan):
                 out = avggt.distributed.run(model_for("vggt", SETTINGS[1]), images_for("vggt")[:, start:start + shard_plan[rank]],
                                             sharded=True, gather="all")
             results["sharded", rank] = flat(out)
+        for family, kwargs in KEPT.items():
+            with torch.no_grad():
+                out = avggt.distributed.run(model_for(family, SETTINGS[1]), images_for(family, 4), **kwargs)
+            if rank == 0:
+                results["kept", family] = flat(out)
         results["nested"] = nested_call(lambda model, images: avggt.distributed.run(model, images))
         aggregator_only = model_for("vggt", None)
         avggt.patch_model(aggregator_only.aggregator)
@@ -213,8 +210,8 @@ def worker(rank, world, init, out_dir, shard_plan):
                            ("mapanything", lambda: avggt.distributed.run(model_for("mapanything", SETTINGS[1]), images_for("da3")))]:
             try:
                 call()
-            except (ValueError, RuntimeError) as err:
-                results[name] = str(err)
+            except Exception as err:  # noqa: BLE001 - its type is what is checked
+                results[name] = (type(err).__name__, "\n".join([str(err), *getattr(err, "__notes__", [])]))
         if rank == 0 or shard_plan is not None:
             torch.save(results, Path(out_dir) / f"rank{rank}.pt")
     finally:
@@ -297,10 +294,17 @@ def test_two_processes_equal_one(tmp_path, single):
     with torch.no_grad():
         norm = flat(model_for("pi3", NORM).double()(images_for("pi3").double()))
     assert max(((saved["norm_high"][n] - w).norm() / w.norm()).item() for n, w in norm.items()) < 1e-12
-    assert "2 processes but 1 frames" in saved["too few frames"]
-    assert "ref_view_strategy='saddle_balanced'" in saved["da3 reference"] and "rank 0 of 2 failed" in saved["da3 reference"]
-    assert "mapanything models cannot run frame-parallel" in saved["mapanything"]
-    assert "patched through one of its parts" in saved["aggregator only"]
+    # refusals reach the caller as the errors they are, with the rank in a note
+    assert saved["too few frames"][0] == "ValueError" and "2 processes but 1 frames" in saved["too few frames"][1]
+    kind, message = saved["da3 reference"]
+    assert kind == "ValueError" and "ref_view_strategy='saddle_balanced'" in message and "on rank 0 of 2" in message
+    assert saved["mapanything"][0] == "ValueError" and "mapanything models cannot run frame-parallel" in saved["mapanything"][1]
+    assert saved["aggregator only"][0] == "ValueError" and "patched through one of its parts" in saved["aggregator only"][1]
+    # the families without their refused steps run frame-parallel as in one process
+    for family, kwargs in KEPT.items():
+        with torch.no_grad():
+            whole = flat(model_for(family, SETTINGS[1])(images_for(family, 4), **kwargs))
+        assert_same(saved["kept", family], whole, (family, kwargs, "2 ranks"))
     # a patched model run inside the frame-parallel one's forward runs as alone, not as a shard
     assert not isinstance(saved["nested"], str), saved["nested"]
     want_outer, want_inner = nested_call(lambda model, images: model(images))
@@ -315,7 +319,7 @@ def test_three_processes_and_uneven_own_shards_equal_one(tmp_path, single):
         assert_same(saved["rank0"][key][0], want, (key, "3 ranks, shards [2, 2, 1]"))
     for rank in range(3):
         assert_same(saved[f"rank{rank}"]["sharded", rank], single["vggt", 1], ("own shards [1, 1, 3]", rank))
-    assert "3 processes but 2 frames" in saved["rank0"]["too few frames"]
+    assert "3 processes but 2 frames" in saved["rank0"]["too few frames"][1]
 
 
 FAILING = textwrap.dedent("""
@@ -347,8 +351,8 @@ def test_a_failing_rank_makes_every_process_fail_in_time(tmp_path):
                 q.kill()
             pytest.fail("a process still waited for a failed one after the deadline")
     assert all(p.returncode != 0 for p in procs)
-    assert "rank 1 of 2 failed: FloatingPointError: a broken layer on this process" in errors[1]
-    assert "rank 0 of 2 failed" in errors[0]
+    assert "FloatingPointError: a broken layer on this process" in errors[1] and "avggt.distributed: on rank 1 of 2" in errors[1]
+    assert "avggt.distributed: on rank 0 of 2" in errors[0]
     assert time.monotonic() - start < DEADLINE
 
 
