@@ -214,3 +214,18 @@ def test_analyze_cli_end_to_end(tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
         "layer_00.png", "layer_09.png", "layer_12.png", "layers.png", "sweep_t_early.png"]
     assert "suggest" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("family", ["vggt", "pi3"])
+def test_capture_under_a_chunked_mode_sees_every_layer_whole(family):
+    """The chunked modes compute a layer in pieces, but a layer with a hook runs whole, so
+    capture analyses the same layers on the same q, k as under "all" (no SGA layer dropped,
+    no one-frame chunk read as the scene)."""
+    model, images = sensitive(family), random_images(1, 3, 70, 98)
+    avggt.patch_model(model, sigma=4, t_early=2, memory="all")
+    want = capture(model, images, layers=[0, 3, 5], topk=10, full=True)
+    avggt.patch_model(model, sigma=4, t_early=2, memory="chunked", chunk_tokens=64, chunk_frames=1)
+    got = capture(model, images, layers=[0, 3, 5], topk=10, full=True)
+    assert [s.layer for s in got] == [0, 3, 5]
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a.matrix, b.matrix, rtol=1e-5, atol=1e-6)

@@ -152,6 +152,15 @@ def test_mapanything_views_become_one_scene_with_cameras():
     torch.testing.assert_close(out["extrinsic"][2], torch.linalg.inv(out["camera_to_world"][2])[:3])
 
 
+def test_mapanything_cameras_stay_on_the_device_of_its_points():
+    """Its cameras are built where its outputs are ("meta" here, which refuses CPU operands
+    as CUDA does), not on the CPU."""
+    views = [{"pts3d": torch.empty(1, 4, 6, 3, device="meta"), "conf": torch.empty(1, 4, 6, device="meta"),
+              "cam_trans": torch.empty(1, 3, device="meta"), "cam_quats": torch.empty(1, 4, device="meta")} for _ in range(2)]
+    out = standardize("mapanything", views, 4, 6)
+    assert {k: v.device.type for k, v in out.items()} == dict.fromkeys(("points", "conf", "camera_to_world", "extrinsic"), "meta")
+
+
 def test_model_inputs_follow_each_family():
     images = torch.rand(3, 3, 28, 42)
     (vggt,) = model_inputs("vggt", images)

@@ -297,14 +297,29 @@ def test_config_objects_files_and_names(tmp_path):
     assert avggt.patch_config(overridden).sigma == 9 and avggt.patch_config(overridden).t_end == 19
 
 
-def test_blocks_in_depth_order_are_the_global_ones():
-    model = make("pi3")
-    assert global_blocks_of(model) == list(model.decoder)[1::2]
+@pytest.mark.parametrize("family", ["pi3", "vggt"])
+def test_the_converted_layers_are_the_first_global_ones_in_depth_order(family):
+    """Read off the model as it runs (not the adapter's list): each attention's input layout.
+    Unpatched, pi3's odd decoder blocks (VGGT's global blocks) attend over the whole scene
+    and the others per frame; with ``t_early=4`` exactly the first four of those attend per
+    frame, the rest still over the whole scene."""
+    model, images = make(family), random_images(1, 3, *SIZE)
+    blocks = list(model.decoder) if family == "pi3" else [*model.aggregator.frame_blocks, *model.aggregator.global_blocks]
+    seen = {}
+    for i, block in enumerate(blocks):
+        block.attn.register_forward_hook(lambda m, args, out, i=i: seen.__setitem__(i, args[0].shape[0]))
+
+    def scene_wide():
+        seen.clear()
+        with torch.no_grad():
+            model(images)
+        return [i for i in range(len(blocks)) if seen[i] == 1]  # batch 1: one row attends over all frames
+
+    unpatched = scene_wide()
+    globals_in_order = list(range(1, len(blocks), 2)) if family == "pi3" else list(range(24, 48))
+    assert unpatched == globals_in_order
     avggt.patch_model(model, t_early=4)
-    frame_block_types = {type(b).__name__ for b in list(model.decoder)[0::2]}
-    assert frame_block_types == {"BlockRope"}
-    assert [type(b).__name__ for b in list(model.decoder)[1:9:2]] == ["AVGGTFrameBlock_BlockRope"] * 4
-    assert type(model.decoder[9].attn).__name__ == "AVGGTSubsampledAttention_FlashAttentionRope"
+    assert scene_wide() == globals_in_order[4:]
 
 
 def test_g2m_early_layers_give_every_token_the_mean_value():
@@ -326,3 +341,44 @@ def test_other_selections_run_in_the_model_and_change_the_result(selection):
     avggt.patch_model(model, selection=selection)
     other = trunk_outputs(model, images)[0]
     assert torch.isfinite(other).all() and rel(other, grid) > 1e-4
+
+
+def test_one_model_runs_one_memory_mode_call_at_a_time():
+    """``predict(memory=...)`` patches the model for its call: a second thread asking another
+    mode of the same model mid-call waits for it (here: for the one second the first call
+    waits inside its trunk) instead of re-patching the layers under it."""
+    import threading
+
+    from avggt.inference import predict
+
+    torch.manual_seed(0)
+    model = make_sensitive(build("vggt")).requires_grad_(False)
+    images = random_images(1, 3, 42, 70)[0]
+    want = {m: predict(model, "vggt", images, memory=m) for m in ("chunked", "heads")}
+    first, got, errors = threading.get_ident(), {}, []
+    other_done = threading.Event()
+
+    def other():
+        try:
+            got["heads"] = predict(model, "vggt", images, memory="heads")
+        except Exception as err:  # noqa: BLE001 - reported below
+            errors.append(err)
+        other_done.set()
+
+    def mid_call(module, args):
+        if threading.get_ident() == first and "thread" not in got:
+            got["thread"] = threading.Thread(target=other)
+            got["thread"].start()
+            other_done.wait(timeout=1.0)
+
+    hook = model.aggregator.frame_blocks[5].register_forward_pre_hook(mid_call)
+    try:
+        got["chunked"] = predict(model, "vggt", images, memory="chunked")
+        got["thread"].join(timeout=60)
+    finally:
+        hook.remove()
+    assert not errors, errors
+    for mode in want:
+        for key, value in want[mode].items():
+            assert torch.equal(got[mode][key], value), (mode, key)
+    assert not avggt.is_patched(model)

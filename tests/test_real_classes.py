@@ -141,7 +141,8 @@ def test_the_chunked_memory_mode_equals_all_on_the_real_class(family):
 
 def test_da3s_dpt_head_takes_chunk_frames_frames_at_a_time():
     """In the chunked modes ``chunk_frames`` sets the frames DualDPT runs at once (its own
-    ``chunk_size``, 8 by default, otherwise)."""
+    ``chunk_size``, 8 by default, otherwise); patched again, the head is found again (by its
+    own forward's signature, not the swapped one's)."""
     model = real_da3()
     impl = type(model.head)._forward_impl
     rows = []
@@ -153,7 +154,7 @@ def test_da3s_dpt_head_takes_chunk_frames_frames_at_a_time():
     images = da3_images(frames=5)
     with torch.no_grad(), pytest.MonkeyPatch.context() as patch:
         patch.setattr(type(model.head), "_forward_impl", counted)
-        for memory, want in (("all", [5]), ("chunked", [2, 2, 1])):
+        for memory, want in (("all", [5]), ("chunked", [2, 2, 1]), ("chunked", [2, 2, 1])):
             rows.clear()
             avggt.patch_model(model, memory=memory, chunk_frames=2)
             model(images)
