@@ -1,5 +1,7 @@
 """Family detection and the family-specific parts: global block order, trimmed intermediates."""
 
+import warnings
+
 import pytest
 import torch
 
@@ -54,22 +56,33 @@ def test_keep_intermediates_on_a_bare_aggregator_keeps_the_dpt_layers_and_the_la
     assert [i for i, t in enumerate(tokens) if t is not None] == [4, 11, 17, 23]
 
 
-def test_keep_intermediates_is_off_in_training_and_a_no_op_for_pi3():
+def test_keep_intermediates_is_off_in_training():
     model, images = model_and_images()
     avggt.patch_model(model, keep_intermediates="heads")
     model.aggregator.train()
-    with torch.no_grad():
+    with torch.no_grad(), pytest.warns(UserWarning, match="memory='heads' runs as 'all'"):
         tokens, _ = model.aggregator(images)
     assert all(t is not None for t in tokens)
 
+
+def test_a_chunked_pi3_trains_as_upstreams_forward():
+    """In training a chunked mode runs upstream's forward (no in-place writes, no pieces):
+    the loss and every gradient equal those of "all"."""
     torch.manual_seed(0)
-    pi3 = make_sensitive(build("pi3"))
-    x = random_images(1, 3, 70, 98)
-    avggt.patch_model(pi3)
-    want = pi3(x)
-    avggt.patch_model(pi3, keep_intermediates="heads")
-    got = pi3(x)
-    assert all(torch.equal(got[k], want[k]) for k in want)
+    pi3 = make_sensitive(build("pi3", head_depth=1)).double()
+    x = random_images(1, 3, 70, 98, dtype=torch.float64)
+    grads = {}
+    for memory in ("all", "chunked"):
+        avggt.patch_model(pi3, sigma=4, memory=memory, chunk_tokens=64, chunk_frames=1)
+        pi3.train().zero_grad()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the chunked mode's fallback warning
+            loss = pi3(x)["points"].square().mean()
+        loss.backward()
+        grads[memory] = (loss.detach(), {n: p.grad.clone() for n, p in pi3.named_parameters() if p.grad is not None})
+    (want_loss, want), (loss, got) = grads["all"], grads["chunked"]
+    assert torch.equal(loss, want_loss) and want.keys() == got.keys() and len(want) > 10
+    assert all(torch.equal(got[n], want[n]) for n in want)
 
 
 def test_keep_intermediates_value_is_checked():

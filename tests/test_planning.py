@@ -251,22 +251,34 @@ def test_plan_rows_share_the_memory_mode_and_the_original_row_is_the_original_mo
 
 
 @pytest.mark.slow
-def test_planned_time_of_the_original_vggt_is_the_papers_measurement():
+def test_planned_flops_of_global_attention_are_the_cost_models():
+    """DESIGN section 4, counted by hand: a dense global layer's attention costs ``4 T^2 C``
+    FLOPs (``T = S * P`` tokens), the same layer as frame attention ``4 S P^2 C``; so the
+    original VGGT-1B (24 global layers) at 100 frames of 518 x 392 plans exactly
+    ``24 * 4 C (T^2 - S P^2)`` more than with every global layer converted."""
+    fake = FakeTensorMode()
+    model, _ = planned_model("vggt", fake)
+    S, P, C = 100, 5 + 37 * 28, 1024
+    found = {}
+    for name, settings in (("original", dict(sigma=1, t_early=0)), ("converted", dict(sigma=1, t_early=24))):
+        avggt.patch_model(model, memory="heads", **settings)
+        found[name], _ = forward_cost(model, fake, S, 518, 392, "bf16")
+    assert found["original"] - found["converted"] == 24 * 4 * C * ((S * P) ** 2 - S * P**2)
+
+
+def test_planned_time_of_avggt9_at_800_frames_is_the_papers_measurement():
     """The paper measured the original VGGT at 800 frames of 518 x 392 in 397 s on an A100
-    (bf16), and AVGGT(9) in 50 s: the plan's time (its FLOPs at one efficiency, as
-    ``plan``'s "seconds" column, whose other columns the row test checks) is within 10% and
-    25%. The fake forward alone: ``plan`` would also search the largest count that fits.
-    FLOPs do not depend on the memory mode (the same count for "heads" and this at 40
-    frames); "chunked" in one chunk of every token and frame runs the DPT heads on all
-    frames at once, where "heads" runs upstream's 8 at a time: 100 chunks to trace."""
+    (bf16), from which :data:`avggt.planning.EFFICIENCY` is derived, and AVGGT(9) in 50 s:
+    the plan's time for AVGGT(9) (its FLOPs at that efficiency, as ``plan``'s "seconds"
+    column) is within 25% of it. The fake forward alone: ``plan`` would also search the
+    largest count that fits. "chunked" in one chunk of every token and frame runs the DPT
+    heads on all frames at once, where "heads" runs upstream's 8 at a time: 100 chunks to trace."""
     fake = FakeTensorMode()
     model, _ = planned_model("vggt", fake)
     per_second = avggt.planning.GPUS["a100"].tflops["bf16"] * 1e12 * avggt.planning.EFFICIENCY
-    one_chunk = dict(memory="chunked", chunk_frames=800, chunk_tokens=10**9)
-    for settings, paper, rel in ((dict(sigma=1, t_early=0), 397, 0.10), (dict(sigma=9), 50, 0.25)):
-        avggt.patch_model(model, **one_chunk, **settings)
-        flops, _ = forward_cost(model, fake, 800, 518, 392, "bf16")
-        assert flops / per_second == pytest.approx(paper, rel=rel), settings
+    avggt.patch_model(model, memory="chunked", chunk_frames=800, chunk_tokens=10**9, sigma=9)
+    flops, _ = forward_cost(model, fake, 800, 518, 392, "bf16")
+    assert flops / per_second == pytest.approx(50, rel=0.25)
 
 
 @pytest.mark.parametrize("kwargs,message", [
