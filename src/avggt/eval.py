@@ -42,7 +42,7 @@ def agreement(output: dict[str, torch.Tensor], reference: dict[str, torch.Tensor
     """How far ``output`` is from the unpatched ``reference`` (both from
     :func:`avggt.inference.predict`): mean relative rotation / translation-direction error
     over frame pairs (degrees), ATE after Sim(3) alignment in units of the reference
-    trajectory's extent, relative depth error (VGGT depth, pi3 local z), point error over
+    trajectory's extent, relative depth error (a depth map where the family has one, else local z), point error over
     the reference scene's scale, and the rank correlation of the confidence maps."""
     out: dict[str, float] = {}
     if "extrinsic" in reference and len(reference["extrinsic"]) > 1:

@@ -1,4 +1,5 @@
-"""Small random-weight stand-ins for VGGT, pi3 and Pi3X, for tests, benchmarks and the demo.
+"""Small random-weight stand-ins for every family (VGGT, pi3, Pi3X, VGGT-Omega, Depth
+Anything 3, MapAnything), for tests, benchmarks, the demo and the planner.
 
 They mirror the upstream module trees and forward semantics (so ``patch_model`` treats
 them as it treats the real classes) and are written here; no upstream code is used.
