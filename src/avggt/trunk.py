@@ -9,9 +9,8 @@ through a :class:`TrunkRun`.
 
 from __future__ import annotations
 
-import contextlib
 from collections import OrderedDict
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import torch
 from torch import nn
@@ -49,18 +48,21 @@ class TrunkStart:
 _HOOKS = ("_forward_pre_hooks", "_forward_hooks")
 
 
-@contextlib.contextmanager
-def _hooks_aside(block: nn.Module) -> Iterator[None]:
-    """``block``'s own forward hooks set aside: the call that only takes its inputs is not
-    one of its runs (the trunk loop runs it once after), so they fire once a forward."""
+def _hooks_aside(block: nn.Module) -> dict[str, Any]:
+    """Set ``block``'s own forward hooks aside, returning them for :func:`_hooks_back`: the
+    call that only takes its inputs is not one of its runs (the trunk loop runs it once
+    after), so they fire once a forward. (Not a context manager: the exception that stops
+    upstream's entry would then sit in a reference cycle with its frames, and keep their
+    tensors alive until the garbage collector runs.)"""
     saved = {name: getattr(block, name) for name in _HOOKS if getattr(block, name)}
     for name in saved:
         setattr(block, name, OrderedDict())
-    try:
-        yield
-    finally:
-        for name, hooks in saved.items():
-            setattr(block, name, hooks)
+    return saved
+
+
+def _hooks_back(block: nn.Module, saved: dict[str, Any]) -> None:
+    for name, hooks in saved.items():
+        setattr(block, name, hooks)
 
 
 def trunk_inputs(
@@ -71,13 +73,14 @@ def trunk_inputs(
     the call's frames of the first frame in ``args`` (upstream's entry run on a chunk of them)."""
     captured: dict[str, Any] = {"first": first}
     previous, STATE.trunk_input = STATE.trunk_input, (STATE.call, captured)
+    hooks = _hooks_aside(start)
     try:
-        with _hooks_aside(start):
-            method(*args, **kwargs)
+        method(*args, **kwargs)
     except _Captured:
         pass
     finally:
         STATE.trunk_input = previous
+        _hooks_back(start, hooks)
     if "tokens" not in captured:
         raise RuntimeError(f"upstream's {getattr(method, '__name__', 'entry')} returned without running its first trunk block")
     return captured["tokens"], captured["pos"]
