@@ -51,9 +51,7 @@ _HOOKS = ("_forward_pre_hooks", "_forward_hooks")
 def _hooks_aside(block: nn.Module) -> dict[str, Any]:
     """Set ``block``'s own forward hooks aside, returning them for :func:`_hooks_back`: the
     call that only takes its inputs is not one of its runs (the trunk loop runs it once
-    after), so they fire once a forward. (Not a context manager: the exception that stops
-    upstream's entry would then sit in a reference cycle with its frames, and keep their
-    tensors alive until the garbage collector runs.)"""
+    after), so they fire once a forward."""
     saved = {name: getattr(block, name) for name in _HOOKS if getattr(block, name)}
     for name in saved:
         setattr(block, name, OrderedDict())
