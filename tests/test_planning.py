@@ -163,7 +163,9 @@ MEASURE = textwrap.dedent("""
     model = build(family, embed_dim=128, num_heads=4, **({"head_depth": 1} if family == "pi3" else {})).requires_grad_(False)
     avggt.patch_model(model, **(dict(sigma=sigma) if sigma else dict(sigma=1, t_early=0)), memory=memory)
     with torch.no_grad():
-        model(torch.rand(1, 2, 3, side, side))  # warm-up: kernels and allocator pools
+        model(torch.rand(1, frames, 3, side, side))  # warm-up at the measured size: kernels, allocator pools, MKL's buffers
+        with open("/proc/self/clear_refs", "w") as clear:
+            clear.write("5")  # the peak RSS back to the RSS now
         before = peak_rss_bytes()
         out = model(torch.rand(1, frames, 3, side, side))
         after = peak_rss_bytes()
@@ -180,10 +182,14 @@ def test_planned_memory_of_each_mode_predicts_a_real_cpu_forward(family, sigma, 
     """Measured: the growth of the peak RSS of a fresh process during one forward, input
     images included (after a warm-up forward, so weights and libraries are counted before),
     with glibc's mmap threshold fixed at 64 KiB so that freed blocks go back to the system
-    and the RSS follows the memory in use, and every allocated block filled at once
+    and the RSS follows the memory in use, every allocated block filled at once
     (``MALLOC_PERTURB_``): a CUDA allocator holds a whole block whether or not it is
     written, and outputs preallocated whole and filled a chunk at a time are otherwise
-    only partly resident at the peak."""
+    only partly resident at the peak. The warm-up runs at the measured size and the peak is
+    then reset to the RSS (``/proc/self/clear_refs``), so what stays from it is not
+    counted: on an AVX-512 machine MKL keeps a packing buffer of about half a matrix
+    product's output for each shape it has seen (measured: 4.6 MB beside a 9.8 MB product;
+    with a two-frame warm-up VGGT read 15% over its plan), which no GPU run holds."""
     env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_PERTURB_": "1"}
     side = SIDE.get(family, 168)
     done = subprocess.run([sys.executable, "-c", MEASURE, family, "32", str(sigma), memory, str(side)],
