@@ -7,7 +7,7 @@ import avggt
 import avggt.layers
 from avggt import BackendUnavailable
 from avggt.testing import build, make_sensitive, random_images
-from oracle import assert_same_in_two_threads, global_blocks_of, kept_mask_loop, reference_model, rel, schedule, trunk_outputs
+from oracle import assert_same_in_two_threads, kept_mask_loop, reference_model, rel, schedule, trunk_outputs
 
 # The paper's settings (from the issue), written here rather than read from avggt.
 PAPER = {"vggt": dict(t_early=9, keep_first_frame=True), "pi3": dict(t_early=10, keep_first_frame=False)}

@@ -4,7 +4,7 @@ PLY, COLMAP, preview and viewer outputs share: confident points, colours, camera
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Mapping
 
 import numpy as np
 import torch
