@@ -1,0 +1,132 @@
+"""``plan`` and ``frames_that_fit``: the rows of a plan and the largest frame count that fits."""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Iterable
+
+from torch._subclasses.fake_tensor import FakeTensorMode
+
+from ..adapters import registry
+from ..config import sigma_to_strides
+from ..inference import DTYPES
+from ..modes import MEMORY_MODES, check_memory
+from ..patch import patch_model, unpatch_model
+from .fake import planned_model
+from .targets import CUDA_OVERHEAD_GB, EFFICIENCY, parse_size, target
+from .trace import forward_cost
+
+
+def plan(
+    model: str = registry.DEFAULT_FAMILY,
+    frames: Iterable[int] = (300, 800, 2000),
+    size: str | tuple[int, int] = "518x392",
+    sigmas: Iterable[Any] = (2, 4, 9),
+    dtype: str = "bf16",
+    gpu: str | None = "h100",
+    tflops: float | None = None,
+    mem_gb: float | None = None,
+    efficiency: float = EFFICIENCY,
+    memory: str = "heads",
+) -> list[dict[str, Any]]:
+    """One row per setting (the original model, then AVGGT(sigma) with the family's preset),
+    all with the memory mode ``memory`` (a name of :data:`MEMORY_MODES`), and frame count:
+    FLOPs (``FlopCounterMode``'s count, and fvcore-style multiply-adds, half of it),
+    predicted peak memory, predicted time, whether it fits the card, and the largest frame
+    count that fits, to within 1% (a linear fit of the peak memory between two planned frame
+    counts, checked by planning around it). ``gpu`` names a card of :data:`GPUS`; ``tflops``
+    / ``mem_gb`` override its throughput and memory. Weights stay in float32 and ``dtype``
+    runs under CUDA autocast's rules, as the upstream demos and ``avggt run`` run."""
+    registry.family(model)
+    frames = sorted(set(frames))
+    if not frames or any(not isinstance(f, int) or f < 1 for f in frames):
+        raise ValueError(f"frames must be positive integers; got {frames!r}")
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype must be one of {', '.join(DTYPES)}; got {dtype!r}")
+    if not 0 < efficiency <= 1:
+        raise ValueError(f"efficiency must be in (0, 1]; got {efficiency!r}")
+    check_memory(memory)
+    sigmas = list(sigmas)
+    for sigma in sigmas:
+        sigma_to_strides(sigma)
+    width, height = parse_size(size, registry.family(model).patch)
+    card, peak_tflops, memory_gb = target(gpu, tflops, mem_gb, dtype)
+
+    fake = FakeTensorMode()
+    net, source = planned_model(model, fake)
+    weight_bytes = sum(t.numel() * t.element_size() for t in (*net.parameters(), *net.buffers()))
+    fixed_gb = weight_bytes / 1e9 + CUDA_OVERHEAD_GB
+
+    settings = [("original", dict(sigma=1, t_early=0))] + [(f"AVGGT({s})", dict(sigma=s)) for s in sigmas]
+    rows = []
+    for label, patch in settings:
+        patch_model(net, **patch, memory=memory)
+        found = {S: forward_cost(net, fake, S, width, height, dtype) for S in frames}
+        planned = {S: fixed_gb + peak / 1e9 for S, (_, peak) in found.items()}
+        largest = _largest_fitting(lambda S: fixed_gb + forward_cost(net, fake, S, width, height, dtype, flops=False)[1] / 1e9,
+                                   planned, memory_gb)
+        for S, (flops, _) in found.items():
+            rows.append({
+                "model": model, "setting": label, "memory": memory, "exact": MEMORY_MODES[memory], "frames": S,
+                "TFLOPs": flops / 1e12, "TMACs": flops / 2e12, "memory GB": planned[S],
+                "seconds": flops / (peak_tflops * 1e12 * efficiency), "fits": planned[S] <= memory_gb,
+                "max frames": largest, "gpu": card, "source": source,
+            })
+    unpatch_model(net)
+    originals = {r["frames"]: r["TFLOPs"] for r in rows if r["setting"] == "original"}
+    for r in rows:
+        r["FLOP speedup"] = originals[r["frames"]] / r["TFLOPs"]
+    return rows
+
+
+def frames_that_fit(
+    model: str, budgets_gb: Iterable[float], sigma: Any = None, memory: str = "heads", size: str | tuple[int, int] = "518x392",
+    dtype: str = "bf16", probe: tuple[int, int] = (32, 96),
+) -> tuple[dict[float, int], float, str]:
+    """For a table of many cards: the frame count of ``model`` (the original with
+    ``sigma=None``, else AVGGT(sigma)) under ``memory`` whose planned memory reaches each of
+    ``budgets_gb``; the planned MB a frame at large counts; the model's source sentence.
+    Each phase's peak (:class:`PhasePeaks`) is a straight line through the two ``probe``
+    counts, and the memory at a count the largest of them (:func:`plan` checks its largest
+    count by planning it)."""
+    check_memory(memory)
+    width, height = parse_size(size, registry.family(model).patch)
+    fake = FakeTensorMode()
+    net, source = planned_model(model, fake)
+    fixed = sum(t.numel() * t.element_size() for t in (*net.parameters(), *net.buffers())) + CUDA_OVERHEAD_GB * 1e9
+    patch_model(net, **(dict(sigma=1, t_early=0) if sigma is None else dict(sigma=sigma)), memory=memory)
+    found: list[dict[str, int]] = [{}, {}]
+    for S, phases in zip(probe, found):
+        forward_cost(net, fake, S, width, height, dtype, flops=False, phases=phases)
+    span = probe[1] - probe[0]
+    lines = [(fixed + found[0][p], (found[1][p] - found[0][p]) / span) for p in found[0].keys() & found[1].keys()]
+
+    def fits(budget: float) -> int:
+        reach = [probe[0] + (budget - start) / slope if slope > 0 else (float("inf") if start <= budget else 0) for start, slope in lines]
+        return max(0, int(min(reach)))
+
+    return {g: fits(g * 1e9) for g in budgets_gb}, max(slope for _, slope in lines) / 1e6, source
+
+
+def _largest_fitting(memory_at: Callable[[int], float], planned: dict[int, float], budget_gb: float) -> int:
+    """The largest frame count whose planned memory fits ``budget_gb`` (0 if none), to within
+    1%: a linear fit through the two largest planned counts, then walked down until it fits
+    and up while a step of 1% more still fits, planning each count it tries."""
+    at = dict(planned)
+
+    def memory(S: int) -> float:  # each count planned once
+        if S not in at:
+            at[S] = memory_at(S)
+        return at[S]
+
+    counts = sorted(planned)
+    b = counts[-1]
+    a = counts[-2] if len(counts) > 1 else (2 * b if b == 1 else b // 2)
+    slope = (memory(b) - memory(a)) / (b - a)
+    guess = max(1, int(b + (budget_gb - at[b]) / slope)) if slope > 0 else b
+    while memory(guess) > budget_gb:
+        if guess == 1:
+            return 0
+        guess = max(1, int(guess * 0.98))
+    while memory(guess + max(1, guess // 100)) <= budget_gb:
+        guess += max(1, guess // 100)
+    return guess
