@@ -444,3 +444,136 @@ def test_colmap_with_two_images_of_one_name_is_refused_before_the_weights(scene,
                  scene / "other" / "frame_0.png", "--width", 70, "--colmap", scene / "colmap", "--out", scene / "r.npz")
     err = capsys.readouterr().err
     assert rc == 2 and "some of these images share one" in err and "nothing.pt" not in err
+
+
+# ---- the second pass (issue 32): what a new user tripped over -------------------------------
+
+
+def test_two_outputs_of_one_path_are_refused_before_any_work(scene, capsys, monkeypatch):
+    monkeypatch.setattr(avggt.weights, "build_model", lambda *a, **k: pytest.fail("the model was loaded"))
+    rc = run_cli("run", "--model", "vggt", "--weights", "random", "--images", scene / "images", "--width", 70,
+                 "--out", scene / "same.npz", "--ply", scene / "same.npz")
+    assert rc == 2 and "--out and --ply both write" in capsys.readouterr().err
+    assert not (scene / "same.npz").exists()
+
+
+def test_a_memory_mode_the_family_refuses_is_said_before_loading(scene, capsys, monkeypatch):
+    monkeypatch.setattr(avggt.weights, "build_model", lambda *a, **k: pytest.fail("the model was loaded"))
+    for family, memory in (("pi3x", "bf16"), ("da3", "offload"), ("mapanything", "offload")):
+        rc = run_cli("run", "--model", family, "--weights", "random", "--images", scene / "images", "--memory", memory)
+        err = capsys.readouterr().err
+        assert rc == 2 and f"--memory {memory} is not supported for {family}" in err and "it takes all, heads, chunked" in err
+    assert run_cli("plan", "--model", "pi3x", "--memory", "bf16") == 2
+    assert "--memory bf16 is not supported for pi3x" in capsys.readouterr().err
+
+
+def test_a_config_of_another_family_lists_only_this_familys_configs(scene, capsys):
+    rc = run_cli("run", "--model", "vggt", "--weights", "random", "--images", scene / "images", "--config", "vggt_omega")
+    err = capsys.readouterr().err
+    listed = err.split("configs for vggt: ")[1].split(", ")
+    assert rc == 2 and "vggt_sigma4" in listed and not any(c.startswith(("vggt_omega", "pi3", "da3", "mapanything")) for c in listed)
+
+
+def test_mixed_image_sizes_say_how_to_fix_them(scene, capsys):
+    Image.new("RGB", (80, 60)).save(scene / "images" / "small.png")
+    assert run_cli("run", "--model", "vggt", "--weights", "random", "--images", scene / "images") == 2
+    err = capsys.readouterr().err
+    assert "images must all have one size" in err and "Resize them to one size first" in err and "--width" in err
+
+
+def test_the_npz_says_what_it_holds_and_how_it_was_made(scene):
+    out = scene / "r.npz"
+    assert run_cli("run", "--model", "vggt", "--weights", "random", "--images", scene / "images", "--width", 70,
+                   "--out", out, "--sigma", 9, "--t-early", 3, "--quiet") == 0
+    saved = np.load(out)
+    assert list(saved["names"]) == ["frame_0.png", "frame_1.png", "frame_2.png"]
+    settings = json.loads(str(saved["settings"]))
+    assert settings["model"] == "vggt" and settings["weights"] == "random"
+    assert settings["avggt"]["sigma"] == 9 and settings["avggt"]["t_early"] == 3 and settings["avggt"]["memory"] == "heads"
+
+
+def test_t_early_reaches_run_eval_and_plan(scene, capsys, monkeypatch):
+    assert run_cli("run", "--model", "vggt", "--weights", "random", "--images", scene / "images", "--width", 70,
+                   "--out", scene / "r.npz", "--t-early", 5, "--quiet") == 0
+    assert "t_early 5," in capsys.readouterr().out
+    assert run_cli("run", "--model", "vggt", "--weights", "random", "--images", scene / "images", "--t-early", -1) == 2
+    assert "--t-early must be a non-negative integer" in capsys.readouterr().err
+    import importlib
+
+    planning = importlib.import_module("avggt.planning.plan")  # the module (the package's name plan is the function)
+
+    patched = []
+    monkeypatch.setattr(planning, "patch_model", lambda model, **settings: patched.append(settings))
+    monkeypatch.setattr(planning, "forward_cost", lambda model, fake, frames, *a, **k: (1, frames * 10**9))  # 1 GB a frame
+    assert run_cli("plan", "--model", "vggt", "--frames", 2, "--sigmas", 4, 9, "--t-early", 0, "--quiet") == 0
+    assert [p.get("t_early") for p in patched] == [0, 0, 0]  # the original, then AVGGT(4) and AVGGT(9) without G2F
+    capsys.readouterr()
+    gflops = []
+    for t_early in ([], ["--t-early", 2]):  # the preset's 9 converted layers, then 2: more subsampled global layers
+        assert run_cli("eval", "--dataset", scene / "images", "--format", "images", "--model", "vggt", "--weights", "random",
+                       "--width", 70, "--configs", "vggt_sigma4", *t_early, "--out", scene / "ev", "--quiet") == 0
+        gflops.append(json.loads((scene / "ev.json").read_text())[1]["GFLOPs"])
+    assert gflops[1] > gflops[0]
+
+
+def test_plans_help_names_its_own_default_memory_mode():
+    help_text = parser_help("plan")
+    assert "memory mode (default: heads)" in help_text and "--config" not in help_text
+
+
+def parser_help(command):
+    from avggt.cli import parser
+
+    sub = next(a for a in parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices[command].format_help()
+
+
+def test_memory_help_has_one_line_a_mode():
+    lines = parser_help("run").splitlines()
+    for mode, exact in avggt.MEMORY_MODES.items():
+        assert any(line.strip().startswith(f"{mode}: ") and line.rstrip().endswith("exact)" if exact else "lossy)") for line in lines), mode
+
+
+def test_the_status_line_goes_above_the_bar(scene, capsys, monkeypatch):
+    """On a terminal the bar counts the global layers during a forward, and the status line
+    is printed above it, not into it."""
+    import avggt.cli
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+    posted = []
+    real = avggt.cli.Feedback._layer
+    monkeypatch.setattr(avggt.cli.Feedback, "_layer", lambda self, what, done, total: posted.append((what, done, total)) or real(self, what, done, total))
+    assert run_cli("run", "--model", "vggt", "--weights", "random", "--images", scene / "images", "--width", 70,
+                   "--out", scene / "r.npz") == 0
+    err = capsys.readouterr().err
+    status = next(line for line in err.replace("\r", "\n").splitlines() if "frames -> 70x42 pixels" in line)
+    assert status.startswith("3 frames -> 70x42 pixels")  # its own line, not after a bar
+    assert ("the AVGGT model", 24, 24) in posted and posted.count(("the AVGGT model", 1, 24)) == 1
+
+
+def test_constant_confidence_says_every_point_was_kept(scene, capsys, monkeypatch):
+    from avggt import inference
+
+    original = inference.predict
+
+    def flat_confidence(*args, **kwargs):
+        out = original(*args, **kwargs)
+        out["conf"] = torch.ones_like(out["conf"])
+        return out
+
+    monkeypatch.setattr(inference, "predict", flat_confidence)
+    assert run_cli("run", "--model", "vggt", "--weights", "random", "--images", scene / "images", "--width", 70,
+                   "--out", scene / "r.npz", "--ply", scene / "p.ply", "--quiet") == 0
+    assert "(8,820 points: all the finite ones, the confidence being one value everywhere)" in capsys.readouterr().out
+
+
+def test_a_preview_of_every_familys_random_run(scene, capsys):
+    pytest.importorskip("matplotlib")
+    for family in ("vggt", "pi3", "vggt_omega", "da3", "mapanything"):
+        png = scene / f"{family}.png"
+        width = 64 if family == "vggt_omega" else 70
+        stand_in = ["--model-class", "avggt.testing:DepthAnything3Net"] if family == "da3" else []  # not the real DA3-Large
+        rc = run_cli("run", "--model", family, "--weights", "random", *stand_in, "--images", scene / "images", "--width", width,
+                     "--out", scene / f"{family}.npz", "--preview", png, "--quiet")
+        printed = capsys.readouterr()
+        assert rc == 0 and png.stat().st_size > 10_000, (family, printed.err)

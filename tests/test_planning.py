@@ -308,6 +308,8 @@ def test_bad_plan_arguments_are_named(kwargs, message):
 def test_plan_command_prints_the_tables(capsys):
     assert main(["plan", "--model", "vggt", "--frames", "2", "--sigmas", "9", "--mem-gb", "6.5"]) == 0
     out = capsys.readouterr().out
+    first = out.splitlines()[0]  # which mode it planned, and the memory it planned for
+    assert "memory mode heads (exact)" in first and "with 6.5 GB and 989 TFLOPs in bf16 (given)" in first
     assert "avggt's stand-in vggt at the released model's size" in out and "TMACs" in out
     assert "AVGGT(9)" in out and "largest frame count that fits" in out
     assert main(["plan", "--size", "500x392"]) == 2

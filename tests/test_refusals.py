@@ -198,7 +198,9 @@ def test_uniception_all_global_trunk_is_refused_and_its_alternating_one_patched(
     """UniCeption's own classes (pip install --no-deps uniception, plus jaxtyping): the issue's
     global look-alike (depth 6, width 128) is refused; the alternating trunk MapAnything
     builds is patched, and at sigma 1 without G2F equals its original."""
-    from uniception.models.info_sharing.alternating_attention_transformer import MultiViewAlternatingAttentionTransformerIFR
+    alternating = pytest.importorskip("uniception.models.info_sharing.alternating_attention_transformer",
+                                      reason="UniCeption is not installed (.ci/run installs it)")
+    MultiViewAlternatingAttentionTransformerIFR = alternating.MultiViewAlternatingAttentionTransformerIFR
     from uniception.models.info_sharing.global_attention_transformer import MultiViewGlobalAttentionTransformerIFR
 
     torch.manual_seed(0)

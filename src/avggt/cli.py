@@ -8,13 +8,14 @@ stderr (a bar on a terminal, nothing with ``--quiet``), results to stdout."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -81,6 +82,31 @@ class Feedback:
             self.started = True
             self.bar.set_postfix_str(what)
 
+    def say(self, line: str) -> None:
+        """A status line on stderr, above the bar (not into it); none with ``--quiet``."""
+        if self.quiet:
+            return
+        if self.bar.disable:
+            print(line, file=sys.stderr, flush=True)
+        else:
+            self.bar.write(line, file=sys.stderr)
+
+    @contextlib.contextmanager
+    def layers(self, model: torch.nn.Module, what: str) -> Iterator[None]:
+        """While a forward of ``model`` runs the step ``what``, the bar counts its global layers."""
+        from .adapters.registry import detect
+
+        blocks = [] if self.bar.disable else detect(model).global_blocks()
+        hooks = [block.register_forward_hook(lambda *_, i=i: self._layer(what, i + 1, len(blocks))) for i, block in enumerate(blocks)]
+        try:
+            yield
+        finally:
+            for hook in hooks:
+                hook.remove()
+
+    def _layer(self, what: str, done: int, total: int) -> None:
+        self.bar.set_postfix_str(f"{what}: global layer {done} of {total}")
+
     def close(self) -> None:
         if not self.bar.disable and self.started:
             self.bar.update()
@@ -96,14 +122,15 @@ def _peak_memory(device: str) -> str:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from .demo import demo_table, run_demo
+    from .demo import COLUMNS, demo_summary, run_demo
 
     rows = run_demo(frames=args.frames, size=args.size, full=args.full, sigmas=args.sigmas, repeats=args.repeats,
-                    progress=not args.quiet and sys.stderr.isatty())
+                    progress=None if args.quiet else sys.stderr.isatty())
     width = "1024 wide, 16 heads" if args.full else "256 wide, 4 heads (--full for VGGT's 1024)"
     print(f"\nRandom-weight VGGT aggregator (24 frame + 24 global blocks, {width}), {args.size}x{args.size} images, "
-          f"{torch.get_num_threads()} CPU threads")
-    print(demo_table(rows))
+          f"{torch.get_num_threads()} CPU threads; median of {args.repeats} timed rounds, the methods in turns")
+    print(table(rows, COLUMNS))
+    print(demo_summary(rows))
     return 0
 
 
@@ -150,6 +177,28 @@ def _check_config(name: str, family_name: str) -> AVGGTConfig:
     return config
 
 
+def _check_memory(fam: Family, memory: str) -> None:
+    """``memory`` is a mode ``fam`` takes (its memory plan's), found before the model is loaded."""
+    if memory not in fam.memory.modes:
+        raise ValueError(f"--memory {memory} is not supported for {fam.name}: {fam.memory.why_not}; "
+                         f"it takes {', '.join(fam.memory.modes)}")
+
+
+def _check_t_early(t_early: int | None) -> None:
+    if t_early is not None and t_early < 0:
+        raise ValueError(f"--t-early must be a non-negative integer (the number of global layers converted); got {t_early}")
+
+
+def _check_distinct(outputs: dict[str, Path]) -> None:
+    """No two outputs write one file (``--out same.npz --ply same.npz`` would leave neither readable)."""
+    seen: dict[Path, str] = {}
+    for flag, path in outputs.items():
+        where = path.resolve()
+        if where in seen:
+            raise ValueError(f"--{seen[where]} and --{flag} both write {path}; give each output its own file")
+        seen[where] = flag
+
+
 def _check_sampling(args: argparse.Namespace) -> None:
     from .images import sample_frames
 
@@ -179,9 +228,9 @@ def _eval(args: argparse.Namespace) -> int:
     _check_device(args.device)
     fam = _family(args)
     out = _check_output("--out", args.out, create=True)  # OUT.csv, OUT.md, OUT.json; their folder is made
-    configs = args.configs or [fam.name]
-    for config in configs:
-        _check_config(config, fam.name)
+    configs = [_check_config(config, fam.name) for config in args.configs or [fam.name]]
+    if args.t_early is not None:
+        configs = [config.replace(t_early=args.t_early) for config in configs]
     scenes = load_scenes(args.dataset, args.format, stride=args.stride, max_frames=args.max_frames)
     feedback = Feedback(args, 1 + len(scenes), "avggt eval")
     model, what, load_seconds = _load_model(args, fam, feedback)
@@ -294,6 +343,8 @@ def _check_run(args: argparse.Namespace) -> tuple[Family, AVGGTConfig | None, di
         except ValueError:
             raise ValueError(f"--sigma must be a positive integer (1, 2, 4, 6, 9 as in the paper); got {args.sigma}") from None
     config = _check_config(args.config, fam.name) if args.config else None
+    _check_memory(fam, args.memory or (config.memory if config is not None else "heads"))
+    _check_t_early(args.t_early)
     _check_sampling(args)
     out = Path(args.out)
     outputs = {"out": _check_output("--out", out if out.suffix == ".npz" else out.with_name(out.name + ".npz"))}
@@ -305,6 +356,7 @@ def _check_run(args: argparse.Namespace) -> tuple[Family, AVGGTConfig | None, di
 
         require_pycolmap()
         outputs["colmap"] = _check_output("--colmap", args.colmap, folder=True)
+    _check_distinct(outputs)
     if args.preview:
         try:
             import matplotlib  # noqa: F401
@@ -333,7 +385,7 @@ def _write_outputs(arrays: dict[str, np.ndarray], outputs: dict[str, Path], name
 
         keep = results.confident(arrays)
         write_ply(outputs["ply"], arrays["points"][keep], results.colors(arrays)[keep])
-        return f"wrote {outputs['ply']} ({int(keep.sum()):,} points, confidence above its median)"
+        return f"wrote {outputs['ply']} ({results.kept_points(arrays, keep)})"
 
     def colmap() -> str:
         from .colmap import write_colmap
@@ -368,6 +420,14 @@ def _settings(model: torch.nn.Module) -> str:
             f"memory {cfg.memory}")
 
 
+def _run_settings(args: argparse.Namespace, model: torch.nn.Module) -> dict[str, Any]:
+    """What a result was made with, stored in its npz (``settings``, JSON)."""
+    from .patch import patch_config
+
+    given = {k: getattr(args, k) for k in ("model", "weights", "model_class", "images", "every", "max_frames", "width", "dtype", "device")}
+    return {**given, "avggt": patch_config(model).to_dict()}
+
+
 def _run_model(args: argparse.Namespace, parallel: bool, fam: Family, config: AVGGTConfig | None,
                outputs: dict[str, Path]) -> int:
     from .inference import predict
@@ -380,21 +440,24 @@ def _run_model(args: argparse.Namespace, parallel: bool, fam: Family, config: AV
     if "colmap" in outputs and len(set(names)) != len(names):
         raise ValueError("--colmap names images by file name, and some of these images share one")
     feedback = Feedback(args if lead else argparse.Namespace(quiet=True), 3 + bool(args.compare), "avggt run")
-    if lead and not args.quiet:
+    if lead:
         processes = f", frames split over {torch.distributed.get_world_size()} processes" if parallel else ""
         chosen = f" ({len(names)} of {available})" if len(names) < available else ""
-        print(f"{len(names)} frame{'s' if len(names) != 1 else ''}{chosen} -> {images.shape[-1]}x{images.shape[-2]} pixels{processes}", file=sys.stderr)
+        feedback.say(f"{len(names)} frame{'s' if len(names) != 1 else ''}{chosen} -> {images.shape[-1]}x{images.shape[-2]} pixels{processes}")
     model, what, load_seconds = _load_model(args, fam, feedback)
     reference = None  # predict moves the images to the device (in the chunked modes a chunk of frames at a time)
     if args.compare:
         feedback.step("the original model")
         start = time.perf_counter()
-        reference = predict(model, fam.name, images, args.dtype, parallel)
+        with feedback.layers(model, "the original model"):
+            reference = predict(model, fam.name, images, args.dtype, parallel)
         ref_seconds = time.perf_counter() - start
-    patch_model(model, sigma=args.sigma, config=config, memory=args.memory or (None if config is not None else "heads"))
+    patch_model(model, sigma=args.sigma, t_early=args.t_early, config=config,
+                memory=args.memory or (None if config is not None else "heads"))
     feedback.step("the AVGGT model")
     start = time.perf_counter()
-    result = predict(model, fam.name, images, args.dtype, parallel)
+    with feedback.layers(model, "the AVGGT model"):
+        result = predict(model, fam.name, images, args.dtype, parallel)
     seconds = time.perf_counter() - start
     if not lead:
         feedback.close()
@@ -403,6 +466,8 @@ def _run_model(args: argparse.Namespace, parallel: bool, fam: Family, config: AV
     feedback.step("writing outputs")
     arrays = to_numpy(result)
     arrays["images"] = images.float().cpu().numpy()
+    arrays["names"] = np.array(names)  # the input files, or a video's frames as <video>_<index>.png
+    arrays["settings"] = np.array(json.dumps(_run_settings(args, model)))
     np.savez_compressed(outputs["out"], **arrays)
     print(f"wrote {outputs['out']} ({', '.join(sorted(arrays))})")
     failures = _write_outputs(arrays, outputs, names)
@@ -425,15 +490,20 @@ def _plan(args: argparse.Namespace) -> int:
 
     if args.out:
         _check_output("--out", args.out, create=True)
+    memory = args.memory or "heads"
+    _check_memory(FAMILIES[args.model], memory)
+    _check_t_early(args.t_early)
     feedback = Feedback(args, 1, "avggt plan")
     feedback.step(f"tracing {args.model} on fake tensors for {len(args.frames)} frame counts")
     patch = FAMILIES[args.model].patch
     args.size = args.size or f"{518 // patch * patch}x{392 // patch * patch}"
     rows = plan(args.model, args.frames, args.size, args.sigmas, args.dtype, args.gpu, args.tflops, args.mem_gb, args.efficiency,
-                memory=args.memory or "heads")
+                memory=memory, t_early=args.t_early)
     feedback.close()
     first = rows[0]
-    print(f"{args.model} at {args.size}, {args.dtype} (weights fp32, autocast), {first['gpu']}; model: {first['source']}")
+    exact = "exact" if first["exact"] else "lossy"
+    print(f"{args.model} at {args.size}, {args.dtype} (weights fp32, autocast), memory mode {memory} ({exact}), "
+          f"{first['gpu']}; model: {first['source']}")
     print("TFLOPs as torch's FlopCounterMode counts them; TMACs: multiply-adds (fvcore-style, what papers quote), half of it")
     print(table(rows, ["setting", "frames", "TFLOPs", "TMACs", "FLOP speedup", "memory GB", "seconds", "fits"]))
     largest = {r["setting"]: r["max frames"] for r in rows}
@@ -495,7 +565,12 @@ def _sub(sub: Any, name: str, help: str) -> argparse.ArgumentParser:
 
 class Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
     """Defaults shown after each help text (not for required flags, switches and unset
-    options, where "default: None" would say nothing); the epilog's examples kept as written."""
+    options, where "default: None" would say nothing); the epilog's examples kept as written,
+    and a help text's own line breaks kept (one line a memory mode)."""
+
+    def _split_lines(self, text: str, width: int) -> list[str]:
+        split = super()._split_lines  # not in the comprehension: it has no zero-argument super()
+        return [line for part in text.splitlines() for line in split(part, width)]
 
     def _get_help_string(self, action: argparse.Action) -> str:
         if action.required or action.default in (None, False) or isinstance(action.default, list) and not action.default:
@@ -510,12 +585,14 @@ def parser() -> argparse.ArgumentParser:
                                   "  avggt COMMAND --help")
     sub = top.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    demo = _sub(sub, "demo", "original vs AVGGT(2/4/9) on a random-weight VGGT aggregator (no downloads)")
-    demo.add_argument("--frames", type=int, nargs="+", default=[4, 8, 16, 32], help="frame counts")
+    from .demo import FRAMES, REPEATS, SIGMAS
+
+    demo = _sub(sub, "demo", "original vs AVGGT(4/9) on a random-weight VGGT aggregator (no downloads; about 2 minutes)")
+    demo.add_argument("--frames", type=int, nargs="+", default=list(FRAMES), help="frame counts")
     demo.add_argument("--size", type=int, default=196, help="square image side in pixels, a multiple of 14")
-    demo.add_argument("--sigmas", type=int, nargs="+", default=[2, 4, 9], help="AVGGT sigmas to compare")
+    demo.add_argument("--sigmas", type=int, nargs="+", default=list(SIGMAS), help="AVGGT sigmas to compare")
     demo.add_argument("--full", action="store_true", help="VGGT's real width: 1024 channels, 16 heads")
-    demo.add_argument("--repeats", type=int, default=1, help="timed rounds after the FLOP-counting one")
+    demo.add_argument("--repeats", type=int, default=REPEATS, help="timed rounds, the methods in turns, after the FLOP-counting one")
     _quiet(demo)
     demo.set_defaults(func=_demo)
 
@@ -527,7 +604,8 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default="result.npz", help="output .npz")
     run.add_argument("--ply", default=None, help="also write a coloured point cloud (.ply) here")
     run.add_argument("--compare", action="store_true", help="also run the unpatched model; print agreement and speedup")
-    _memory(run)
+    _memory(run, "a --config's own, else heads")
+    _t_early(run)
     run.add_argument("--timeout", type=float, default=600.0, help="under torchrun: seconds a process waits for the others before failing")
     run.add_argument("--colmap", default=None, metavar="OUT_DIR",
                      help="also write a COLMAP model: OUT_DIR/sparse/0 and OUT_DIR/images (needs avggt[colmap])")
@@ -546,6 +624,7 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("--point-stride", type=int, default=4, help="point metrics on every N-th pixel of each axis")
     ev.add_argument("--icp", type=float, default=None, metavar="DISTANCE",
                     help="refine the point-map alignment by ICP with this pairing distance (pi3: 0.1 m)")
+    _t_early(ev)
     _model_arguments(ev)
     ev.set_defaults(func=_eval)
 
@@ -563,7 +642,8 @@ def parser() -> argparse.ArgumentParser:
     pl.add_argument("--mem-gb", type=float, default=None, help="the card's memory in GB")
     pl.add_argument("--efficiency", type=float, default=EFFICIENCY, help="share of the peak a forward reaches")
     pl.add_argument("--out", default=None, help="also write OUT.csv and OUT.md")
-    _memory(pl)
+    _memory(pl, "heads")
+    _t_early(pl)
     _quiet(pl)
     pl.set_defaults(func=_plan)
 
@@ -589,13 +669,16 @@ def parser() -> argparse.ArgumentParser:
     return top
 
 
-def _memory(p: argparse.ArgumentParser) -> None:
-    from .modes import MEMORY_MODES
+def _memory(p: argparse.ArgumentParser, default: str) -> None:
+    from .modes import MEMORY_MODES, MODE_SUMMARIES
 
-    modes = ", ".join(f"{k} ({'exact' if exact else 'lossy'})" for k, exact in MEMORY_MODES.items())
-    p.add_argument("--memory", default=None, choices=list(MEMORY_MODES),
-                   help=f"memory mode: {modes}; 'all' keeps every trunk output, 'heads' only those the heads read "
-                        "(default: a --config's own, else heads)")
+    modes = "\n".join(f"  {k}: {MODE_SUMMARIES[k]} ({'exact' if exact else 'lossy'})" for k, exact in MEMORY_MODES.items())
+    p.add_argument("--memory", default=None, choices=list(MEMORY_MODES), help=f"memory mode (default: {default}):\n{modes}")
+
+
+def _t_early(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--t-early", type=int, default=None,
+                   help="global layers converted to frame attention, the first ones (None: the config's or the family preset's)")
 
 
 def _quiet(p: argparse.ArgumentParser) -> None:

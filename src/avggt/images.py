@@ -118,7 +118,10 @@ def images_to_tensor(opened: list[Any], names: list[str], width: int = 518, patc
     sizes = {im.size for im in opened}
     if len(sizes) > 1:
         listing = ", ".join(f"{n} {im.size[0]}x{im.size[1]}" for n, im in zip(names, opened))
-        raise ValueError(f"images must all have one size; got {len(sizes)} sizes: {listing}")
+        raise ValueError(f"images must all have one size; got {len(sizes)} sizes: {listing}. Resize them to one size "
+                         "first (for example ImageMagick's mogrify -resize 1024x768! *.jpg), or give only the images of "
+                         "one size; --width sets the width every image is scaled to, keeping each one's aspect ratio, "
+                         "so it cannot make them one size")
     (w0, h0), = sizes
     height, top, rows = resize_plan(w0, h0, width, patch)
     frames = []

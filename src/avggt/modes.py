@@ -19,6 +19,13 @@ from __future__ import annotations
 from typing import Any
 
 MEMORY_MODES: dict[str, bool] = {"all": True, "heads": True, "chunked": True, "offload": True, "bf16": False}
+MODE_SUMMARIES = {  # one line a mode, for the command line's help
+    "all": "upstream's forward, every output kept",
+    "heads": "only the outputs the heads read kept",
+    "chunked": "heads, every block computed in pieces",
+    "offload": "chunked, head inputs in host memory",
+    "bf16": "chunked, head inputs stored in bfloat16",
+}
 CHUNKED_MODES = ("chunked", "offload", "bf16")
 STORING_MODES = ("offload", "bf16")  # what the heads read is kept elsewhere or narrower
 

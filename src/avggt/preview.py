@@ -31,6 +31,7 @@ def save_preview(result: results.Result, path: str | Path, conf_quantile: float 
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        from matplotlib.ticker import MaxNLocator
     except ImportError:
         raise ImportError("the preview needs matplotlib: pip install 'avggt[plot]'") from None
     keep = results.confident(result, conf_quantile)
@@ -38,10 +39,12 @@ def save_preview(result: results.Result, path: str | Path, conf_quantile: float 
     if len(xyz) > max_points:
         pick = np.random.default_rng(seed).choice(len(xyz), max_points, replace=False)
         xyz, rgb = xyz[pick], rgb[pick]
-    c2w = np.asarray(result["camera_to_world"], dtype=np.float64)
+    frames = len(np.asarray(result["conf"]))
+    cameras = "camera_to_world" in result  # MapAnything's stand-in predicts no cameras
+    c2w = np.asarray(result["camera_to_world"], dtype=np.float64) if cameras else np.zeros((0, 4, 4))
     centres, forward = _axes_view(c2w[:, :3, 3]), _axes_view(c2w[:, :3, 2])
     points = _axes_view(xyz)
-    extent = np.concatenate([centres, np.percentile(points, [1, 99], axis=0) if len(points) else centres])
+    extent = np.concatenate([centres, np.percentile(points, [1, 99], axis=0) if len(points) else np.zeros((1, 3))])
     margin = 0.05 * np.maximum(extent.max(0) - extent.min(0), 1e-9)
     low, high = extent.min(0) - margin, extent.max(0) + margin
     stroke = 0.08 * float((high - low).max())
@@ -51,19 +54,25 @@ def save_preview(result: results.Result, path: str | Path, conf_quantile: float 
     ax3d = fig.add_subplot(1, 2, 1, projection="3d")
     top = fig.add_subplot(1, 2, 2)
     ax3d.scatter(*points.T, c=rgb, s=size, depthshade=False, linewidths=0)
-    ax3d.plot(*centres.T, color=CAMERA_COLOR, linewidth=2, marker="o", markersize=4)
-    ax3d.quiver(*centres.T, *(forward * stroke).T, color=CAMERA_COLOR, linewidth=1.5)
-    ax3d.scatter(*centres[:1].T, color=CAMERA_COLOR, s=80)
+    if cameras:
+        ax3d.plot(*centres.T, color=CAMERA_COLOR, linewidth=2, marker="o", markersize=4)
+        ax3d.quiver(*centres.T, *(forward * stroke).T, color=CAMERA_COLOR, linewidth=1.5)
+        ax3d.scatter(*centres[:1].T, color=CAMERA_COLOR, s=80)
     ax3d.set(xlim=(low[0], high[0]), ylim=(low[1], high[1]), zlim=(low[2], high[2]), xlabel="x", ylabel="z", zlabel="-y")
     ax3d.set_box_aspect(np.maximum(high - low, 1e-9))
     order = np.argsort(points[:, 2])  # draw low points first, so the view from above shows the tops
     top.scatter(points[order, 0], points[order, 1], c=rgb[order], s=size, linewidths=0)
-    top.plot(centres[:, 0], centres[:, 1], color=CAMERA_COLOR, linewidth=2, marker="o", markersize=4)
-    top.quiver(centres[:, 0], centres[:, 1], forward[:, 0], forward[:, 1], color=CAMERA_COLOR, angles="xy", width=0.004)
-    top.scatter(centres[:1, 0], centres[:1, 1], color=CAMERA_COLOR, s=80)
-    top.set(xlim=(low[0], high[0]), ylim=(low[1], high[1]), xlabel="x", ylabel="z", aspect="equal", title="from above")
-    fig.suptitle(f"{len(c2w)} frames, {int(keep.sum())} confident points ({len(xyz)} drawn); camera path in green")
-    fig.tight_layout()
+    if cameras:
+        top.plot(centres[:, 0], centres[:, 1], color=CAMERA_COLOR, linewidth=2, marker="o", markersize=4)
+        top.quiver(centres[:, 0], centres[:, 1], forward[:, 0], forward[:, 1], color=CAMERA_COLOR, angles="xy", width=0.004)
+        top.scatter(centres[:1, 0], centres[:1, 1], color=CAMERA_COLOR, s=80)
+    top.set(xlim=(low[0], high[0]), ylim=(low[1], high[1]), xlabel="x", ylabel="z", aspect="equal")
+    top.set_title("from above", pad=10)
+    for axis in (ax3d.xaxis, ax3d.yaxis, ax3d.zaxis, top.xaxis, top.yaxis):
+        axis.set_major_locator(MaxNLocator(4))  # a few ticks, so their labels do not run into each other
+    path_note = "camera path in green" if cameras else "no cameras in this model's outputs"
+    fig.suptitle(f"{frames} frames, {int(keep.sum()):,} confident points ({len(xyz):,} drawn); {path_note}")
+    fig.tight_layout(rect=(0, 0.05, 1, 0.94))
     path = Path(path)
     fig.savefig(path)
     plt.close(fig)

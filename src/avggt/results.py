@@ -46,6 +46,16 @@ def confident(result: Result, quantile: float = CONF_QUANTILE) -> np.ndarray:
     return finite & (conf >= np.quantile(conf[finite], quantile))
 
 
+def kept_points(result: Result, keep: np.ndarray) -> str:
+    """What :func:`confident` kept of ``result``, in words: ``keep``'s count and the rule that
+    chose it (every finite point where the confidence is one value everywhere)."""
+    conf = np.asarray(result["conf"])
+    finite = np.isfinite(result["points"]).all(-1) & np.isfinite(conf)
+    if finite.any() and np.ptp(conf[finite]) == 0:
+        return f"{int(keep.sum()):,} points: all the finite ones, the confidence being one value everywhere"
+    return f"{int(keep.sum()):,} of {int(finite.sum()):,} points, confidence at least its median"
+
+
 def colors(result: Result) -> np.ndarray:
     """``[S, H, W, 3]`` colours in [0, 1] of every point: its pixel in the input image."""
     return np.clip(np.asarray(result["images"], dtype=np.float32).transpose(0, 2, 3, 1), 0, 1)

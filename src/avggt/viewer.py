@@ -72,13 +72,16 @@ def serve(result: results.Result, host: str = "127.0.0.1", port: int = 8080, max
             color=(0, 160, 0))
     note = "" if usable.all() else f" {int((~usable).sum())} of {frames} frames have unusable intrinsics: no frustum."
 
+    names = [str(n) for n in result["names"]] if "names" in result else [f"frame {i}" for i in range(frames)]
+
     def update(_=None) -> None:
         first, last = frame_range.value
         keep = (rank >= percentile.value) & (frame_of >= first) & (frame_of <= last)
         cloud.points, cloud.colors, cloud.point_size = points[keep], rgb[keep], size.value
         for i, frustum in frusta.items():
             frustum.visible = show_cameras.value and first <= i <= last
-        status.content = f"{int(keep.sum())} of {len(points)} points shown.{note}"
+        shown = names[first] if first == last else f"{names[first]} to {names[min(last, frames - 1)]}"
+        status.content = f"{int(keep.sum()):,} of {len(points):,} points shown, frames {shown}.{note}"
 
     for handle in (percentile, frame_range, size, show_cameras):
         handle.on_update(update)

@@ -27,6 +27,7 @@ def plan(
     mem_gb: float | None = None,
     efficiency: float = EFFICIENCY,
     memory: str = "heads",
+    t_early: int | None = None,
 ) -> list[dict[str, Any]]:
     """One row per setting (the original model, then AVGGT(sigma) with the family's preset),
     all with the memory mode ``memory`` (a name of :data:`MEMORY_MODES`), and frame count:
@@ -35,7 +36,8 @@ def plan(
     count that fits, to within 1% (a linear fit of the peak memory between two planned frame
     counts, checked by planning around it). ``gpu`` names a card of :data:`GPUS`; ``tflops``
     / ``mem_gb`` override its throughput and memory. Weights stay in float32 and ``dtype``
-    runs under CUDA autocast's rules, as the upstream demos and ``avggt run`` run."""
+    runs under CUDA autocast's rules, as the upstream demos and ``avggt run`` run. ``t_early``
+    sets the AVGGT rows' converted layers (``None``: the family preset's)."""
     registry.family(model)
     frames = sorted(set(frames))
     if not frames or any(not isinstance(f, int) or f < 1 for f in frames):
@@ -56,7 +58,8 @@ def plan(
     weight_bytes = sum(t.numel() * t.element_size() for t in (*net.parameters(), *net.buffers()))
     fixed_gb = weight_bytes / 1e9 + CUDA_OVERHEAD_GB
 
-    settings = [("original", dict(sigma=1, t_early=0))] + [(f"AVGGT({s})", dict(sigma=s)) for s in sigmas]
+    avggt_settings = {} if t_early is None else dict(t_early=t_early)
+    settings = [("original", dict(sigma=1, t_early=0))] + [(f"AVGGT({s})", dict(sigma=s, **avggt_settings)) for s in sigmas]
     rows = []
     for label, patch in settings:
         patch_model(net, **patch, memory=memory)

@@ -46,5 +46,8 @@ def target(gpu: str | None, tflops: float | None, mem_gb: float | None, dtype: s
     for name, value in (("tflops", tflops), ("mem_gb", mem_gb)):
         if value is not None and not value > 0:
             raise ValueError(f"{name} must be a positive number; got {value!r}")
-    label = card.name if tflops is None and mem_gb is None else f"{card.name}, overridden"
-    return label, card.tflops[dtype] if tflops is None else tflops, card.memory_gb if mem_gb is None else mem_gb
+    peak = card.tflops[dtype] if tflops is None else tflops
+    memory = card.memory_gb if mem_gb is None else mem_gb
+    if tflops is None and mem_gb is None:
+        return card.name, peak, memory
+    return f"{card.name} with {memory:g} GB and {peak:g} TFLOPs in {dtype} (given)", peak, memory
