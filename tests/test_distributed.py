@@ -381,4 +381,7 @@ def test_cli_under_torchrun_writes_what_one_process_writes(tmp_path):
     a, b = np.load(tmp_path / "one.npz"), np.load(tmp_path / "two.npz")
     assert sorted(a) == sorted(b)
     for name in a:
-        np.testing.assert_allclose(b[name], a[name], rtol=1e-4, atol=1e-5, err_msg=name)
+        if a[name].dtype.kind == "U":  # the input names and the settings: the same words
+            assert np.array_equal(b[name], a[name]), name
+        else:
+            np.testing.assert_allclose(b[name], a[name], rtol=1e-4, atol=1e-5, err_msg=name)

@@ -228,9 +228,10 @@ def _eval(args: argparse.Namespace) -> int:
     _check_device(args.device)
     fam = _family(args)
     out = _check_output("--out", args.out, create=True)  # OUT.csv, OUT.md, OUT.json; their folder is made
-    configs = [_check_config(config, fam.name) for config in args.configs or [fam.name]]
+    configs = args.configs or [fam.name]  # by name, as the table labels them
+    checked = [_check_config(config, fam.name) for config in configs]
     if args.t_early is not None:
-        configs = [config.replace(t_early=args.t_early) for config in configs]
+        configs = [config.replace(t_early=args.t_early) for config in checked]
     scenes = load_scenes(args.dataset, args.format, stride=args.stride, max_frames=args.max_frames)
     feedback = Feedback(args, 1 + len(scenes), "avggt eval")
     model, what, load_seconds = _load_model(args, fam, feedback)
