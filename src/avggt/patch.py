@@ -28,7 +28,7 @@ from typing import Iterator
 
 from torch import nn
 
-from .adapters.registry import detect, family, get_preset, resolve_config
+from .adapters.registry import detect, family, get_preset, memory_plan, resolve_config
 from .config import AVGGTConfig, Sigma
 from .layers import _INDEX, _NAME, _STATE, FrameBlock, MeanAttention, PatchState, SubsampledAttention, entry_mixin
 from .memory.fallback import effective_memory
@@ -113,7 +113,7 @@ def patch_model(
         )
         cfg = _base_config(config, fam.name).replace(**{k: v for k, v in overrides.items() if v is not None})
         cfg = resolve_config(cfg, fam.name, len(blocks))
-        plan = fam.memory(adapter)
+        plan = memory_plan(adapter)
         memory_swaps = plan.swaps(cfg.memory)
     except Exception:
         if before is not None:  # refused: the earlier patch stays as it was

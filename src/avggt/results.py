@@ -39,18 +39,22 @@ def confident(result: Result, quantile: float = CONF_QUANTILE) -> np.ndarray:
     """Bool ``[S, H, W]``: finite points whose confidence is at least the ``quantile`` of all."""
     if not 0 <= quantile <= 1:
         raise ValueError(f"quantile must be in [0, 1]; got {quantile}")
-    conf = np.asarray(result["conf"])
-    finite = np.isfinite(result["points"]).all(-1) & np.isfinite(conf)
+    conf, finite = _finite(result)
     if not finite.any():
         return finite
     return finite & (conf >= np.quantile(conf[finite], quantile))
 
 
+def _finite(result: Result) -> tuple[np.ndarray, np.ndarray]:
+    """The confidence ``[S, H, W]`` and where it and the point are finite."""
+    conf = np.asarray(result["conf"])
+    return conf, np.isfinite(result["points"]).all(-1) & np.isfinite(conf)
+
+
 def kept_points(result: Result, keep: np.ndarray) -> str:
     """What :func:`confident` kept of ``result``, in words: ``keep``'s count and the rule that
     chose it (every finite point where the confidence is one value everywhere)."""
-    conf = np.asarray(result["conf"])
-    finite = np.isfinite(result["points"]).all(-1) & np.isfinite(conf)
+    conf, finite = _finite(result)
     if finite.any() and np.ptp(conf[finite]) == 0:
         return f"{int(keep.sum()):,} points: all the finite ones, the confidence being one value everywhere"
     return f"{int(keep.sum()):,} of {int(finite.sum()):,} points, confidence at least its median"
