@@ -588,7 +588,7 @@ def parser() -> argparse.ArgumentParser:
 
     from .demo import FRAMES, REPEATS, SIGMAS
 
-    demo = _sub(sub, "demo", "original vs AVGGT(4/9) on a random-weight VGGT aggregator (no downloads; about 2 minutes)")
+    demo = _sub(sub, "demo", "original vs AVGGT(4/9) on a random-weight VGGT aggregator (no downloads; about a minute on 2 CPU cores)")
     demo.add_argument("--frames", type=int, nargs="+", default=list(FRAMES), help="frame counts")
     demo.add_argument("--size", type=int, default=196, help="square image side in pixels, a multiple of 14")
     demo.add_argument("--sigmas", type=int, nargs="+", default=list(SIGMAS), help="AVGGT sigmas to compare")
