@@ -208,14 +208,15 @@ def entry_mixin(method: str) -> type:
         STATE.call = _Call(state, layout, selection, shard)
         try:
             upstream = getattr(super(mixin, self), method)
-            return upstream(*args, **kwargs) if memory == "all" else state.adapter.run_entry(upstream, args, kwargs, cfg, memory)
+            if memory == "all" and not state.adapter.runs_entry(args, kwargs):
+                return upstream(*args, **kwargs)
+            return state.adapter.run_entry(upstream, args, kwargs, cfg, memory)
         finally:
             STATE.call = previous
 
     run.__name__ = method
     mixin = type(f"Entry_{method}", (), {method: run})
     return mixin
-
 
 
 def _chunking(state: PatchState) -> bool:
@@ -277,3 +278,18 @@ def query_rows(state: PatchState, tokens: int, batch: int) -> int:
     """How many queries a patched attention's output path (softmax, projection, residual
     add) handles at once: all of them outside the chunked modes, else ``chunk_tokens``."""
     return max(1, state.config.chunk_tokens // batch) if _chunking(state) else tokens
+
+
+@dataclass(frozen=True)
+class GlobalLayers:
+    """What a family's global layers become once patched: the converted block (G2F), the
+    subsampled attention (SGA) and the mean attention (G2M); ``refusal(config)`` says why a
+    setting cannot run on them (``None`` if it can), before anything is patched."""
+
+    frame: type
+    subsampled: type
+    mean: type
+    refusal: Any = lambda config: None
+
+
+OFFLINE_LAYERS = GlobalLayers(FrameBlock, SubsampledAttention, MeanAttention)

@@ -30,7 +30,7 @@ from torch import nn
 
 from .adapters.registry import detect, family, get_preset, memory_plan, resolve_config
 from .config import AVGGTConfig, Sigma
-from .layers import _INDEX, _NAME, _STATE, FrameBlock, MeanAttention, PatchState, SubsampledAttention, entry_mixin
+from .layers import _INDEX, _NAME, _STATE, PatchState, entry_mixin
 from .memory.fallback import effective_memory
 from .modes import CHUNKED_MODES, check_memory
 
@@ -115,6 +115,8 @@ def patch_model(
         cfg = resolve_config(cfg, fam.name, len(blocks))
         plan = memory_plan(adapter)
         memory_swaps = plan.swaps(cfg.memory)
+        if (reason := adapter.patched_layers.refusal(cfg)) is not None:
+            raise ValueError(f"avggt cannot patch {type(model).__name__} ({fam.name}) with this setting: {reason}")
     except Exception:
         if before is not None:  # refused: the earlier patch stays as it was
             patch_model(target, config=before)
@@ -127,14 +129,15 @@ def patch_model(
     entry = adapter.entry()
     method = adapter.entry_method
     _swap(entry, _ENTRY_MIXINS.setdefault(method, entry_mixin(method)), state)
+    layers = adapter.patched_layers
     for g, block in enumerate(blocks):
         converted = g < cfg.t_early or (cfg.t_end is not None and g > cfg.t_end)
         if converted and cfg.early == "mean":
-            _swap(block.attn, MeanAttention, state, g, names[id(block.attn)])
+            _swap(block.attn, layers.mean, state, g, names[id(block.attn)])
         elif converted:
-            _swap(block, FrameBlock, state, g, names[id(block)])
+            _swap(block, layers.frame, state, g, names[id(block)])
         else:
-            _swap(block.attn, SubsampledAttention, state, g, names[id(block.attn)])
+            _swap(block.attn, layers.subsampled, state, g, names[id(block.attn)])
     for module, mixin in adapter.extra_swaps(cfg):
         _swap(module, mixin, state)
     return model

@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from ..config import AVGGTConfig
+from ..layers import OFFLINE_LAYERS, GlobalLayers
 from ..memory.devices import model_device
 from ..selection import Layout
 
@@ -94,6 +95,12 @@ class FamilyAdapter:
 
         ``where`` names the layer for those messages; it is called only on an error, so a
         compiled forward never builds (nor guards on) a per-layer name."""
+        pos_name = self.attention_pos() if kind == "attention" else self.pos_name
+        return self.bound(where, kind, args, kwargs).get(pos_name)
+
+    def bound(self, where: Callable[[], str], kind: str, args: tuple, kwargs: dict[str, Any]) -> dict[str, Any]:
+        """Every argument a patched ``kind`` received after ``x``, by name (as :meth:`bind`
+        checks them); a causal family's layers read its mask and cache here."""
         params = self.attention_params if kind == "attention" else self.block_params
         pos_name = self.attention_pos() if kind == "attention" else self.pos_name
         none_params = [n for n in self.none_params if not (kind == "frame block" and n == pos_name)]
@@ -116,7 +123,7 @@ class FamilyAdapter:
                     f"avggt: {where()} received {name}={type(bound[name]).__name__}, which it does not implement "
                     f"(only {name}=None); refusing rather than ignoring it"
                 )
-        return bound.get(pos_name)
+        return bound
 
     images_name = "images"  # the entry method's first parameter, when it takes images
 
@@ -136,9 +143,16 @@ class FamilyAdapter:
         layers: those of the family's :attr:`parts`."""
         return [swap for part in self.parts for swap in part.swaps(self, config)]
 
+    patched_layers: GlobalLayers = OFFLINE_LAYERS  # what its global layers become once patched
+
+    def runs_entry(self, args: tuple, kwargs: dict[str, Any]) -> bool:
+        """Whether this call runs through :meth:`run_entry` even under ``"all"`` (StreamVGGT's
+        calls with a cache); otherwise ``"all"`` runs upstream's method itself."""
+        return False
+
     def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig, memory: str) -> Any:
-        """Run the entry method under the memory mode ``memory`` (never ``"all"``, which runs
-        upstream's method itself); a family may run a leaner equivalent."""
+        """Run the entry method under the memory mode ``memory`` (``"all"`` only where
+        :meth:`runs_entry` says so); a family may run a leaner equivalent."""
         return method(*args, **kwargs)
 
     def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:

@@ -39,7 +39,9 @@ class Family:
     builds the upstream class (for a checkpoint ``state``, or random weights with ``None``).
     ``random_stand_in``: why ``--weights random`` builds the stand-in even where upstream is
     installed; ``from_folder``: a hub id or folder is loaded with ``from_pretrained``;
-    ``image_tensor``: the forward takes one image tensor (not a list of views)."""
+    ``image_tensor``: the forward takes one image tensor (not a list of views);
+    ``stream_step(model, images [B, 1, 3, H, W], trunk_cache, camera_cache) -> (predictions,
+    trunk_cache, camera_cache)``: one frame of a causal family's stream (:func:`avggt.stream`)."""
 
     name: str
     adapter: type
@@ -58,6 +60,7 @@ class Family:
     random_stand_in: str = ""
     from_folder: bool = False
     image_tensor: bool = True
+    stream_step: Callable[..., tuple[Any, list, list]] | None = None
 
     @property
     def config_group(self) -> str:

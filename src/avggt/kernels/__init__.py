@@ -16,11 +16,11 @@ import torch.nn.functional as F
 from .lse import BackendUnavailable, flash_attn_support, flash_attn_with_lse, sdpa_support, sdpa_with_lse
 from .merged import fused_keys, merged_attention
 from .reference import reference_attention
-from .terms import KeySet, KeyStream, local_keys, own_key_dots, rowwise_dot
+from .terms import KeySet, KeyStream, join_keys, local_keys, own_key_dots, rowwise_dot
 
 __all__ = [
-    "BACKENDS", "MEAN_WEIGHTS", "BackendUnavailable", "KeySet", "KeyStream", "attention_dtype", "available_backends", "resolve_backend",
-    "subsampled_attention", "subsampled_attention_chunks",
+    "BACKENDS", "MEAN_WEIGHTS", "BackendUnavailable", "KeySet", "KeyStream", "attention_dtype", "available_backends",
+    "causal_subsampled_attention", "resolve_backend", "subsampled_attention", "subsampled_attention_chunks",
 ]
 
 BACKENDS = ("auto", "reference", "sdpa", "flash_attn")
@@ -190,3 +190,34 @@ def subsampled_attention_chunks(
     for start in range(0, T, chunk):
         rows = slice(start, min(T, start + chunk))
         yield rows, attend(rows)
+
+
+def causal_subsampled_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    kept: torch.Tensor,
+    dropped: torch.Tensor,
+    past: KeySet | None,
+    *,
+    diagonal: bool = True,
+    mean: bool = True,
+    mean_weight: str = "single",
+    scale: float | None = None,
+    backend: str = "auto",
+) -> tuple[torch.Tensor, KeySet]:
+    """One frame of a causal model (DESIGN.md section 8): the frame's queries attend, under
+    one softmax, to the kept keys of the earlier frames (``past``, a :class:`KeySet`, or
+    ``None`` for the first frame) and of this one, to their own key where it is dropped, and
+    to the mean of every dropped key so far (with ``"count"`` weighting, ``+ log`` of their
+    number). Returns the output and the key set of the frames so far, the next frame's
+    ``past``. ``q, k, v, kept, dropped``: this frame's, as in :func:`subsampled_attention`."""
+    joined: list[KeySet] = []
+
+    def after_past(new: KeySet) -> KeySet:
+        joined.append(join_keys(past, new))
+        return joined[0]
+
+    out = subsampled_attention(q, k, v, kept, dropped, diagonal=diagonal, mean=mean, mean_weight=mean_weight,
+                               scale=scale, backend=backend, combine=after_past)
+    return out, joined[0]

@@ -46,6 +46,25 @@ def local_keys(k: torch.Tensor, v: torch.Tensor, kept: torch.Tensor, dropped: to
     return keys
 
 
+def join_keys(past: KeySet | None, new: KeySet) -> KeySet:
+    """The key set of earlier tokens ``past`` followed by ``new`` (a causal model's frames
+    so far, then the next): kept keys and values concatenated, dropped sums and counts added.
+    The result's tensors are its own (never views of the step's q / k / v), so a cache that
+    holds it holds just their bytes."""
+    if past is None:
+        return KeySet(new.keys.clone(), new.values.clone(), new.num_dropped, new.k_sum, new.v_sum)
+    if past.keys.dtype != new.keys.dtype:
+        raise ValueError(
+            f"the cached keys are {past.keys.dtype} but this step computes in {new.keys.dtype}: "
+            "keep one autocast setting for a whole stream, or reset it"
+        )
+    sums = None if past.k_sum is None or new.k_sum is None else (past.k_sum + new.k_sum, past.v_sum + new.v_sum)
+    return KeySet(
+        torch.cat([past.keys, new.keys], dim=2), torch.cat([past.values, new.values], dim=2),
+        past.num_dropped + new.num_dropped, *(sums or (None, None)),
+    )
+
+
 class KeyStream:
     """What subsampled attention reads of the keys of ``T`` tokens, for a caller that never
     holds them all (the memory modes compute q / k / v a chunk of tokens at a time): as each

@@ -46,6 +46,8 @@ class Aggregator(nn.Module):
     ``FakeTensorMode`` cannot run, so the planner's way of building a model without
     allocating it is tested on this stand-in (the rates are unused in eval)."""
 
+    block_class = Block
+
     def __init__(
         self,
         patch_size: int = 14,
@@ -67,7 +69,7 @@ class Aggregator(nn.Module):
         self.patch_embed = PatchEncoder(patch_size, embed_dim, num_heads, encoder_depth) if encoder_depth else PatchEmbed(patch_size, embed_dim)
         self.rope = RoPE2D(rope_freq)
         self.position_getter = PositionGetter()
-        make = lambda: Block(embed_dim, num_heads, mlp_ratio, init_values, rope=self.rope)  # noqa: E731
+        make = lambda: self.block_class(embed_dim, num_heads, mlp_ratio, init_values, rope=self.rope)  # noqa: E731
         self.frame_blocks = nn.ModuleList([make() for _ in range(depth)])
         self.global_blocks = nn.ModuleList([make() for _ in range(depth)])
         self.depth = depth

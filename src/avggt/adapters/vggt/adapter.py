@@ -13,7 +13,7 @@ from ...memory.storage import store_for
 from ...modes import CHUNKED_MODES
 from ...trunk import TrunkRun, trunk_inputs
 from ..parts import Swap
-from ..parts.aggregator import AggregatorAdapter
+from ..parts.alternating import AlternatingAggregator
 from ..parts.cross_frame import GatheredSpecialsHead
 from ..parts.first_frame import FirstFrameTrunkStart
 from ..parts.rope import VGGT_ROPE, LayoutSizedRope
@@ -21,44 +21,21 @@ from ..parts.rope import VGGT_ROPE, LayoutSizedRope
 DPT_LAYERS = (4, 11, 17, 23)
 
 
-class VGGTAdapter(AggregatorAdapter):
+class VGGTAdapter(AlternatingAggregator):
     family = "vggt"
     pos_name = "pos"
     block_params = ("pos",)  # Block.forward(x, pos=None)
     attention_params = ("pos",)  # Attention.forward(x, pos=None)
     frame_parallel_unsupported = ("query_points",)  # the track head follows frame 0's queries into every frame
     lookalikes = {
-        "streamvggt": "StreamVGGT's global layers are causal (a block-causal attn_mask, or a key/value "
-        "cache when streaming), which avggt's subsampled attention does not implement",
+        "streamvggt": "StreamVGGT's global layers are causal, and these do not take upstream's (pos, attn_mask, "
+        "past_key_values, use_cache), which avggt's StreamVGGT adapter implements",
     }
-    aggregator_attributes = ("frame_blocks", "global_blocks", "patch_start_idx", "patch_size")
-    layout = "an Aggregator whose frame_blocks and global_blocks alternate (aa_order ['frame', 'global'] or ['global', 'frame'])"
     parts = (
         Swap(FirstFrameTrunkStart, lambda a: [a.first_block()]),
         LayoutSizedRope(VGGT_ROPE, lambda a: getattr(a.entry(), "rope", None)),
         Swap(GatheredSpecialsHead, lambda a: [getattr(a.model, "camera_head", None)]),  # the camera head reads every frame
     )
-
-    def refusal(self) -> str | None:
-        order = list(getattr(self.entry(), "aa_order", ["frame", "global"]))
-        if sorted(order) != ["frame", "global"]:
-            return f"its aggregator runs aa_order={order}, not frame and global blocks alternating; avggt supports {self.layout}"
-        return super().refusal()
-
-    def global_blocks(self) -> list[nn.Module]:
-        return list(self.entry().global_blocks)
-
-    def first_block(self) -> nn.Module:
-        agg = self.entry()
-        return {"frame": agg.frame_blocks[0], "global": agg.global_blocks[0]}[agg.aa_order[0]]
-
-    def attention_qkv(self, attn: nn.Module, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
-        B, N, _ = x.shape
-        q, k, v = attn.qkv(x).reshape(B, N, 3, attn.num_heads, attn.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
-        q, k = attn.q_norm(q), attn.k_norm(k)
-        if attn.rope is not None:
-            q, k = attn.rope(q, pos), attn.rope(k, pos)
-        return q, k, v
 
     def head_layers(self) -> set[int]:
         """Aggregator outputs the heads read: each DPT head's ``intermediate_layer_idx``

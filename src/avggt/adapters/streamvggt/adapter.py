@@ -1,0 +1,100 @@
+"""StreamVGGT (wzzheng/StreamVGGT): VGGT's aggregator with every global layer causal, run
+whole under a block-causal mask or one frame a call with a key/value cache."""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any, Callable
+
+import torch
+from torch import nn
+
+from ...causal import CAUSAL_LAYERS, StreamOwner, stream_frames
+from ...config import AVGGTConfig
+from ...layers import _STATE
+from ...memory.devices import model_device
+from ...selection import Layout
+from ...trunk import trunk_inputs
+from ..parts import Swap
+from ..parts.alternating import AlternatingAggregator
+from ..parts.first_frame import FirstFrameTrunkStart
+from ..parts.rope import VGGT_ROPE, LayoutSizedRope
+
+CAUSAL_PARAMS = ("pos", "attn_mask", "past_key_values", "use_cache")  # Block.forward and Attention.forward, after x
+ENTRY_PARAMS = ("images", "past_key_values", "use_cache", "past_frame_idx")  # Aggregator.forward
+
+
+class StreamVGGTAdapter(AlternatingAggregator):
+    family = "streamvggt"
+    pos_name = "pos"
+    block_params = CAUSAL_PARAMS
+    attention_params = CAUSAL_PARAMS
+    patched_layers = CAUSAL_LAYERS
+    parts = (
+        Swap(FirstFrameTrunkStart, lambda a: [a.first_block()]),  # a cached step's frame is not frame 0
+        LayoutSizedRope(VGGT_ROPE, lambda a: getattr(a.entry(), "rope", None)),
+    )
+
+    @classmethod
+    def matches(cls, model: nn.Module) -> bool:
+        """An alternating aggregator whose global blocks and attentions take upstream's mask and cache."""
+        if not super().matches(model):
+            return False
+        agg = model if cls.is_aggregator(model) else model.aggregator
+        blocks = list(agg.global_blocks)
+        takes = lambda m: all(p in inspect.signature(type(m).forward).parameters for p in CAUSAL_PARAMS)  # noqa: E731
+        return bool(blocks) and takes(blocks[0]) and takes(blocks[0].attn)
+
+    def frame_parallel_refusal(self) -> str:
+        return ("its global layers are causal: a frame attends to the frames before it, which a frame-parallel split "
+                "would have to pass on shard by shard; avggt implements that for no causal model")
+
+    def _entry_args(self, args: tuple, kwargs: dict[str, Any]) -> dict[str, Any]:
+        bound = dict(zip(ENTRY_PARAMS, args), **kwargs)
+        return {"images": bound.get("images"), "past_key_values": bound.get("past_key_values"),
+                "use_cache": bool(bound.get("use_cache", False))}
+
+    def runs_entry(self, args: tuple, kwargs: dict[str, Any]) -> bool:
+        return self._entry_args(args, kwargs)["use_cache"]
+
+    def call_layout(self, args: tuple, kwargs: dict[str, Any]) -> tuple[Layout, torch.device]:
+        """The whole sequence's layout; for a cached step, one frame numbered after the frames
+        its cache holds (checked: another model's or setting's cache, or a frame of another
+        size, is refused here, before any work)."""
+        layout, device = super().call_layout(args, kwargs)
+        call = self._entry_args(args, kwargs)
+        if not call["use_cache"]:
+            return layout, device
+        if layout.frames != 1:
+            raise ValueError(f"use_cache=True takes one frame a call (images [B, 1, 3, H, W]); got {layout.frames} frames")
+        entry = self.entry()
+        owner = StreamOwner.make(entry, getattr(entry, _STATE).config, layout.batch, layout.grid)
+        frames = stream_frames(call["past_key_values"], owner, len(self.global_blocks()), model_device(entry, device))
+        return Layout(layout.batch, 1, layout.grid, layout.specials, frame_offset=frames), device
+
+    def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig, memory: str) -> Any:
+        """A cached step: upstream's entry builds the frame's tokens and positions (its special
+        tokens made the later frames' by the first block, :class:`FirstFrameTrunkStart`), then
+        the block loop runs here, each global block given its cache entry and returning the
+        next; the list is updated in place and returned, as upstream's loop does."""
+        call = self._entry_args(args, kwargs)
+        if not call["use_cache"]:
+            return method(*args, **kwargs)
+        images, past = call["images"], call["past_key_values"]
+        agg = self.entry()
+        tokens, pos = trunk_inputs(method, (images,), {}, self.first_block())
+        B = images.shape[0]
+        P, C = tokens.shape[-2:]
+        blocks = {"frame": agg.frame_blocks, "global": agg.global_blocks}
+        outputs = []
+        for g in range(len(agg.global_blocks)):
+            out = {}
+            for kind in agg.aa_order:
+                if kind == "frame":
+                    tokens = blocks[kind][g](tokens.reshape(B, P, C), pos=pos.reshape(B, P, 2))
+                else:
+                    tokens, past[g] = blocks[kind][g](tokens.reshape(B, P, C), pos=pos.reshape(B, P, 2),
+                                                      past_key_values=past[g], use_cache=True)
+                out[kind] = tokens.reshape(B, 1, P, C)
+            outputs.append(torch.cat([out["frame"], out["global"]], dim=-1))
+        return outputs, agg.patch_start_idx, past
