@@ -46,6 +46,34 @@ def dense_sga(q, k, v, keep, *, diagonal=True, mean=True, count=False):
     return torch.softmax(logits, dim=-1) @ values
 
 
+def dense_causal_sga(q, k, v, keep, tokens_per_frame, *, diagonal=True, mean=True, count=False):
+    """One causal SGA layer (DESIGN.md section 8) from a dense ``T x T`` logit matrix: query
+    ``i`` of frame ``f(i)`` sees the kept keys of frames up to ``f(i)``, its own key when it is
+    dropped, and one column for the mean key / value of the dropped tokens of frames up to
+    ``f(i)`` (none while there are none), ``+ log`` of their number under ``count``."""
+    T, D = q.shape[-2], q.shape[-1]
+    scale = D**-0.5
+    frame = torch.arange(T) // tokens_per_frame
+    seen = frame[None, :] <= frame[:, None]  # [query, key]
+    dropped = ~keep
+    allowed = keep[None, :] & seen
+    if diagonal:
+        allowed |= torch.diag(dropped)
+    logits = (q @ k.transpose(-1, -2) * scale).masked_fill(~allowed, float("-inf"))
+    if not mean:
+        return torch.softmax(logits, dim=-1) @ v
+    weights = (dropped[None, :] & seen).to(q.dtype)  # [query, key]: the dropped keys each query's mean is over
+    n = weights.sum(-1)  # [query]
+    k_mean = (weights @ k) / n.clamp(min=1)[:, None]  # [B, H, T, D]
+    v_mean = (weights @ v) / n.clamp(min=1)[:, None]
+    column = (q * k_mean).sum(-1, keepdim=True) * scale
+    if count:
+        column = column + n.clamp(min=1).log()[:, None]
+    column = column.masked_fill((n == 0)[:, None], float("-inf"))
+    probs = torch.softmax(torch.cat([logits, column], dim=-1), dim=-1)
+    return probs[..., :T] @ v + probs[..., T:] * v_mean
+
+
 def _qkv_by_hand(attn, h, pos):
     B, N, C = h.shape
     qkv = attn.qkv(h).view(B, N, 3, attn.num_heads, C // attn.num_heads)
@@ -81,11 +109,11 @@ def global_blocks_of(model):
 
 
 @contextmanager
-def reference_model(model, modes, frames, grid, specials, keep=None, diagonal=True, mean=True, count=False):
+def reference_model(model, modes, frames, grid, specials, keep=None, diagonal=True, mean=True, count=False, causal=False):
     """While active, global block ``g`` of the (unpatched) ``model`` runs as ``modes[g]``:
     ``"global"`` (untouched), ``"frame"`` (per-frame layout; tokens after the frames pass
     by), ``"mean"`` (G2M: every query gets the mean value) or ``"sga"`` (the dense masked
-    formula with the kept mask ``keep``)."""
+    formula with the kept mask ``keep``; its causal form with ``causal``)."""
     P = specials + grid[0] * grid[1]
 
     def hook_for(mode):
@@ -101,6 +129,8 @@ def reference_model(model, modes, frames, grid, specials, keep=None, diagonal=Tr
                 frame_pos = None if pos is None else pos[:, :n].reshape(B * frames, P, 2)
                 out = block_by_hand(block, x[:, :n].reshape(B * frames, P, -1), frame_pos, F.scaled_dot_product_attention)
                 return torch.cat([out.reshape(B, n, -1), x[:, n:]], dim=1)
+            if causal:
+                return block_by_hand(block, x, pos, lambda q, k, v: dense_causal_sga(q, k, v, keep, P, diagonal=diagonal, mean=mean, count=count))
             return block_by_hand(
                 block, x, pos, lambda q, k, v: dense_sga(q, k, v, keep, diagonal=diagonal, mean=mean, count=count)
             )

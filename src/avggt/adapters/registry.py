@@ -102,8 +102,12 @@ def checkpoint_prefix(keys: list[str]) -> str:
 
 
 def check_checkpoint_family(keys: list[str], name: str, source: str) -> None:
-    """Refuse a checkpoint whose keys identify another family, naming it (pi3 and pi3x count as one)."""
+    """Refuse a checkpoint whose keys identify another family, naming it (pi3 and pi3x count as
+    one; keys that carry ``name``'s marks too, as StreamVGGT's carry VGGT's, are ``name``'s)."""
     found = checkpoint_family(keys)
+    prefix = checkpoint_prefix(keys)
+    if all(any(k[len(prefix):].startswith(m) for k in keys) for m in family(name).key_marks):
+        return
     if found is not None and not same_group(found, name):
         mark = FAMILIES[found].key_marks[0]
         raise ValueError(f"weights {source!r} are a {found} checkpoint (keys such as '{mark}*'), not {name}: "

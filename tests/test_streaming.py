@@ -1,0 +1,307 @@
+"""Causal AVGGT on StreamVGGT (DESIGN.md section 8): the kernel against a dense oracle of
+the causal rule, the whole-sequence and one-frame-a-call paths of the patched stand-in
+against the oracle and each other (float64), the cache's bytes, and every refusal."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+import avggt
+from avggt.causal import LayerCache, cache_bytes
+from avggt.kernels import causal_subsampled_attention
+from avggt.selection import Layout, select_tokens
+from avggt.testing import build, make_sensitive, random_images
+from avggt.testing.streamvggt import block_causal_mask
+from oracle import dense_causal_sga, kept_mask_loop, reference_model, rel, schedule
+
+SIGMAS = {4: (2, 2), 9: (3, 3), (3, 2): (3, 2), 1: (1, 1)}
+
+
+def _frame_by_frame(q, k, v, layout, strides, whole, **options):
+    """The kernel run a frame at a time, the key set carried over, as the patched layers run it."""
+    P = layout.tokens_per_frame
+    past, outs = None, []
+    for f in range(layout.frames):
+        sel = select_tokens(dataclasses.replace(layout, frames=1, frame_offset=f), strides, whole)
+        rows = slice(f * P, (f + 1) * P)
+        out, past = causal_subsampled_attention(q[:, :, rows], k[:, :, rows], v[:, :, rows], sel.kept, sel.dropped, past, **options)
+        outs.append(out)
+    return torch.cat(outs, dim=2), past
+
+
+@pytest.mark.parametrize("sigma", [4, 9, (3, 2)])
+@pytest.mark.parametrize("grid", [(5, 7), (4, 4)])
+@pytest.mark.parametrize("whole", [(0,), ()])
+@pytest.mark.parametrize("terms", [dict(), dict(diagonal=False), dict(mean=False), dict(mean_weight="count")])
+@pytest.mark.parametrize("backend", ["reference", "sdpa"])
+def test_causal_kernel_equals_the_dense_causal_rule(sigma, grid, whole, terms, backend):
+    torch.manual_seed(0)
+    layout = Layout(batch=2, frames=4, grid=grid, specials=3)
+    T = layout.num_tokens
+    q, k, v = (torch.randn(2, 2, T, 8, dtype=torch.float64) for _ in range(3))
+    strides = SIGMAS[sigma]
+    got, past = _frame_by_frame(q, k, v, layout, strides, whole, backend=backend, **terms)
+    keep = kept_mask_loop(4, grid, 3, strides, whole)
+    want = dense_causal_sga(q, k, v, keep, layout.tokens_per_frame, diagonal=terms.get("diagonal", True),
+                            mean=terms.get("mean", True), count=terms.get("mean_weight") == "count")
+    assert rel(got, want) < 1e-12
+    assert past.keys.shape[2] == int(keep.sum()) and past.num_dropped == int((~keep).sum())
+    # each term, got wrong, moves the result far past the tolerance
+    for wrong in (dict(diagonal=not terms.get("diagonal", True)), dict(mean=not terms.get("mean", True))):
+        other = {**terms, **wrong}
+        moved, _ = _frame_by_frame(q, k, v, layout, strides, whole, backend=backend, **other)
+        assert rel(moved, want) > 1e-4
+
+
+def test_a_frame_sees_no_later_frame():
+    torch.manual_seed(1)
+    layout = Layout(batch=1, frames=3, grid=(4, 6), specials=2)
+    q, k, v = (torch.randn(1, 2, layout.num_tokens, 8, dtype=torch.float64) for _ in range(3))
+    before, _ = _frame_by_frame(q, k, v, layout, (2, 2), (0,))
+    P = layout.tokens_per_frame
+    k2, v2 = k.clone(), v.clone()
+    k2[:, :, 2 * P:] += 5
+    v2[:, :, 2 * P:] -= 5
+    after, _ = _frame_by_frame(q, k2, v2, layout, (2, 2), (0,))
+    assert torch.equal(after[:, :, : 2 * P], before[:, :, : 2 * P])
+    assert rel(after[:, :, 2 * P:], before[:, :, 2 * P:]) > 1e-2
+
+
+def _model(name="streamvggt", **kwargs):
+    torch.manual_seed(0)
+    return make_sensitive(build(name, **kwargs)).double()
+
+
+def _views(images):
+    return [{"img": images[:, s]} for s in range(images.shape[1])]
+
+
+def _stream(agg, images):
+    """The aggregator's outputs a frame a call with its cache, stacked along frames."""
+    past = [None] * len(agg.global_blocks)
+    outs = []
+    for t in range(images.shape[1]):
+        tokens, _, past = agg(images[:, t : t + 1], past_key_values=past, use_cache=True, past_frame_idx=t)
+        outs.append(torch.stack(tokens))
+    return torch.cat(outs, dim=2), past
+
+
+SETTINGS = [
+    dict(sigma=4),
+    dict(sigma=9),
+    dict(sigma=(3, 2)),
+    dict(sigma=4, diagonal=False),
+    dict(sigma=4, mean=False),
+    dict(sigma=4, mean_weight="count"),
+    dict(sigma=4, keep_first_frame=False),
+    dict(sigma=4, t_early=2, t_end=20),
+]
+
+
+@pytest.mark.parametrize("settings", SETTINGS)
+@pytest.mark.parametrize("batch", [1, 2])
+def test_both_paths_compute_the_causal_rule(settings, batch):
+    """Float64: the whole sequence against the dense oracle of section 8 (through hooks on the
+    unpatched model), and a frame a call against the whole sequence, on a 2 x 3 grid not
+    divisible by every stride."""
+    agg = _model("streamvggt_aggregator")
+    frames, grid = 4, (2, 3)
+    images = random_images(batch, frames, 28, 42, dtype=torch.float64)
+    cfg = {**dict(t_early=9, keep_first_frame=True), **settings}
+    avggt.patch_model(agg, **cfg)
+    resolved = avggt.patch_config(agg)
+    with torch.no_grad():
+        whole = torch.stack(agg(images)[0])
+        streamed, past = _stream(agg, images)
+        avggt.unpatch_model(agg)
+        keep = kept_mask_loop(frames, grid, 5, resolved.strides, (0,) if resolved.keep_first_frame else ())
+        modes = schedule(24, resolved.t_early, resolved.t_end)
+        with reference_model(agg, modes, frames, grid, 5, keep, diagonal=resolved.diagonal, mean=resolved.mean,
+                             count=resolved.mean_weight == "count", causal=True):
+            want = torch.stack(agg(images)[0])
+    assert rel(whole, want) < 1e-10
+    assert rel(streamed, whole) < 1e-10
+    # the oracle's causal mean is not the offline one: the check could fail
+    with torch.no_grad(), reference_model(agg, modes, frames, grid, 5, keep, causal=False):
+        offline = torch.stack(agg(images)[0])
+    assert rel(offline, want) > 1e-4
+    assert all(isinstance(e, LayerCache) and e.frames == frames for e in past)
+
+
+@pytest.mark.parametrize("path", ["whole", "stream"])
+def test_sigma_one_without_conversion_is_upstream_exactly(path):
+    model = _model()
+    images = random_images(1, 3, 28, 42, dtype=torch.float64)
+    run = (lambda: model(_views(images)).ress) if path == "whole" else (lambda: model.inference(_views(images)).ress)
+    with torch.no_grad():
+        want = run()
+        avggt.patch_model(model, sigma=1, t_early=0)
+        got = run()
+    for a, b in zip(got, want):
+        for name in b:
+            assert torch.equal(a[name], b[name]), name
+
+
+def test_the_model_streams_as_it_runs_whole():
+    """``StreamVGGT.inference`` (upstream's loop, unchanged) against ``forward(views)``, patched:
+    the depth and point maps agree; the camera pose differs as upstream's own does (its
+    camera head appends a frame's token to its cache at each of its refinement iterations)."""
+    model = _model()
+    images = random_images(1, 5, 28, 42, dtype=torch.float64)
+    with torch.no_grad():
+        upstream_gap = [rel(a["camera_pose"], b["camera_pose"]) for a, b in zip(model.inference(_views(images)).ress, model(_views(images)).ress)]
+        avggt.patch_model(model, sigma=4)
+        whole, streamed = model(_views(images)).ress, model.inference(_views(images)).ress
+    for a, b in zip(streamed, whole):
+        for name in ("depth", "depth_conf", "pts3d_in_other_view", "conf"):
+            assert rel(a[name], b[name]) < 1e-10, name
+    assert rel(streamed[0]["camera_pose"], whole[0]["camera_pose"]) > 1e-6 and upstream_gap[0] > 1e-6
+
+
+def _required_bytes(agg, cfg, layout, element):
+    """What section 8 says frame ``t`` of ``layout`` must leave: for each subsampled layer the
+    kept keys and values of the frame (``2 x kept x C`` values)."""
+    C = agg.camera_token.shape[-1]
+    sel = select_tokens(layout, cfg.strides, (0,) if cfg.keep_first_frame else ())
+    converted = [g for g in range(24) if g < cfg.t_early or (cfg.t_end is not None and g > cfg.t_end)]
+    return (24 - len(converted)) * 2 * sel.kept.numel() * C * element
+
+
+@pytest.mark.parametrize("sigma", [4, 9])
+def test_the_cache_holds_what_a_frame_must_leave(sigma):
+    agg = _model("streamvggt_aggregator")
+    images = random_images(1, 8, 56, 84, dtype=torch.float64)
+    avggt.patch_model(agg, sigma=sigma)
+    cfg = avggt.patch_config(agg)
+    sizes = []
+    past = [None] * 24
+    with torch.no_grad():
+        for t in range(8):
+            _, _, past = agg(images[:, t : t + 1], past_key_values=past, use_cache=True, past_frame_idx=t)
+            sizes.append(cache_bytes(past))
+    later = Layout(batch=1, frames=1, grid=(4, 6), specials=5, frame_offset=1)
+    per_frame = (sizes[-1] - sizes[1]) / 6
+    required = _required_bytes(agg, cfg, later, 8)
+    assert required <= per_frame <= 1.15 * required
+    assert all(e.nbytes() == 0 for g, e in enumerate(past) if g < cfg.t_early)
+    # all of it: frame 0 (kept whole), the later frames, and a constant per subsampled layer (the dropped sums, 2 x C values)
+    first = _required_bytes(agg, cfg, dataclasses.replace(later, frame_offset=0), 8)
+    assert sizes[-1] == first + 7 * required + (24 - cfg.t_early) * 2 * 32 * 8
+    # upstream's cache, for scale: every token of every layer
+    with torch.no_grad():
+        avggt.unpatch_model(agg)
+        _, upstream = _stream(agg, images)
+    assert cache_bytes(upstream) == 8 * 24 * 2 * (5 + 4 * 6) * 32 * 8 > 4 * 8 * per_frame
+
+
+def _stream_setup():
+    agg = _model("streamvggt_aggregator")
+    images = random_images(1, 4, 28, 42, dtype=torch.float64)
+    avggt.patch_model(agg, sigma=4)
+    past = [None] * 24
+    with torch.no_grad():
+        for t in range(2):
+            _, _, past = agg(images[:, t : t + 1], past_key_values=past, use_cache=True, past_frame_idx=t)
+    return agg, images, past
+
+
+def test_a_frame_of_another_size_mid_stream_is_refused_and_the_stream_goes_on():
+    agg, images, past = _stream_setup()
+    kept = list(past)
+    other = random_images(1, 1, 42, 42, dtype=torch.float64)
+    with torch.no_grad(), pytest.raises(ValueError, match="every frame of a stream must have one size"):
+        agg(other, past_key_values=past, use_cache=True, past_frame_idx=2)
+    assert all(a is b for a, b in zip(past, kept))  # refused before any layer ran
+    with torch.no_grad():
+        tokens, _, past = agg(images[:, 2:3], past_key_values=past, use_cache=True, past_frame_idx=2)
+    assert past[0].frames == 3
+
+
+def test_a_cache_of_another_setting_or_model_is_refused():
+    agg, images, past = _stream_setup()
+    avggt.patch_model(agg, sigma=9)
+    with torch.no_grad(), pytest.raises(ValueError, match=r"another setting \(sigma=4 there, 9 here\)"):
+        agg(images[:, 2:3], past_key_values=past, use_cache=True)
+    other = _model("streamvggt_aggregator")
+    avggt.patch_model(other, sigma=4)
+    avggt.patch_model(agg, sigma=4)
+    with torch.no_grad(), pytest.raises(ValueError, match="made by another model"):
+        other(images[:, 2:3], past_key_values=past, use_cache=True)
+
+
+def test_upstreams_own_cache_is_refused():
+    agg = _model("streamvggt_aggregator")
+    images = random_images(1, 2, 28, 42, dtype=torch.float64)
+    with torch.no_grad():
+        _, _, past = agg(images[:, :1], past_key_values=[None] * 24, use_cache=True)
+    avggt.patch_model(agg, sigma=4)
+    with torch.no_grad(), pytest.raises(ValueError, match=r"past_key_values\[0\] is upstream's own \(k, v\) cache"):
+        agg(images[:, 1:2], past_key_values=past, use_cache=True)
+    with torch.no_grad(), pytest.raises(ValueError, match="one entry a global layer"):
+        agg(images[:, 1:2], past_key_values=[None] * 3, use_cache=True)
+    with torch.no_grad(), pytest.raises(ValueError, match="one frame a call"):
+        agg(images, past_key_values=[None] * 24, use_cache=True)
+
+
+@pytest.mark.parametrize("mask", ["zeros", "shifted", "bool", "none"])
+def test_a_mask_that_is_not_upstreams_block_causal_one_is_refused(mask):
+    agg = _model("streamvggt_aggregator")
+    avggt.patch_model(agg, sigma=4, t_early=1)
+    images = random_images(1, 3, 28, 42, dtype=torch.float64)
+    P = 5 + 6
+    masks = {
+        "zeros": torch.zeros(3 * P, 3 * P, dtype=torch.float64),
+        "shifted": block_causal_mask(3, P + 1, torch.float64, "cpu")[: 3 * P, : 3 * P],
+        "bool": block_causal_mask(3, P, torch.float64, "cpu") == 0,
+        "none": None,
+    }
+    calls = []
+
+    def swap_mask(module, args, kwargs):
+        calls.append(module)
+        return args, {**kwargs, "attn_mask": masks[mask]}
+
+    for block in agg.global_blocks[:2]:  # a converted block, then a subsampled one
+        block.register_forward_pre_hook(swap_mask, with_kwargs=True)
+    with torch.no_grad(), pytest.raises(ValueError, match="attn_mask|no attn_mask") as err:
+        agg(images)
+    assert "global layer 0" in str(err.value)
+    agg.global_blocks[0]._forward_pre_hooks.clear()
+    with torch.no_grad(), pytest.raises(ValueError, match="attn_mask|no attn_mask") as err:
+        agg(images)
+    assert "global layer 1" in str(err.value)
+
+
+@pytest.mark.parametrize("setting, match", [
+    (dict(early="mean"), "early='mean'"),
+    (dict(memory="heads"), "memory='heads' is not supported"),
+])
+def test_what_has_no_causal_meaning_is_refused_at_patch_time(setting, match):
+    model = _model()
+    with pytest.raises(ValueError, match=match):
+        avggt.patch_model(model, sigma=4, **setting)
+    assert not avggt.is_patched(model)
+
+
+def test_stream_is_recognised_and_vggt_is_not_mistaken_for_it():
+    from avggt.adapters.registry import detect
+
+    assert detect(_model()).family_of() == "streamvggt"
+    assert detect(_model("streamvggt_aggregator")).family_of() == "streamvggt"
+    assert detect(build("vggt")).family_of() == "vggt"
+
+
+def test_unpatching_restores_upstream_and_keeps_the_weights():
+    model = _model()
+    images = random_images(1, 3, 28, 42, dtype=torch.float64)
+    params = {n: p for n, p in model.named_parameters()}
+    with torch.no_grad():
+        want = model.inference(_views(images)).ress
+        avggt.patch_model(model, sigma=9)
+        assert set(model.state_dict()) == set(params) and all(p is params[n] for n, p in model.named_parameters())
+        avggt.unpatch_model(model)
+        got = model.inference(_views(images)).ress
+    assert all(torch.equal(a[n], b[n]) for a, b in zip(got, want) for n in b)
