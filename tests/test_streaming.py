@@ -305,3 +305,37 @@ def test_unpatching_restores_upstream_and_keeps_the_weights():
         avggt.unpatch_model(model)
         got = model.inference(_views(images)).ress
     assert all(torch.equal(a[n], b[n]) for a, b in zip(got, want) for n in b)
+
+
+def test_a_session_steps_as_upstreams_loop_and_survives_a_bad_frame():
+    model = _model()
+    images = random_images(1, 4, 28, 42, dtype=torch.float64)
+    avggt.patch_model(model, sigma=9)
+    with torch.no_grad():
+        want = model.inference(_views(images)).ress
+    session = avggt.stream(model)  # already patched: used as it is
+    assert avggt.patch_config(model).sigma == 9
+    sizes = []
+    for t in range(4):
+        if t == 2:
+            with pytest.raises(ValueError, match="must have one size"):
+                session.step(random_images(1, 1, 42, 42, dtype=torch.float64)[0, 0])
+            assert session.frames == 2
+        out = session.step(images[0, t])
+        sizes.append(session.cache_bytes())
+        assert torch.equal(out["depth"], want[t]["depth"][0, ..., 0].float())
+        assert torch.equal(out["points"], want[t]["pts3d_in_other_view"][0].float())
+        assert out["extrinsic"].shape == (3, 4) and out["intrinsic"].shape == (3, 3)
+    assert sizes == sorted(sizes) and session.trunk_cache_bytes() < sizes[-1]
+    session.reset()
+    assert session.frames == 0 and session.cache_bytes() == 0
+    assert torch.equal(session.step(images[0, 0])["depth"], want[0]["depth"][0, ..., 0].float())
+
+
+def test_stream_takes_only_a_whole_causal_model():
+    with pytest.raises(ValueError, match="sees every frame at once"):
+        avggt.stream(build("vggt"), sigma=4)
+    with pytest.raises(ValueError, match="its aggregator and heads"):
+        avggt.stream(_model("streamvggt_aggregator"), sigma=4)
+    with pytest.raises(ValueError, match="dtype must be one of"):
+        avggt.stream(_model(), sigma=4, dtype="fp64")

@@ -13,6 +13,7 @@ from .modes import MEMORY_MODES
 from .patch import is_patched, patch_config, patch_model, unpatch_model
 from .planning import plan
 from .selection import Layout, Selection, register_selection, select_tokens
+from .streaming import StreamSession, stream
 
 __version__ = "0.1.0"
 
@@ -33,6 +34,8 @@ __all__ = [
     "register_selection",
     "select_tokens",
     "sigma_to_strides",
+    "stream",
+    "StreamSession",
     "subsampled_attention",
     "unpatch_model",
     "analysis",

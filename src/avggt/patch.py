@@ -168,6 +168,14 @@ def patched_model(model: nn.Module) -> nn.Module | None:
     return None
 
 
+def patched_adapter(model: nn.Module):
+    """The family adapter of the patch on ``model`` (:mod:`avggt.adapters`), or ``None`` if it is not patched."""
+    for m in model.modules():
+        if (state := getattr(m, _STATE, None)) is not None:
+            return state.adapter
+    return None
+
+
 def patch_config(model: nn.Module) -> AVGGTConfig | None:
     """The resolved config of the patch on ``model``, or ``None`` if it is not patched."""
     for m in model.modules():

@@ -1,0 +1,92 @@
+"""``avggt.stream``: a causal model (StreamVGGT) run one frame a step with AVGGT's small
+cache, its heads run on each frame as it comes, so memory stays the cache and one frame.
+
+>>> session = avggt.stream(model, sigma=9)             # doctest: +SKIP
+>>> for image in frames:                                # [3, H, W] in [0, 1]
+...     out = session.step(image)                       # pose, depth, points of this frame
+>>> session.cache_bytes(), session.frames               # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from .adapters import registry
+from .causal import cache_bytes
+from .config import AVGGTConfig, Sigma
+from .inference import DTYPES
+from .memory.devices import model_device
+from .patch import is_patched, patch_model, patched_adapter, patched_model
+
+
+class StreamSession:
+    """One stream of frames through a patched causal model: its trunk's cache (one entry a
+    global layer) and its camera head's. A step that fails (a frame of another size, say)
+    leaves both as they were, so the session goes on with the next good frame."""
+
+    def __init__(self, model: nn.Module, family: str, dtype: str = "fp32") -> None:
+        self.model, self.family, self.dtype = model, registry.family(family), dtype
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every frame: the next step is frame 0 of a new stream."""
+        self._trunk: list[Any] = [None] * len(patched_adapter(self.model).global_blocks())
+        self._camera: list[Any] = [None] * self.model.camera_head.trunk_depth
+        self.frames = 0
+
+    def step(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        """This frame's predictions (``image [3, H, W]`` or ``[1, 3, H, W]`` in [0, 1]): as
+        :func:`avggt.inference.predict` names them, for one frame (``extrinsic [3, 4]``,
+        ``camera_to_world``, ``intrinsic``, ``depth [H, W]``, ``depth_conf``, ``points [H, W,
+        3]``, ``conf``), in float32 on the model's device."""
+        if image.ndim == 3:
+            image = image[None]
+        if image.ndim != 4 or image.shape[:2] != (1, 3) or not image.is_floating_point():
+            raise ValueError(f"image must be one RGB frame [3, H, W] (or [1, 3, H, W]) of floats in [0, 1]; "
+                             f"got {tuple(image.shape)}, {image.dtype}")
+        device = model_device(self.model, image.device)
+        amp = torch.autocast(device.type, dtype=DTYPES[self.dtype]) if self.dtype != "fp32" else contextlib.nullcontext()
+        images = image.to(device)[:, None]  # [B=1, S=1, 3, H, W]
+        with torch.no_grad(), amp:
+            raw, trunk, camera = self.family.stream_step(self.model, images, list(self._trunk), list(self._camera))
+        self._trunk, self._camera = trunk, camera
+        self.frames += 1
+        out = self.family.outputs(raw, *image.shape[-2:])
+        return {name: value[0] for name, value in out.items()}
+
+    def cache_bytes(self) -> int:
+        """Bytes the stream's caches hold now (the trunk's and the camera head's), measured from their tensors."""
+        return cache_bytes(self._trunk) + cache_bytes(self._camera)
+
+    def trunk_cache_bytes(self) -> int:
+        """Bytes of the trunk's cache alone (what AVGGT shrinks)."""
+        return cache_bytes(self._trunk)
+
+
+def stream(
+    model: nn.Module, sigma: Sigma | None = None, *, config: AVGGTConfig | str | Path | None = None, dtype: str = "fp32",
+    **settings: Any,
+) -> StreamSession:
+    """A :class:`StreamSession` of ``model`` (a causal model with heads: StreamVGGT), patched
+    with ``sigma``, ``config`` and the other :func:`avggt.patch_model` keywords; a model
+    already patched is used as it is when none is given (``sigma=1, t_early=0`` streams
+    upstream's own numbers). ``dtype``: ``"fp32"``, or ``"bf16"`` / ``"fp16"`` autocast."""
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype must be one of {sorted(DTYPES)}; got {dtype!r}")
+    if sigma is not None or config is not None or settings or not is_patched(model):
+        patch_model(model, sigma, config=config, **settings)
+    target = patched_model(model)
+    name = patched_adapter(model).family_of()
+    fam = registry.family(name)
+    if fam.stream_step is None:
+        raise ValueError(f"avggt.stream runs a causal model one frame a step (StreamVGGT); {type(model).__name__} is a "
+                         f"{name} model, which sees every frame at once: run it with avggt.inference.predict")
+    if target is not model or not hasattr(model, "camera_head"):
+        raise ValueError(f"avggt.stream needs the whole {fam.upstream.cls} (its aggregator and heads), patched as a "
+                         f"whole; got {type(model).__name__}")
+    return StreamSession(model, name, dtype)
