@@ -339,3 +339,62 @@ def test_stream_takes_only_a_whole_causal_model():
         avggt.stream(_model("streamvggt_aggregator"), sigma=4)
     with pytest.raises(ValueError, match="dtype must be one of"):
         avggt.stream(_model(), sigma=4, dtype="fp64")
+
+
+def test_frames_are_read_one_at_a_time(tmp_path, monkeypatch):
+    from test_io import write_video
+
+    import avggt.images as images_module
+
+    video = write_video(tmp_path / "clip.mp4", frames=5)
+    converted = []
+    real = images_module.images_to_tensor
+    monkeypatch.setattr(images_module, "images_to_tensor", lambda opened, *a, **k: converted.append(len(opened)) or real(opened, *a, **k))
+    frames = images_module.iter_inputs(video, width=70, patch=14)
+    seen = []
+    for image, name in frames:
+        seen.append(name)
+        assert converted == [1] * len(seen)  # decoded and resized as asked for, not ahead
+    assert seen == [f"clip_{i:06d}.png" for i in range(5)] and image.shape == (3, 42, 70)
+
+
+@pytest.mark.slow
+def test_python_dash_m_run_streams_a_video(tmp_path):
+    """As a person runs it: a video and a checkpoint written here, ``python -m avggt run --stream``
+    on them, then the same run whole: the same depth and points, the frames in order, a status
+    line a frame."""
+    import subprocess
+    import sys
+
+    import numpy as np
+    from safetensors.torch import save_file
+    from test_io import write_video
+
+    video = write_video(tmp_path / "clip.mp4", frames=6)
+    torch.manual_seed(0)
+    save_file(make_sensitive(build("streamvggt")).state_dict(), str(tmp_path / "w.safetensors"))
+    common = [sys.executable, "-m", "avggt", "run", "--model", "streamvggt", "--weights", str(tmp_path / "w.safetensors"),
+              "--model-class", "avggt.testing.streamvggt:StreamVGGT", "--images", str(video), "--width", "70", "--sigma", "4"]
+    done = subprocess.run([*common, "--stream", "--out", str(tmp_path / "s.npz")], capture_output=True, text=True, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    lines = [line for line in done.stderr.splitlines() if line.startswith("frame ")]
+    assert len(lines) == 6 and lines[-1].startswith("frame 6 (clip_000005.png): ") and "frames/s, cache" in lines[-1]
+    assert "a frame a step" in done.stdout and "MB a frame" in done.stdout
+    whole = subprocess.run([*common, "--out", str(tmp_path / "w.npz"), "--quiet"], capture_output=True, text=True, cwd=tmp_path)
+    assert whole.returncode == 0, whole.stderr
+    streamed, at_once = np.load(tmp_path / "s.npz"), np.load(tmp_path / "w.npz")
+    assert list(streamed["names"]) == [f"clip_{i:06d}.png" for i in range(6)]
+    np.testing.assert_allclose(streamed["images"].mean(axis=(1, 2, 3)) * 255, [0, 30, 60, 90, 120, 150], atol=6)
+    for name in ("depth", "points", "conf", "depth_conf"):
+        np.testing.assert_allclose(streamed[name], at_once[name], rtol=1e-4, atol=1e-5)
+    assert '"stream": true' in str(streamed["settings"])
+
+
+def test_run_stream_refuses_what_it_cannot_do(tmp_path, capsys):
+    from avggt.cli import main
+
+    for flags, match in [(["--model", "vggt"], "--model vggt sees every frame at once"),
+                         (["--model", "streamvggt", "--compare"], "--compare is not implemented with --stream"),
+                         (["--model", "streamvggt", "--memory", "chunked"], "--memory chunked is not supported for streamvggt")]:
+        assert main(["run", "--stream", "--weights", "random", "--images", str(tmp_path / "none"), *flags]) != 0
+        assert match in capsys.readouterr().err

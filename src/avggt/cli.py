@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -184,6 +185,23 @@ def _check_memory(fam: Family, memory: str) -> None:
                          f"it takes {', '.join(fam.memory.modes)}")
 
 
+def _default_memory(fam: Family) -> str:
+    """``avggt run``'s memory mode where none is given: ``heads`` where the family takes it."""
+    return "heads" if "heads" in fam.memory.modes else "all"
+
+
+def _check_stream(args: argparse.Namespace, fam: Family) -> None:
+    if fam.stream_step is None:
+        streaming = [f.name for f in FAMILIES.values() if f.stream_step is not None]
+        raise ValueError(f"--stream runs a causal model a frame at a time ({', '.join(streaming)}); "
+                         f"--model {fam.name} sees every frame at once: leave --stream out")
+    for flag in ("compare", "colmap"):
+        if getattr(args, flag):
+            raise ValueError(f"--{flag} is not implemented with --stream; run without --stream for it")
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise ValueError("--stream runs in one process: a causal model's frames follow each other; run it without torchrun")
+
+
 def _check_t_early(t_early: int | None) -> None:
     if t_early is not None and t_early < 0:
         raise ValueError(f"--t-early must be a non-negative integer (the number of global layers converted); got {t_early}")
@@ -344,7 +362,9 @@ def _check_run(args: argparse.Namespace) -> tuple[Family, AVGGTConfig | None, di
         except ValueError:
             raise ValueError(f"--sigma must be a positive integer (1, 2, 4, 6, 9 as in the paper); got {args.sigma}") from None
     config = _check_config(args.config, fam.name) if args.config else None
-    _check_memory(fam, args.memory or (config.memory if config is not None else "heads"))
+    _check_memory(fam, args.memory or (config.memory if config is not None else _default_memory(fam)))
+    if args.stream:
+        _check_stream(args, fam)
     _check_t_early(args.t_early)
     _check_sampling(args)
     out = Path(args.out)
@@ -436,6 +456,8 @@ def _run_model(args: argparse.Namespace, parallel: bool, fam: Family, config: AV
     from .results import to_numpy
     from .patch import patch_model
 
+    if args.stream:
+        return _stream_model(args, fam, config, outputs)
     lead = not parallel or torch.distributed.get_rank() == 0
     images, names, available = load_inputs(args.images, args.width, fam.patch, args.every, args.max_frames)
     if "colmap" in outputs and len(set(names)) != len(names):
@@ -454,7 +476,7 @@ def _run_model(args: argparse.Namespace, parallel: bool, fam: Family, config: AV
             reference = predict(model, fam.name, images, args.dtype, parallel)
         ref_seconds = time.perf_counter() - start
     patch_model(model, sigma=args.sigma, t_early=args.t_early, config=config,
-                memory=args.memory or (None if config is not None else "heads"))
+                memory=args.memory or (None if config is not None else _default_memory(fam)))
     feedback.step("the AVGGT model")
     start = time.perf_counter()
     with feedback.layers(model, "the AVGGT model"):
@@ -480,6 +502,49 @@ def _run_model(args: argparse.Namespace, parallel: bool, fam: Family, config: AV
     print(f"model: {what}")
     print(f"AVGGT: {_settings(model)}")
     print(f"load {load_seconds:.1f} s, AVGGT forward {seconds:.2f} s, {_peak_memory(args.device)}")
+    for line in failures:
+        print(f"avggt run: {line}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def _stream_model(args: argparse.Namespace, fam: Family, config: AVGGTConfig | None, outputs: dict[str, Path]) -> int:
+    """``avggt run --stream``: the frames decoded, run and moved to host memory one at a time,
+    a status line a frame (frames/s, the cache's size), then the outputs ``run`` writes."""
+    from .images import iter_inputs
+    from .results import to_numpy
+    from .streaming import stream
+
+    frames = iter_inputs(args.images, args.width, fam.patch, args.every, args.max_frames)
+    first = next(frames)  # a missing or unreadable input fails here, before the model loads
+    feedback = Feedback(args, 3, "avggt run --stream")
+    model, what, load_seconds = _load_model(args, fam, feedback)
+    session = stream(model, args.sigma, config=config, t_early=args.t_early, dtype=args.dtype,
+                     **({"memory": args.memory} if args.memory else {}))
+    feedback.step("streaming the frames")
+    steps: list[dict[str, torch.Tensor]] = []
+    images, names = [], []
+    start = time.perf_counter()
+    for image, name in itertools.chain([first], frames):
+        steps.append({k: v.cpu() for k, v in session.step(image).items()})
+        images.append(image)
+        names.append(name)
+        rate = len(steps) / (time.perf_counter() - start)
+        feedback.say(f"frame {len(steps)} ({name}): {rate:.2f} frames/s, cache {session.cache_bytes() / 1e6:.1f} MB")
+    seconds = time.perf_counter() - start
+    feedback.step("writing outputs")
+    arrays = to_numpy({k: torch.stack([s[k] for s in steps]) for k in steps[0]})
+    arrays["images"] = torch.stack(images).float().numpy()
+    arrays["names"] = np.array(names)
+    arrays["settings"] = np.array(json.dumps({**_run_settings(args, model), "stream": True}))
+    np.savez_compressed(outputs["out"], **arrays)
+    print(f"wrote {outputs['out']} ({', '.join(sorted(arrays))})")
+    failures = _write_outputs(arrays, outputs, names)
+    feedback.close()
+    print(f"model: {what}")
+    print(f"AVGGT: {_settings(model)}, a frame a step")
+    print(f"load {load_seconds:.1f} s, {len(steps)} frames in {seconds:.2f} s ({len(steps) / seconds:.2f} frames/s), "
+          f"cache {session.cache_bytes() / 1e6:.1f} MB ({session.cache_bytes() / len(steps) / 1e6:.2f} MB a frame), "
+          f"{_peak_memory(args.device)}")
     for line in failures:
         print(f"avggt run: {line}", file=sys.stderr)
     return 1 if failures else 0
@@ -611,6 +676,8 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--colmap", default=None, metavar="OUT_DIR",
                      help="also write a COLMAP model: OUT_DIR/sparse/0 and OUT_DIR/images (needs avggt[colmap])")
     run.add_argument("--preview", default=None, metavar="PNG", help="also draw the points and camera path (needs avggt[plot])")
+    run.add_argument("--stream", action="store_true",
+                     help="a causal model (streamvggt) a frame at a time with AVGGT's small cache; frames decoded one by one")
     run.set_defaults(func=_run)
 
     ev = _sub(sub, "eval", "paper-style metrics of the original model and AVGGT configs on a dataset folder")

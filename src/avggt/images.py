@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import glob
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -48,27 +48,48 @@ def is_video(files: list[Path]) -> bool:
     return len(files) == 1 and files[0].suffix.lower() in VIDEO_SUFFIXES
 
 
-def read_video(path: str | Path, every: int = 1, max_frames: int | None = None) -> list[Any]:
-    """Every ``every``-th frame of a video (at most ``max_frames``) as RGB PIL images, decoded
-    with PyAV (the ``video`` extra: FFmpeg's decoders in a wheel, no system FFmpeg needed)."""
+def iter_video(path: str | Path, every: int = 1, max_frames: int | None = None) -> Iterator[Any]:
+    """Every ``every``-th frame of a video (at most ``max_frames``) as an RGB PIL image, decoded
+    one at a time with PyAV (the ``video`` extra: FFmpeg's decoders in a wheel, no system
+    FFmpeg needed), so a long video is never in memory whole."""
     sample_frames(1, every, max_frames)  # checks every and max_frames
     try:
         import av
     except ImportError:
         raise ImportError("reading a video needs PyAV: pip install 'avggt[video]'") from None
-    frames = []
+    given = 0
     try:
         with av.open(str(path)) as container:
             for i, frame in enumerate(container.decode(video=0)):
                 if i % every == 0:
-                    frames.append(frame.to_image())
-                    if max_frames is not None and len(frames) >= max_frames:
+                    given += 1
+                    yield frame.to_image()
+                    if max_frames is not None and given >= max_frames:
                         break
     except (av.error.FFmpegError, ValueError, IndexError) as err:
         raise ValueError(f"cannot read video {path}: {err}") from None
-    if not frames:
+    if not given:
         raise ValueError(f"video {path} has no frames")
-    return frames
+
+
+def read_video(path: str | Path, every: int = 1, max_frames: int | None = None) -> list[Any]:
+    """:func:`iter_video`'s frames, all of them in a list."""
+    return list(iter_video(path, every, max_frames))
+
+
+def iter_inputs(
+    spec: str | Path | list[str | Path], width: int = 518, patch: int = 14, every: int = 1, max_frames: int | None = None
+) -> Iterator[tuple[torch.Tensor, str]]:
+    """:func:`load_inputs` one frame at a time: ``([3, H, W] in [0, 1], name)``, each frame
+    decoded (or read) and resized as it is asked for."""
+    files = find_images(spec)
+    if is_video(files):
+        for i, image in enumerate(iter_video(files[0], every, max_frames)):
+            name = f"{files[0].stem}_{i * every:06d}.png"
+            yield images_to_tensor([image], [name], width, patch)[0], name
+        return
+    for i in sample_frames(len(files), every, max_frames):
+        yield load_images([files[i]], width, patch)[0], files[i].name
 
 
 def load_inputs(

@@ -153,8 +153,13 @@ def capture(model: nn.Module, images: torch.Tensor, layers: Iterable[int] | None
             layout = seen[-1]
             if layout.batch != 1:
                 raise ValueError(f"capture analyses one scene; the model ran {layout.batch}")
-            pos = adapter.bind(lambda: f"global layer {g}, analysed,", "attention", args[1:], kwargs)
-            q, k, _ = adapter.attention_qkv(attn, args[0], pos)
+            where = lambda: f"global layer {g}, analysed,"  # noqa: E731
+            bound = adapter.bound(where, "attention", args[1:], kwargs)
+            masked = [n for n in ("attn_mask", "past_key_values") if bound.get(n) is not None]
+            if masked:
+                raise ValueError(f"avggt: {where()} received {' and '.join(masked)}: the statistics are of an unmasked, "
+                                 "uncached attention, so a causal model's (StreamVGGT's) would be wrong; it is not analysed")
+            q, k, _ = adapter.attention_qkv(attn, args[0], bound.get(adapter.attention_pos()))
             stats.append(attention_stats(_global_layout(q, layout), _global_layout(k, layout), layout, g, topk, attn.scale, full))
 
         return hook
