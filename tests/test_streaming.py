@@ -398,3 +398,46 @@ def test_run_stream_refuses_what_it_cannot_do(tmp_path, capsys):
                          (["--model", "streamvggt", "--memory", "chunked"], "--memory chunked is not supported for streamvggt")]:
         assert main(["run", "--stream", "--weights", "random", "--images", str(tmp_path / "none"), *flags]) != 0
         assert match in capsys.readouterr().err
+
+
+def test_a_planned_stream_holds_what_a_real_one_does():
+    """The planner's fake steps of a small stand-in against real CPU steps: the same cache bytes a frame."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    from avggt.planning import build_fake
+    from avggt.planning.stream import stream_cost
+
+    fake = FakeTensorMode(allow_non_fake_inputs=True)
+    for sigma in (None, 9):
+        planned = build_fake(lambda: build("streamvggt"), fake)
+        real = build("streamvggt")
+        if sigma is not None:
+            avggt.patch_model(planned, sigma=sigma)
+            avggt.patch_model(real, sigma=sigma)
+        cost = stream_cost(planned, fake, 84, 56, dtype="fp32", device="cpu")
+        session_sizes = []
+        trunk, camera = [None] * 24, [None] * 1
+        from avggt.adapters.registry import family
+
+        with torch.no_grad():
+            for t in range(4):
+                _, trunk, camera = family("streamvggt").stream_step(real, random_images(1, 1, 56, 84, seed=t), trunk, camera)
+                session_sizes.append(cache_bytes(trunk))
+        assert cost.trunk_per_frame == (session_sizes[-1] - session_sizes[1]) / 2 > 0
+        P, kept = 5 + 4 * 6, 5 + 2 * 2
+        layers = 24 if sigma is None else 24 - 9
+        assert cost.trunk_per_frame == layers * 2 * (P if sigma is None else kept) * 32 * 4
+        assert cost.peak_per_frame > 0 and cost.frames_that_fit(1e-3) == 0
+
+
+@pytest.mark.slow
+def test_the_planned_stream_at_518x392_fits_ten_times_the_frames():
+    """At the released size in bf16: upstream's 102 MB a frame and AVGGT(9)'s 8.3 MB (DESIGN.md
+    section 8's arithmetic), and at least 10x the frames on a 24 GB card."""
+    from avggt.planning.stream import plan_stream
+
+    rows, _ = plan_stream("streamvggt", sigmas=(9,), size="518x392", dtype="bf16", memories_gb=(24.0,))
+    upstream, avggt9 = rows
+    assert upstream["trunk cache MB/frame"] == pytest.approx(24 * 2 * 1041 * 1024 * 2 / 1e6)
+    assert avggt9["trunk cache MB/frame"] == pytest.approx(15 * 2 * (5 + 13 * 10) * 1024 * 2 / 1e6)
+    assert avggt9["frames on 24 GB"] >= 10 * upstream["frames on 24 GB"] > 0

@@ -121,7 +121,7 @@ def cache_bytes(cache: Any) -> int:
                 visit(t)
         elif isinstance(item, torch.Tensor):
             storage = item.untyped_storage()
-            seen[storage.data_ptr() or id(storage)] = storage.nbytes()
+            seen[storage._cdata] = storage.nbytes()  # the storage itself (fake tensors have no data pointer)
         elif isinstance(item, (list, tuple)):
             for part in item:
                 visit(part)

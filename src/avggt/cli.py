@@ -556,6 +556,8 @@ def _plan(args: argparse.Namespace) -> int:
 
     if args.out:
         _check_output("--out", args.out, create=True)
+    if FAMILIES[args.model].stream_step is not None:
+        return _plan_stream(args)
     memory = args.memory or "heads"
     _check_memory(FAMILIES[args.model], memory)
     _check_t_early(args.t_early)
@@ -574,6 +576,28 @@ def _plan(args: argparse.Namespace) -> int:
     print(table(rows, ["setting", "frames", "TFLOPs", "TMACs", "FLOP speedup", "memory GB", "seconds", "fits"]))
     largest = {r["setting"]: r["max frames"] for r in rows}
     print(table([{"setting": k, "largest frame count that fits": v} for k, v in largest.items()]))
+    if args.out:
+        print("wrote " + ", ".join(map(str, write_rows(rows, args.out))))
+    return 0
+
+
+def _plan_stream(args: argparse.Namespace) -> int:
+    """``avggt plan`` of a causal model: the cache a frame adds, and the frames a 24 and an 80 GB
+    card (and ``--mem-gb``) hold, upstream's stream against AVGGT's at each of ``--sigmas``."""
+    from .bench import write_rows
+    from .planning.stream import CARDS_GB, plan_stream
+
+    if args.memory not in (None, "all"):
+        _check_memory(FAMILIES[args.model], args.memory)
+    cards = tuple(sorted({*CARDS_GB, *([args.mem_gb] if args.mem_gb else [])}))
+    size = args.size or "518x392"
+    feedback = Feedback(args, 1, "avggt plan")
+    feedback.step(f"stepping {args.model} on fake tensors: upstream's stream and {len(args.sigmas)} sigmas")
+    rows, what = plan_stream(args.model, args.sigmas, size, args.dtype, cards)
+    feedback.close()
+    print(f"{args.model} streaming at {size}, {args.dtype} (weights fp32, autocast), a frame a step, each step's "
+          f"outputs moved to host memory; model: {what}")
+    print(table(rows))
     if args.out:
         print("wrote " + ", ".join(map(str, write_rows(rows, args.out))))
     return 0

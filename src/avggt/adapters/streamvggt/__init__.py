@@ -36,7 +36,8 @@ def stream_step(model: nn.Module, images: torch.Tensor, trunk: list, camera: lis
     """One frame ``images [B, 1, 3, H, W]`` as upstream's ``StreamVGGT.inference`` runs it: the
     aggregator with its cache ``trunk``, the camera head with its own ``camera``, the depth
     and point heads; returns VGGT-style predictions and the two caches."""
-    tokens, start, trunk = model.aggregator(images, past_key_values=trunk, use_cache=True, past_frame_idx=trunk[0].frames if trunk[0] is not None else 0)
+    frames = 0 if trunk[0] is None else trunk[0][0].shape[2]  # as upstream reads it
+    tokens, start, trunk = model.aggregator(images, past_key_values=trunk, use_cache=True, past_frame_idx=frames)
     with torch.amp.autocast("cuda", enabled=False):
         poses, camera = model.camera_head(tokens, past_key_values_camera=camera, use_cache=True)
         depth, depth_conf = model.depth_head(tokens, images=images, patch_start_idx=start)

@@ -42,7 +42,10 @@ class StreamVGGTAdapter(AlternatingAggregator):
             return False
         agg = model if cls.is_aggregator(model) else model.aggregator
         blocks = list(agg.global_blocks)
-        takes = lambda m: all(p in inspect.signature(type(m).forward).parameters for p in CAUSAL_PARAMS)  # noqa: E731
+        def takes(module: nn.Module) -> bool:  # upstream's forward, also under a patch's swapped class
+            cls = getattr(type(module), "_avggt_parent", type(module))
+            return all(p in inspect.signature(cls.forward).parameters for p in CAUSAL_PARAMS)
+
         return bool(blocks) and takes(blocks[0]) and takes(blocks[0].attn)
 
     def frame_parallel_refusal(self) -> str:

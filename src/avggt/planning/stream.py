@@ -1,0 +1,111 @@
+"""Plan a stream of a causal model (StreamVGGT): the cache a frame leaves, and how many frames
+fit a card, upstream's cache against AVGGT's.
+
+A few cached steps of the model on fake tensors give, from the tensors its caches hold after
+each step, the bytes a frame adds (the trunk's and the camera head's), and from
+:class:`~avggt.bench.PeakMemory` the bytes a step holds beyond them (one frame's
+activations and heads, and the copies of a layer's cache while it attends), which grow
+with the cache for upstream's copies. Each step's outputs go to host memory, as
+:func:`avggt.stream` users move them. The frames that fit a card are those whose weights,
+cache and largest step fit beside the CUDA context.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+from torch._subclasses.fake_tensor import FakeTensorMode
+
+from ..adapters import registry
+from ..bench import PeakMemory
+from ..causal import cache_bytes
+from ..patch import patch_model, unpatch_model
+from .autocast import autocast_rules
+from .fake import PositionBound, planned_model
+from .targets import CUDA_OVERHEAD_GB, parse_size
+
+STEPS = 4  # frame 0 (kept whole by default), then frames whose cache grows alike
+CARDS_GB = (24.0, 80.0)
+
+
+@dataclass(frozen=True)
+class StreamCost:
+    """Per stream of one setting: the weights' bytes; the trunk's and the camera head's cache
+    bytes a frame adds (past frame 0); and the most bytes alive during a step (the cache,
+    one frame's activations and heads, a layer's cache while it is copied), at the step of
+    frame ``STEPS - 3`` and added per frame."""
+
+    weights: int
+    trunk_per_frame: float
+    camera_per_frame: float
+    peak: int
+    peak_frames: int
+    peak_per_frame: float
+
+    def frames_that_fit(self, memory_gb: float) -> int:
+        """The most frames whose step fits ``memory_gb`` beside the weights and the CUDA context."""
+        free = memory_gb * 1e9 - CUDA_OVERHEAD_GB * 1e9 - self.weights - self.peak
+        return max(0, self.peak_frames + int(free // self.peak_per_frame)) if free >= 0 else 0
+
+
+def stream_cost(model: nn.Module, fake: FakeTensorMode, width: int, height: int, dtype: str = "bf16", device: str = "cuda") -> StreamCost:
+    """:class:`StreamCost` of ``model`` (built under ``fake``, patched or not) from :data:`STEPS`
+    cached steps on fake ``width x height`` frames, under ``device``'s autocast rules. Each
+    step's outputs are dropped (a stream moves them to host memory)."""
+    adapter = registry.detect(model)
+    fam = registry.family(adapter.family_of())
+    trunk: list[Any] = [None] * len(adapter.global_blocks())
+    camera: list[Any] = [None] * model.camera_head.trunk_depth
+    sizes, peaks = [], []
+    with fake, warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*CUDA is not available.*")
+        warnings.filterwarnings("ignore", message=".*torch.cuda.amp.autocast.*deprecated.*", category=FutureWarning)
+        with torch.no_grad(), PositionBound(max(width, height)), autocast_rules(device, dtype), PeakMemory() as meter:
+            for _ in range(STEPS):
+                with meter.excluding():
+                    images = torch.empty(1, 1, 3, height, width)
+                meter.peak = meter.current
+                out, trunk, camera = fam.stream_step(model, images, trunk, camera)
+                del out
+                peaks.append(meter.peak)
+                sizes.append((cache_bytes(trunk), cache_bytes(camera)))
+    grow = STEPS - 2  # the frames after frame 1, which every later frame is like
+    return StreamCost(
+        weights=sum(p.numel() * p.element_size() for p in model.parameters()),
+        trunk_per_frame=(sizes[-1][0] - sizes[1][0]) / grow,
+        camera_per_frame=(sizes[-1][1] - sizes[1][1]) / grow,
+        peak=peaks[1], peak_frames=2, peak_per_frame=(peaks[-1] - peaks[1]) / grow,
+    )
+
+
+def plan_stream(family: str = "streamvggt", sigmas: list[int] | tuple[int, ...] = (4, 9), size: str | tuple[int, int] = "518x392",
+                dtype: str = "bf16", memories_gb: tuple[float, ...] = CARDS_GB) -> tuple[list[dict[str, Any]], str]:
+    """One row for upstream's stream and one per sigma (the family preset's converted layers):
+    the cache a frame adds and the frames that fit each card of ``memories_gb``; and a
+    sentence saying which model was planned."""
+    fam = registry.family(family)
+    if fam.stream_step is None:
+        raise ValueError(f"a stream plan is of a causal model (StreamVGGT); {family} sees every frame at once")
+    width, height = parse_size(size, fam.patch)
+    fake = FakeTensorMode(allow_non_fake_inputs=True)
+    model, what = planned_model(family, fake)
+    rows = []
+    for sigma in [None, *sigmas]:
+        if sigma is None:
+            unpatch_model(model)
+        else:
+            patch_model(model, sigma=sigma)
+        cost = stream_cost(model, fake, width, height, dtype)
+        row = {"method": "upstream" if sigma is None else f"AVGGT({sigma})",
+               "cache MB/frame": (cost.trunk_per_frame + cost.camera_per_frame) / 1e6,
+               "trunk cache MB/frame": cost.trunk_per_frame / 1e6,
+               "weights GB": cost.weights / 1e9,
+               "GB at 1,000 frames": (cost.weights + cost.peak + (1000 - cost.peak_frames) * cost.peak_per_frame) / 1e9 + CUDA_OVERHEAD_GB}
+        row.update({f"frames on {m:g} GB": cost.frames_that_fit(m) for m in memories_gb})
+        rows.append(row)
+    unpatch_model(model)
+    return rows, what
