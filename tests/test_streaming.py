@@ -441,3 +441,21 @@ def test_the_planned_stream_at_518x392_fits_ten_times_the_frames():
     assert upstream["trunk cache MB/frame"] == pytest.approx(24 * 2 * 1041 * 1024 * 2 / 1e6)
     assert avggt9["trunk cache MB/frame"] == pytest.approx(15 * 2 * (5 + 13 * 10) * 1024 * 2 / 1e6)
     assert avggt9["frames on 24 GB"] >= 10 * upstream["frames on 24 GB"] > 0
+
+
+@pytest.mark.slow
+def test_streaming_benchmark(tmp_path):
+    import csv
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, str(root / "benchmarks" / "streaming.py"), "--frames", "6", "--at", "2", "6", "--window", "1",
+                           "--size", "28", "--out", str(tmp_path)], capture_output=True, text=True, cwd=root)
+    assert done.returncode == 0, done.stderr
+    rows = list(csv.DictReader(open(tmp_path / "streaming.csv")))
+    assert [r["frame"] for r in rows] == ["1", "2", "3", "4", "5", "6"]
+    upstream, patched = [float(r["upstream cache MB"]) for r in rows], [float(r["AVGGT cache MB"]) for r in rows]
+    assert upstream == sorted(upstream) and patched[-1] < upstream[-1]
+    assert "step time at frame 6 over frame 2" in done.stdout and (tmp_path / "streaming.png").stat().st_size > 1000
