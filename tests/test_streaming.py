@@ -98,6 +98,7 @@ SETTINGS = [
     dict(sigma=4, mean_weight="count"),
     dict(sigma=4, keep_first_frame=False),
     dict(sigma=4, t_early=2, t_end=20),
+    dict(sigma=4, backend="reference"),
 ]
 
 
@@ -459,3 +460,25 @@ def test_streaming_benchmark(tmp_path):
     upstream, patched = [float(r["upstream cache MB"]) for r in rows], [float(r["AVGGT cache MB"]) for r in rows]
     assert upstream == sorted(upstream) and patched[-1] < upstream[-1]
     assert "step time at frame 6 over frame 2" in done.stdout and (tmp_path / "streaming.png").stat().st_size > 1000
+
+
+def test_the_random_rule_streams_as_it_runs_whole():
+    """``selection="random"`` draws each frame's kept patches by its index in the stream, so
+    both paths keep the same ones; and they are not the grid's."""
+    agg = _model("streamvggt_aggregator")
+    images = random_images(1, 4, 56, 84, dtype=torch.float64)
+    with torch.no_grad():
+        avggt.patch_model(agg, config=avggt.AVGGTConfig(sigma=4, selection="random", selection_seed=3))
+        whole, (streamed, _) = torch.stack(agg(images)[0]), _stream(agg, images)
+        avggt.patch_model(agg, sigma=4)
+        grid = torch.stack(agg(images)[0])
+    assert rel(streamed, whole) < 1e-10 and rel(grid, whole) > 1e-6
+
+
+def test_frame_parallel_is_refused_by_name(tmp_path):
+    torch.distributed.init_process_group("gloo", init_method=f"file://{tmp_path}/init", rank=0, world_size=1)
+    try:
+        with pytest.raises(ValueError, match="streamvggt models cannot run frame-parallel: its global layers are causal"):
+            avggt.distributed.run(_model("streamvggt_aggregator"), random_images(1, 2, 28, 42, dtype=torch.float64))
+    finally:
+        torch.distributed.destroy_process_group()
