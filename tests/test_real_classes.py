@@ -159,3 +159,38 @@ def test_da3s_dpt_head_takes_chunk_frames_frames_at_a_time():
             avggt.patch_model(model, memory=memory, chunk_frames=2)
             model(images)
             assert rows == want, memory
+
+
+def real_streamvggt_aggregator(seed=0):
+    """StreamVGGT's ``Aggregator`` (wzzheng/StreamVGGT has no package on the index: this runs
+    where its ``src/`` is on ``PYTHONPATH``), narrow, with a conv patch embedding, random weights."""
+    module = pytest.importorskip("streamvggt.models.aggregator", reason="StreamVGGT's src/ is not on PYTHONPATH (no package on the index)")
+    torch.manual_seed(seed)
+    return make_sensitive(module.Aggregator(embed_dim=64, num_heads=4, patch_embed="conv")).eval().requires_grad_(False).double()
+
+
+def test_real_streamvggt_computes_the_causal_rule_in_both_paths():
+    """On upstream's class, float64: the whole sequence against the dense causal oracle, a frame
+    a call (avggt's loop, a batch of two) against the whole sequence, and ``sigma=1, t_early=0``
+    equal to upstream in both paths."""
+    agg = real_streamvggt_aggregator()
+    images = avggt.testing.random_images(2, 4, 28, 42, dtype=torch.float64)
+
+    def stream(batch):
+        past, outs = [None] * 24, []
+        for t in range(images.shape[1]):
+            tokens, _, past = agg(images[batch, t : t + 1], past_key_values=past, use_cache=True, past_frame_idx=t)
+            outs.append(torch.stack(tokens))
+        return torch.cat(outs, dim=2)
+
+    with torch.no_grad():
+        want_whole, want_stream = torch.stack(agg(images)[0]), stream(slice(0, 1))  # upstream's cached path takes one scene
+        avggt.patch_model(agg, sigma=1, t_early=0)
+        assert torch.equal(torch.stack(agg(images)[0]), want_whole) and torch.equal(stream(slice(0, 1)), want_stream)
+        avggt.patch_model(agg, sigma=4, t_early=9)
+        whole, streamed = torch.stack(agg(images)[0]), stream(slice(None))
+        avggt.unpatch_model(agg)
+        keep = kept_mask_loop(4, (2, 3), 5, (2, 2), (0,))
+        with reference_model(agg, schedule(24, 9), 4, (2, 3), 5, keep, causal=True):
+            want = torch.stack(agg(images)[0])
+    assert rel(whole, want) < 1e-10 and rel(streamed, whole) < 1e-10 and rel(whole, want_whole) > 1e-4
