@@ -25,8 +25,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from .layers import RopeAttention, RopeBlock, special_positions
+from .vggt import VGGT, _per_frame
 from .vggt import Aggregator as VGGTAggregator
-from .vggt import DenseHead, _per_frame
 
 
 def block_causal_mask(frames: int, tokens_per_frame: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
@@ -154,21 +154,13 @@ class StreamOutput:
     views: Any
 
 
-class StreamVGGT(nn.Module):
-    """``aggregator`` plus camera, depth and point heads, with upstream's two entry points:
-    ``forward(views)`` (a list of ``{"img": [B, 3, H, W]}``, the whole sequence, causal) and
-    ``inference(frames)`` (one frame a call, with the caches)."""
+class StreamVGGT(VGGT):
+    """VGGT's stand-in with the causal aggregator and camera head, and upstream's two entry
+    points: ``forward(views)`` (a list of ``{"img": [B, 3, H, W]}``, the whole sequence,
+    causal) and ``inference(frames)`` (one frame a call, with the caches)."""
 
-    def __init__(self, patch_size: int = 14, embed_dim: int = 32, head_features: int = 8,
-                 head_channels: tuple[int, ...] = (4, 8, 8, 8), head_hidden: int = 4, camera_depth: int = 1,
-                 camera_heads: int = 2, **aggregator_kwargs) -> None:
-        super().__init__()
-        self.aggregator = Aggregator(patch_size=patch_size, embed_dim=embed_dim, **aggregator_kwargs)
-        self.camera_head = CameraHead(2 * embed_dim, camera_heads, camera_depth)
-        dense = dict(patch_size=patch_size, features=head_features, out_channels=tuple(head_channels), hidden=head_hidden)
-        self.point_head = DenseHead(2 * embed_dim, 4, activation="linear", **dense)
-        self.depth_head = DenseHead(2 * embed_dim, 2, activation="exp", **dense)
-        self.track_head = None
+    aggregator_class = Aggregator
+    camera_class = CameraHead
 
     def _heads(self, tokens, images, start, camera=None):
         with torch.amp.autocast("cuda", enabled=False):

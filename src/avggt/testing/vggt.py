@@ -234,12 +234,15 @@ class VGGT(nn.Module):
     head's trunk (released: 256, (256, 512, 1024, 1024), 4, 16; the DPT's last hidden width
     is 32 there, ``head_hidden``)."""
 
+    aggregator_class = Aggregator
+    camera_class = CameraHead
+
     def __init__(self, patch_size: int = 14, embed_dim: int = 32, head_features: int = 8,
                  head_channels: tuple[int, ...] = (4, 8, 8, 8), head_hidden: int = 4, camera_depth: int = 1,
                  camera_heads: int = 2, **aggregator_kwargs) -> None:
         super().__init__()
-        self.aggregator = Aggregator(patch_size=patch_size, embed_dim=embed_dim, **aggregator_kwargs)
-        self.camera_head = CameraHead(2 * embed_dim, camera_heads, camera_depth)
+        self.aggregator = self.aggregator_class(patch_size=patch_size, embed_dim=embed_dim, **aggregator_kwargs)
+        self.camera_head = self.camera_class(2 * embed_dim, camera_heads, camera_depth)
         dense = dict(patch_size=patch_size, features=head_features, out_channels=tuple(head_channels), hidden=head_hidden)
         self.point_head = DenseHead(2 * embed_dim, 4, activation="linear", **dense)
         self.depth_head = DenseHead(2 * embed_dim, 2, activation="exp", **dense)

@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Any, Callable
 
 import torch
-from torch import nn
 
 from ...config import AVGGTConfig
 from ...memory.pieces import heads_outside, reads_layers
