@@ -278,7 +278,7 @@ def test_a_mask_that_is_not_upstreams_block_causal_one_is_refused(mask):
 
 @pytest.mark.parametrize("setting, match", [
     (dict(early="mean"), "early='mean'"),
-    (dict(memory="heads"), "memory='heads' is not supported"),
+    (dict(memory="chunked"), "memory='chunked' is not supported"),
 ])
 def test_what_has_no_causal_meaning_is_refused_at_patch_time(setting, match):
     model = _model()
@@ -482,3 +482,20 @@ def test_frame_parallel_is_refused_by_name(tmp_path):
             avggt.distributed.run(_model("streamvggt_aggregator"), random_images(1, 2, 28, 42, dtype=torch.float64))
     finally:
         torch.distributed.destroy_process_group()
+
+
+@pytest.mark.parametrize("path", ["whole", "stream"])
+def test_heads_keeps_only_what_the_heads_read_and_changes_nothing_else(path):
+    model = _model()
+    images = random_images(1, 3, 28, 42, dtype=torch.float64)
+    run = (lambda: model(_views(images)).ress) if path == "whole" else (lambda: model.inference(_views(images)).ress)
+    kept = []
+    model.depth_head.register_forward_pre_hook(lambda m, args, kwargs: kept.append([i for i, t in enumerate(args[0]) if t is not None]),
+                                               with_kwargs=True)
+    with torch.no_grad():
+        avggt.patch_model(model, sigma=4)
+        want = run()
+        avggt.patch_model(model, sigma=4, memory="heads")
+        got = run()
+    assert kept[0] == list(range(24)) and kept[-1] == [4, 11, 17, 23]
+    assert all(torch.equal(a[n], b[n]) for a, b in zip(got, want) for n in b)

@@ -158,6 +158,14 @@ def stream_frames(past: Any, owner: StreamOwner, depth: int, device: torch.devic
     return counts.pop()
 
 
+def block_causal_mask(frames: int, tokens_per_frame: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """The additive block-causal mask ``[S*P, S*P]`` a causal model gives its global layers (as
+    StreamVGGT builds it): 0 where the key's frame is not later than the query's, the dtype's
+    lowest value where it is; what :func:`check_block_causal` accepts."""
+    frame = torch.arange(frames * tokens_per_frame, device=device) // tokens_per_frame
+    return (frame[:, None] < frame[None, :]).to(dtype) * torch.finfo(dtype).min
+
+
 def check_block_causal(mask: Any, layout: Layout, where: Callable[[], str]) -> None:
     """Raise unless ``mask`` is upstream's block-causal mask of ``layout``: additive, ``[N, N]``
     (leading sizes of 1 allowed), ``0`` where the key's frame is not later than the query's
@@ -267,4 +275,5 @@ def _causal_refusal(config: AVGGTConfig) -> str | None:
 # G2M stays listed but never runs: the refusal above turns early="mean" away first.
 CAUSAL_LAYERS = GlobalLayers(CausalFrameBlock, CausalSubsampledAttention, MeanAttention, refusal=_causal_refusal)
 
-__all__ = ["CAUSAL_LAYERS", "CacheSide", "LayerCache", "StreamOwner", "cache_bytes", "check_block_causal", "stream_frames"]
+__all__ = ["CAUSAL_LAYERS", "CacheSide", "LayerCache", "StreamOwner", "block_causal_mask", "cache_bytes", "check_block_causal",
+           "stream_frames"]

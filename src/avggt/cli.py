@@ -587,16 +587,16 @@ def _plan_stream(args: argparse.Namespace) -> int:
     from .bench import write_rows
     from .planning.stream import CARDS_GB, plan_stream
 
-    if args.memory not in (None, "all"):
-        _check_memory(FAMILIES[args.model], args.memory)
+    memory = args.memory or _default_memory(FAMILIES[args.model])
+    _check_memory(FAMILIES[args.model], memory)
     cards = tuple(sorted({*CARDS_GB, *([args.mem_gb] if args.mem_gb else [])}))
     size = args.size or "518x392"
     feedback = Feedback(args, 1, "avggt plan")
     feedback.step(f"stepping {args.model} on fake tensors: upstream's stream and {len(args.sigmas)} sigmas")
-    rows, what = plan_stream(args.model, args.sigmas, size, args.dtype, cards)
+    rows, what = plan_stream(args.model, args.sigmas, size, args.dtype, cards, memory)
     feedback.close()
     print(f"{args.model} streaming at {size}, {args.dtype} (weights fp32, autocast), a frame a step, each step's "
-          f"outputs moved to host memory; model: {what}")
+          f"outputs moved to host memory; upstream: the unpatched model, AVGGT: memory mode {memory}; model: {what}")
     print(table(rows))
     if args.out:
         print("wrote " + ", ".join(map(str, write_rows(rows, args.out))))

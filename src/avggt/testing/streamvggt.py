@@ -30,9 +30,10 @@ from .vggt import Aggregator as VGGTAggregator
 
 
 def block_causal_mask(frames: int, tokens_per_frame: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """``[S*P, S*P]``: 0 where the key's frame is not later than the query's, else the lowest value of ``dtype``."""
-    frame = torch.arange(frames * tokens_per_frame, device=device) // tokens_per_frame
-    return (frame[:, None] < frame[None, :]).to(dtype) * torch.finfo(dtype).min
+    """Upstream's ``attn_mask`` for ``S`` frames of ``P`` tokens: the frame ids of queries and keys compared."""
+    frame_ids = torch.arange(frames * tokens_per_frame, device=device) // tokens_per_frame
+    future_frame = frame_ids.unsqueeze(1) < frame_ids.unsqueeze(0)
+    return future_frame.to(dtype) * torch.finfo(dtype).min
 
 
 class Attention(RopeAttention):

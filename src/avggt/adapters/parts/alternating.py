@@ -1,13 +1,17 @@
 """The aggregator of VGGT and StreamVGGT: ``frame_blocks`` and ``global_blocks`` alternating
 in ``aa_order``, attentions that project ``q, k, v`` in one ``qkv`` layer, norm q and k, and
-rotate them with the aggregator's RoPE."""
+rotate them with the aggregator's RoPE; and the heads both put on it (DPT heads that read
+some of its outputs, a camera head that reads the last)."""
 
 from __future__ import annotations
 
 import torch
 from torch import nn
 
+from ...memory.pieces import heads_outside, reads_layers
 from .aggregator import AggregatorAdapter
+
+DPT_LAYERS = (4, 11, 17, 23)
 
 
 class AlternatingAggregator(AggregatorAdapter):
@@ -36,3 +40,10 @@ class AlternatingAggregator(AggregatorAdapter):
         if attn.rope is not None:
             q, k = attn.rope(q, pos), attn.rope(k, pos)
         return q, k, v
+
+    def head_layers(self) -> set[int]:
+        """Aggregator outputs the heads read: each DPT head's ``intermediate_layer_idx``
+        (upstream's default 4, 11, 17, 23 when no head says) and the last (camera head)."""
+        entry = self.entry()
+        read = [set(m.intermediate_layer_idx) for m in heads_outside(self.model, entry, reads_layers)]
+        return (set().union(*read) if read else set(DPT_LAYERS)) | {len(entry.global_blocks) - 1}

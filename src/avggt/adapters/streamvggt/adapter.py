@@ -9,7 +9,7 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from ...causal import CAUSAL_LAYERS, StreamOwner, stream_frames
+from ...causal import CAUSAL_LAYERS, StreamOwner, block_causal_mask, stream_frames
 from ...config import AVGGTConfig
 from ...layers import _STATE
 from ...memory.devices import model_device
@@ -76,28 +76,31 @@ class StreamVGGTAdapter(AlternatingAggregator):
         return Layout(layout.batch, 1, layout.grid, layout.specials, frame_offset=frames), device
 
     def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig, memory: str) -> Any:
-        """A cached step: upstream's entry builds the frame's tokens and positions (its special
-        tokens made the later frames' by the first block, :class:`FirstFrameTrunkStart`), then
-        the block loop runs here, each global block given its cache entry and returning the
-        next; the list is updated in place and returned, as upstream's loop does."""
+        """A cached step, or the whole sequence under ``"heads"``: upstream's entry builds the
+        tokens and positions (on a cached step, its special tokens made the later frames' by
+        the first block, :class:`FirstFrameTrunkStart`), then the block loop runs here. Each
+        global block gets upstream's block-causal mask (built once, not once a layer) or its
+        cache entry, whose successor is written into the list, as upstream's loop does.
+        Under ``"heads"`` only the outputs the heads read are kept (``None`` elsewhere)."""
         call = self._entry_args(args, kwargs)
-        if not call["use_cache"]:
-            return method(*args, **kwargs)
-        images, past = call["images"], call["past_key_values"]
+        images, past, cached = call["images"], call["past_key_values"], call["use_cache"]
         agg = self.entry()
         tokens, pos = trunk_inputs(method, (images,), {}, self.first_block())
-        B = images.shape[0]
+        B, S = images.shape[:2]
         P, C = tokens.shape[-2:]
-        blocks = {"frame": agg.frame_blocks, "global": agg.global_blocks}
-        outputs = []
+        keep = self.head_layers() if memory == "heads" else range(len(agg.global_blocks))
+        step = dict(use_cache=True) if cached else dict(attn_mask=block_causal_mask(S, P, tokens.dtype, tokens.device))
+        outputs: list[torch.Tensor | None] = []
         for g in range(len(agg.global_blocks)):
             out = {}
             for kind in agg.aa_order:
                 if kind == "frame":
-                    tokens = blocks[kind][g](tokens.reshape(B, P, C), pos=pos.reshape(B, P, 2))
+                    tokens = agg.frame_blocks[g](tokens.reshape(B * S, P, C), pos=pos.reshape(B * S, P, 2))
+                elif cached:
+                    tokens, past[g] = agg.global_blocks[g](tokens.reshape(B, P, C), pos=pos.reshape(B, P, 2), past_key_values=past[g], **step)
                 else:
-                    tokens, past[g] = blocks[kind][g](tokens.reshape(B, P, C), pos=pos.reshape(B, P, 2),
-                                                      past_key_values=past[g], use_cache=True)
-                out[kind] = tokens.reshape(B, 1, P, C)
-            outputs.append(torch.cat([out["frame"], out["global"]], dim=-1))
-        return outputs, agg.patch_start_idx, past
+                    tokens = agg.global_blocks[g](tokens.reshape(B, S * P, C), pos=pos.reshape(B, S * P, 2), **step)
+                out[kind] = tokens.reshape(B, S, P, C)
+            outputs.append(torch.cat([out["frame"], out["global"]], dim=-1) if g in keep else None)
+        return (outputs, agg.patch_start_idx, past) if cached else (outputs, agg.patch_start_idx)
+

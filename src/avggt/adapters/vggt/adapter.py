@@ -7,7 +7,6 @@ from typing import Any, Callable
 import torch
 
 from ...config import AVGGTConfig
-from ...memory.pieces import heads_outside, reads_layers
 from ...memory.storage import store_for
 from ...modes import CHUNKED_MODES
 from ...trunk import TrunkRun, trunk_inputs
@@ -16,9 +15,6 @@ from ..parts.alternating import AlternatingAggregator
 from ..parts.cross_frame import GatheredSpecialsHead
 from ..parts.first_frame import FirstFrameTrunkStart
 from ..parts.rope import VGGT_ROPE, LayoutSizedRope
-
-DPT_LAYERS = (4, 11, 17, 23)
-
 
 class VGGTAdapter(AlternatingAggregator):
     family = "vggt"
@@ -35,13 +31,6 @@ class VGGTAdapter(AlternatingAggregator):
         LayoutSizedRope(VGGT_ROPE, lambda a: getattr(a.entry(), "rope", None)),
         Swap(GatheredSpecialsHead, lambda a: [getattr(a.model, "camera_head", None)]),  # the camera head reads every frame
     )
-
-    def head_layers(self) -> set[int]:
-        """Aggregator outputs the heads read: each DPT head's ``intermediate_layer_idx``
-        (upstream's default 4, 11, 17, 23 when no head says) and the last (camera head)."""
-        entry = self.entry()
-        read = [set(m.intermediate_layer_idx) for m in heads_outside(self.model, entry, reads_layers)]
-        return (set().union(*read) if read else set(DPT_LAYERS)) | {len(entry.global_blocks) - 1}
 
     def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig, memory: str) -> Any:
         """Upstream's aggregator, keeping only the outputs in :meth:`head_layers` (``None``
