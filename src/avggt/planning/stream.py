@@ -82,7 +82,7 @@ def stream_cost(model: nn.Module, fake: FakeTensorMode, width: int, height: int,
     )
 
 
-def plan_stream(family: str = "streamvggt", sigmas: list[int] | tuple[int, ...] = (4, 9), size: str | tuple[int, int] = "518x392",
+def plan_stream(family: str, sigmas: list[int] | tuple[int, ...] = (4, 9), size: str | tuple[int, int] = "518x392",
                 dtype: str = "bf16", memories_gb: tuple[float, ...] = CARDS_GB, memory: str = "heads") -> tuple[list[dict[str, Any]], str]:
     """One row for upstream's stream (the unpatched model) and one per sigma (the family
     preset's converted layers, in the memory mode ``memory``): the cache a frame adds and the
