@@ -189,6 +189,13 @@ def test_real_streamvggt_computes_the_causal_rule_in_both_paths():
         assert torch.equal(torch.stack(agg(images)[0]), want_whole) and torch.equal(stream(slice(0, 1)), want_stream)
         avggt.patch_model(agg, sigma=4, t_early=9)
         whole, streamed = torch.stack(agg(images)[0]), stream(slice(None))
+        avggt.patch_model(agg, sigma=4, t_early=9, memory="heads")  # avggt's block loop in both paths, the heads' outputs kept
+        kept = [i for i, t in enumerate(agg(images)[0]) if t is not None]
+        assert kept == [4, 11, 17, 23] and torch.equal(torch.stack([agg(images)[0][i] for i in kept]), whole[kept])
+        past = [None] * 24
+        for t in range(images.shape[1]):
+            tokens, _, past = agg(images[:, t : t + 1], past_key_values=past, use_cache=True, past_frame_idx=t)
+            assert torch.equal(torch.stack([tokens[i] for i in kept]), streamed[kept][:, :, t : t + 1])
         avggt.unpatch_model(agg)
         keep = kept_mask_loop(4, (2, 3), 5, (2, 2), (0,))
         with reference_model(agg, schedule(24, 9), 4, (2, 3), 5, keep, causal=True):

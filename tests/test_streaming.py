@@ -279,10 +279,13 @@ def test_a_mask_that_is_not_upstreams_block_causal_one_is_refused(mask):
 @pytest.mark.parametrize("setting, match", [
     (dict(early="mean"), "early='mean'"),
     (dict(memory="chunked"), "memory='chunked' is not supported"),
+    (dict(selection="norm_high"), "chooses the kept keys from the tokens of every frame at once"),
+    (dict(aa_block_size=2), "aa_block_size=2"),
 ])
 def test_what_has_no_causal_meaning_is_refused_at_patch_time(setting, match):
-    model = _model()
-    with pytest.raises(ValueError, match=match):
+    built = {k: setting.pop(k) for k in ("aa_block_size",) if k in setting}
+    model = _model(**built)
+    with pytest.raises((ValueError, TypeError), match=match):
         avggt.patch_model(model, sigma=4, **setting)
     assert not avggt.is_patched(model)
 
@@ -428,7 +431,7 @@ def test_a_planned_stream_holds_what_a_real_one_does():
         P, kept = 5 + 4 * 6, 5 + 2 * 2
         layers = 24 if sigma is None else 24 - 9
         assert cost.trunk_per_frame == layers * 2 * (P if sigma is None else kept) * 32 * 4
-        assert cost.peak_per_frame > 0 and cost.frames_that_fit(1e-3) == 0
+        assert cost.peak_per_frame > 0 and cost.frames_that_fit(24) > cost.frames_that_fit(12) > 0
 
 
 @pytest.mark.slow
@@ -499,3 +502,35 @@ def test_heads_keeps_only_what_the_heads_read_and_changes_nothing_else(path):
         got = run()
     assert kept[0] == list(range(24)) and kept[-1] == [4, 11, 17, 23]
     assert all(torch.equal(a[n], b[n]) for a, b in zip(got, want) for n in b)
+
+
+def test_a_step_in_another_dtype_or_without_use_cache_is_refused_before_any_layer():
+    agg, images, past = _stream_setup()
+    kept = list(past)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16), pytest.raises(ValueError, match="holds torch.float64 keys"):
+        agg(images[:, 2:3], past_key_values=past, use_cache=True)
+    with torch.no_grad(), pytest.raises(ValueError, match="without use_cache=True"):
+        agg(images[:, 2:3], past_key_values=past)
+    with torch.no_grad(), pytest.raises(ValueError, match="must be a list"):
+        agg(images[:, 2:3], past_key_values=tuple(past), use_cache=True)
+    assert all(a is b for a, b in zip(past, kept))
+    with torch.no_grad():
+        _, _, past = agg(images[:, 2:3], past_key_values=past, use_cache=True)
+    assert past[0].frames == 3
+
+
+def test_a_session_step_holds_the_cache_once():
+    """The session updates its caches in place, a layer at a time: by the time the heads run,
+    no layer's earlier cache is still held beside its new one."""
+    import weakref
+
+    model = _model()
+    session = avggt.stream(model, sigma=9)
+    frames = random_images(1, 6, 56, 84, dtype=torch.float64)
+    for t in range(5):
+        session.step(frames[0, t])
+    earlier = [weakref.ref(e.keys.keys) for e in session._trunk if e.keys is not None]
+    alive = []
+    model.camera_head.register_forward_pre_hook(lambda *_: alive.append(sum(r() is not None for r in earlier)))
+    session.step(frames[0, 5])
+    assert len(earlier) == 15 and alive == [0]

@@ -130,14 +130,15 @@ def cache_bytes(cache: Any) -> int:
     return sum(seen.values())
 
 
-def stream_frames(past: Any, owner: StreamOwner, depth: int, device: torch.device) -> int:
+def stream_frames(past: Any, owner: StreamOwner, depth: int, device: torch.device, dtype: torch.dtype) -> int:
     """The number of frames a stream's cache ``past_key_values`` (one entry a global layer)
-    holds, checked against the call that reads it (``owner``): ``0`` for upstream's fresh
-    ``[None] * depth``; a clear error for anything else."""
-    if not isinstance(past, (list, tuple)) or len(past) != depth:
+    holds, checked against the call that reads it (``owner``, computing in ``dtype`` on
+    ``device``): ``0`` for upstream's fresh ``[None] * depth``; a clear error for anything
+    else, before any layer runs (so the cache is left as it was)."""
+    if not isinstance(past, list) or len(past) != depth:
         got = f"a {type(past).__name__} of {len(past)}" if isinstance(past, (list, tuple)) else type(past).__name__
         raise ValueError(f"past_key_values must be a list of one entry a global layer ({depth}), as [None] * {depth} "
-                         f"starts a stream; got {got}")
+                         f"starts a stream (each step writes its layers' entries into it); got {got}")
     if all(entry is None for entry in past):
         return 0
     for g, entry in enumerate(past):
@@ -151,6 +152,9 @@ def stream_frames(past: Any, owner: StreamOwner, depth: int, device: torch.devic
         held = entry.tensors()
         if held and held[0].device != device:
             raise ValueError(f"past_key_values[{g}] is on {held[0].device} but the model runs on {device}")
+        if held and held[0].dtype != dtype:
+            raise ValueError(f"past_key_values[{g}] holds {held[0].dtype} keys but this step computes in {dtype}: keep one "
+                             "autocast setting (and model dtype) for a whole stream, or start it again")
     counts = {entry.frames for entry in past}
     if len(counts) != 1:
         raise ValueError(f"past_key_values holds different numbers of frames per layer ({sorted(counts)}): "
@@ -166,6 +170,19 @@ def block_causal_mask(frames: int, tokens_per_frame: int, dtype: torch.dtype, de
     return (frame[:, None] < frame[None, :]).to(dtype) * torch.finfo(dtype).min
 
 
+@dataclass(frozen=True)
+class BlockCausal:
+    """The block-causal mask of ``frames`` frames of ``tokens_per_frame`` tokens, named rather
+    than built: what avggt's own block loop hands the causal layers (which compute the rule
+    without a mask), instead of a dense ``[S*P, S*P]`` tensor."""
+
+    frames: int
+    tokens_per_frame: int
+
+    def dense(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+        return block_causal_mask(self.frames, self.tokens_per_frame, dtype, device)
+
+
 def check_block_causal(mask: Any, layout: Layout, where: Callable[[], str]) -> None:
     """Raise unless ``mask`` is upstream's block-causal mask of ``layout``: additive, ``[N, N]``
     (leading sizes of 1 allowed), ``0`` where the key's frame is not later than the query's
@@ -178,6 +195,10 @@ def check_block_causal(mask: Any, layout: Layout, where: Callable[[], str]) -> N
             "refusing rather than guessing which"
         )
     n, S, P = layout.num_tokens, layout.frames, layout.tokens_per_frame
+    if isinstance(mask, BlockCausal):
+        if (mask.frames, mask.tokens_per_frame) != (S, P) or layout.extra:
+            raise ValueError(f"avggt: {where()} received {mask}, but this call's layout is {layout.describe()}")
+        return
     what = f"attn_mask of shape {tuple(mask.shape)}, {mask.dtype}" if torch.is_tensor(mask) else f"attn_mask={type(mask).__name__}"
     if not (torch.is_tensor(mask) and mask.is_floating_point() and mask.shape[-2:] == (n, n)
             and all(d == 1 for d in mask.shape[:-2]) and layout.extra == 0):
@@ -241,8 +262,10 @@ class CausalSubsampledAttention(SubsampledAttention):
     def forward(self, x, *args, **kwargs):
         call, pos = self._avggt_begin(x, args, kwargs)
         bound, where = _stream_args(self, call, "attention", self._avggt_label, args, kwargs)
-        if not bound.get("use_cache") and call.selection.num_dropped == 0:
-            return self._avggt_parent.forward(self, x, *args, **kwargs)  # nothing dropped: upstream's masked attention, which the rule equals
+        if not bound.get("use_cache") and call.selection.num_dropped == 0:  # nothing dropped: upstream's masked attention, which the rule equals
+            mask = bound.get("attn_mask")
+            mask = mask.dense(x.dtype, x.device) if isinstance(mask, BlockCausal) else mask
+            return self._avggt_parent.forward(self, x, pos=pos, attn_mask=mask)
         entry = _past(self, call, bound, where) if bound.get("use_cache") else None
         past = None if entry is None else entry.keys
         cfg, layout = call.state.config, call.layout
@@ -275,5 +298,5 @@ def _causal_refusal(config: AVGGTConfig) -> str | None:
 # G2M stays listed but never runs: the refusal above turns early="mean" away first.
 CAUSAL_LAYERS = GlobalLayers(CausalFrameBlock, CausalSubsampledAttention, MeanAttention, refusal=_causal_refusal)
 
-__all__ = ["CAUSAL_LAYERS", "CacheSide", "LayerCache", "StreamOwner", "block_causal_mask", "cache_bytes", "check_block_causal",
+__all__ = ["CAUSAL_LAYERS", "BlockCausal", "CacheSide", "LayerCache", "StreamOwner", "block_causal_mask", "cache_bytes", "check_block_causal",
            "stream_frames"]

@@ -519,7 +519,7 @@ def _stream_model(args: argparse.Namespace, fam: Family, config: AVGGTConfig | N
     feedback = Feedback(args, 3, "avggt run --stream")
     model, what, load_seconds = _load_model(args, fam, feedback)
     session = stream(model, args.sigma, config=config, t_early=args.t_early, dtype=args.dtype,
-                     **({"memory": args.memory} if args.memory else {}))
+                     memory=args.memory or (None if config is not None else _default_memory(fam)))
     feedback.step("streaming the frames")
     steps: list[dict[str, torch.Tensor]] = []
     images, names = [], []
@@ -583,7 +583,8 @@ def _plan(args: argparse.Namespace) -> int:
 
 def _plan_stream(args: argparse.Namespace) -> int:
     """``avggt plan`` of a causal model: the cache a frame adds, and the frames a 24 and an 80 GB
-    card (and ``--mem-gb``) hold, upstream's stream against AVGGT's at each of ``--sigmas``."""
+    card (and ``--mem-gb``) hold, upstream's stream against AVGGT's at each of ``--sigmas``
+    (``--frames``, ``--tflops`` and ``--efficiency``, of a whole-sequence plan, do not apply)."""
     from .bench import write_rows
     from .planning.stream import CARDS_GB, plan_stream
 
@@ -593,7 +594,8 @@ def _plan_stream(args: argparse.Namespace) -> int:
     size = args.size or "518x392"
     feedback = Feedback(args, 1, "avggt plan")
     feedback.step(f"stepping {args.model} on fake tensors: upstream's stream and {len(args.sigmas)} sigmas")
-    rows, what = plan_stream(args.model, args.sigmas, size, args.dtype, cards, memory)
+    _check_t_early(args.t_early)
+    rows, what = plan_stream(args.model, args.sigmas, size, args.dtype, cards, memory, args.t_early)
     feedback.close()
     print(f"{args.model} streaming at {size}, {args.dtype} (weights fp32, autocast), a frame a step, each step's "
           f"outputs moved to host memory; upstream: the unpatched model, AVGGT: memory mode {memory}; model: {what}")
@@ -701,7 +703,7 @@ def parser() -> argparse.ArgumentParser:
                      help="also write a COLMAP model: OUT_DIR/sparse/0 and OUT_DIR/images (needs avggt[colmap])")
     run.add_argument("--preview", default=None, metavar="PNG", help="also draw the points and camera path (needs avggt[plot])")
     run.add_argument("--stream", action="store_true",
-                     help="a causal model (streamvggt) a frame at a time with AVGGT's small cache; frames decoded one by one")
+                     help="a causal model a frame at a time with AVGGT's small cache; frames decoded one by one")
     run.set_defaults(func=_run)
 
     ev = _sub(sub, "eval", "paper-style metrics of the original model and AVGGT configs on a dataset folder")

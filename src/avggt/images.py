@@ -88,8 +88,10 @@ def iter_inputs(
             name = f"{files[0].stem}_{i * every:06d}.png"
             yield images_to_tensor([image], [name], width, patch)[0], name
         return
-    for i in sample_frames(len(files), every, max_frames):
-        yield load_images([files[i]], width, patch)[0], files[i].name
+    chosen = [files[i] for i in sample_frames(len(files), every, max_frames)]
+    check_one_size(chosen)  # before the first frame is given, not at the first odd one
+    for f in chosen:
+        yield load_images([f], width, patch)[0], f.name
 
 
 def load_inputs(
@@ -124,6 +126,23 @@ def load_images(files: list[Path], width: int = 518, patch: int = 14) -> torch.T
         except Exception as err:  # noqa: BLE001 - PIL raises many kinds
             raise ValueError(f"cannot read image {f}: {err}") from None
     return images_to_tensor(opened, [Path(f).name for f in files], width, patch)
+
+
+def check_one_size(files: list[Path]) -> None:
+    """Raise, naming each file's size, unless the image ``files`` share one size (read from their headers)."""
+    from PIL import Image
+
+    sizes = {}
+    for f in files:
+        try:
+            with Image.open(f) as im:
+                sizes[Path(f).name] = im.size
+        except Exception as err:  # noqa: BLE001 - PIL raises many kinds
+            raise ValueError(f"cannot read image {f}: {err}") from None
+    if len(set(sizes.values())) > 1:
+        listing = ", ".join(f"{n} {w}x{h}" for n, (w, h) in sizes.items())
+        raise ValueError(f"images must all have one size; got {len(set(sizes.values()))} sizes: {listing}. Resize them to one "
+                         "size first, or give only the images of one size")
 
 
 def check_width(width: int, patch: int = 14) -> None:

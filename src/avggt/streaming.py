@@ -21,13 +21,15 @@ from .causal import cache_bytes
 from .config import AVGGTConfig, Sigma
 from .inference import DTYPES
 from .memory.devices import model_device
-from .patch import is_patched, patch_model, patched_adapter, patched_model
+from .patch import is_patched, patch_model, patched_adapter
 
 
 class StreamSession:
     """One stream of frames through a patched causal model: its trunk's cache (one entry a
-    global layer) and its camera head's. A step that fails (a frame of another size, say)
-    leaves both as they were, so the session goes on with the next good frame."""
+    global layer) and its camera head's, updated in place a layer at a time. A frame refused
+    before any layer runs (another size, another dtype) leaves both as they were, so the
+    session goes on with the next good frame; an error inside a step (out of memory) says
+    that the cache was left part-updated, and :meth:`reset` starts again."""
 
     def __init__(self, model: nn.Module, family: str, dtype: str = "fp32") -> None:
         self.model, self.family, self.dtype = model, registry.family(family), dtype
@@ -52,9 +54,13 @@ class StreamSession:
         device = model_device(self.model, image.device)
         amp = torch.autocast(device.type, dtype=DTYPES[self.dtype]) if self.dtype != "fp32" else contextlib.nullcontext()
         images = image.to(device)[:, None]  # [B=1, S=1, 3, H, W]
-        with torch.no_grad(), amp:
-            raw, trunk, camera = self.family.stream_step(self.model, images, list(self._trunk), list(self._camera))
-        self._trunk, self._camera = trunk, camera
+        try:
+            with torch.no_grad(), amp:  # the caches are updated in place, a layer at a time, so only one layer's is ever held twice
+                raw, self._trunk, self._camera = self.family.stream_step(self.model, images, self._trunk, self._camera)
+        except Exception as err:
+            if any(getattr(entry, "frames", self.frames) != self.frames for entry in self._trunk):
+                err.add_note("avggt: the step failed part way and left the stream's cache part-updated; call session.reset()")
+            raise
         self.frames += 1
         out = self.family.outputs(raw, *image.shape[-2:])
         return {name: value[0] for name, value in out.items()}
@@ -78,15 +84,14 @@ def stream(
     upstream's own numbers). ``dtype``: ``"fp32"``, or ``"bf16"`` / ``"fp16"`` autocast."""
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {sorted(DTYPES)}; got {dtype!r}")
-    if sigma is not None or config is not None or settings or not is_patched(model):
-        patch_model(model, sigma, config=config, **settings)
-    target = patched_model(model)
-    name = patched_adapter(model).family_of()
-    fam = registry.family(name)
+    adapter = patched_adapter(model) or registry.detect(model)  # refused before anything is patched
+    fam = registry.family(adapter.family_of())
     if fam.stream_step is None:
         raise ValueError(f"avggt.stream runs a causal model one frame a step (StreamVGGT); {type(model).__name__} is a "
-                         f"{name} model, which sees every frame at once: run it with avggt.inference.predict")
-    if target is not model or not hasattr(model, "camera_head"):
+                         f"{fam.name} model, which sees every frame at once: run it with avggt.inference.predict")
+    if adapter.model is not model or not hasattr(model, "camera_head"):
         raise ValueError(f"avggt.stream needs the whole {fam.upstream.cls} (its aggregator and heads), patched as a "
-                         f"whole; got {type(model).__name__}")
-    return StreamSession(model, name, dtype)
+                         f"whole; got {getattr(type(model), '_avggt_parent', type(model)).__name__}")
+    if sigma is not None or config is not None or settings or not is_patched(model):
+        patch_model(model, sigma, config=config, **settings)
+    return StreamSession(model, fam.name, dtype)

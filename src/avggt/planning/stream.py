@@ -83,10 +83,12 @@ def stream_cost(model: nn.Module, fake: FakeTensorMode, width: int, height: int,
 
 
 def plan_stream(family: str, sigmas: list[int] | tuple[int, ...] = (4, 9), size: str | tuple[int, int] = "518x392",
-                dtype: str = "bf16", memories_gb: tuple[float, ...] = CARDS_GB, memory: str = "heads") -> tuple[list[dict[str, Any]], str]:
-    """One row for upstream's stream (the unpatched model) and one per sigma (the family
-    preset's converted layers, in the memory mode ``memory``): the cache a frame adds and the
-    frames that fit each card of ``memories_gb``; and a sentence saying which model was planned."""
+                dtype: str = "bf16", memories_gb: tuple[float, ...] = CARDS_GB, memory: str = "heads",
+                t_early: int | None = None) -> tuple[list[dict[str, Any]], str]:
+    """One row for upstream's stream (the unpatched model) and one per sigma (``t_early``
+    converted layers, by default the family preset's, in the memory mode ``memory``): the
+    cache a frame adds and the frames that fit each card of ``memories_gb``; and a sentence
+    saying which model was planned."""
     fam = registry.family(family)
     if fam.stream_step is None:
         raise ValueError(f"a stream plan is of a causal model (StreamVGGT); {family} sees every frame at once")
@@ -98,7 +100,7 @@ def plan_stream(family: str, sigmas: list[int] | tuple[int, ...] = (4, 9), size:
         if sigma is None:
             unpatch_model(model)
         else:
-            patch_model(model, sigma=sigma, memory=memory)
+            patch_model(model, sigma=sigma, memory=memory, t_early=t_early)
         cost = stream_cost(model, fake, width, height, dtype)
         row = {"method": "upstream" if sigma is None else f"AVGGT({sigma})",
                "cache MB/frame": (cost.trunk_per_frame + cost.camera_per_frame) / 1e6,

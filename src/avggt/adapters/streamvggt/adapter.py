@@ -9,8 +9,9 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from ...causal import CAUSAL_LAYERS, StreamOwner, block_causal_mask, stream_frames
+from ...causal import CAUSAL_LAYERS, BlockCausal, StreamOwner, stream_frames
 from ...config import AVGGTConfig
+from ...kernels import attention_dtype
 from ...layers import _STATE
 from ...memory.devices import model_device
 from ...selection import Layout
@@ -48,6 +49,15 @@ class StreamVGGTAdapter(AlternatingAggregator):
 
         return bool(blocks) and takes(blocks[0]) and takes(blocks[0].attn)
 
+    def refusal(self) -> str | None:
+        """Also refused: an aggregator whose block loop is not upstream's released one (one
+        frame block, then one global block, each pair in turn), which avggt's cached loop runs."""
+        agg = self.entry()
+        if getattr(agg, "aa_block_size", 1) != 1 or list(getattr(agg, "aa_order", ["frame", "global"])) != ["frame", "global"]:
+            return (f"its aggregator runs aa_order={list(agg.aa_order)} with aa_block_size={agg.aa_block_size}; avggt's "
+                    "causal block loop runs StreamVGGT's released order (aa_order ['frame', 'global'], aa_block_size 1)")
+        return super().refusal()
+
     def frame_parallel_refusal(self) -> str:
         return ("its global layers are causal: a frame attends to the frames before it, which a frame-parallel split "
                 "would have to pass on shard by shard; avggt implements that for no causal model")
@@ -66,21 +76,28 @@ class StreamVGGTAdapter(AlternatingAggregator):
         size, is refused here, before any work)."""
         layout, device = super().call_layout(args, kwargs)
         call = self._entry_args(args, kwargs)
+        past = call["past_key_values"]
         if not call["use_cache"]:
+            if past is not None and any(entry is not None for entry in past):
+                raise ValueError("past_key_values was given without use_cache=True, which would ignore it; "
+                                 "pass use_cache=True to continue the stream")
             return layout, device
         if layout.frames != 1:
             raise ValueError(f"use_cache=True takes one frame a call (images [B, 1, 3, H, W]); got {layout.frames} frames")
         entry = self.entry()
         owner = StreamOwner.make(entry, getattr(entry, _STATE).config, layout.batch, layout.grid)
-        frames = stream_frames(call["past_key_values"], owner, len(self.global_blocks()), model_device(entry, device))
+        on = model_device(entry, device)
+        dtype = attention_dtype(on) or self.global_blocks()[0].attn.qkv.weight.dtype  # what the kernel computes in
+        frames = stream_frames(past, owner, len(self.global_blocks()), on, dtype)
         return Layout(layout.batch, 1, layout.grid, layout.specials, frame_offset=frames), device
 
     def run_entry(self, method: Callable[..., Any], args: tuple, kwargs: dict[str, Any], config: AVGGTConfig, memory: str) -> Any:
         """A cached step, or the whole sequence under ``"heads"``: upstream's entry builds the
         tokens and positions (on a cached step, its special tokens made the later frames' by
         the first block, :class:`FirstFrameTrunkStart`), then the block loop runs here. Each
-        global block gets upstream's block-causal mask (built once, not once a layer) or its
-        cache entry, whose successor is written into the list, as upstream's loop does.
+        global block gets the block-causal mask by name (:class:`avggt.causal.BlockCausal`,
+        no dense ``[S*P, S*P]`` tensor) or its cache entry, whose successor is written into
+        the list, as upstream's loop does.
         Under ``"heads"`` only the outputs the heads read are kept (``None`` elsewhere)."""
         call = self._entry_args(args, kwargs)
         images, past, cached = call["images"], call["past_key_values"], call["use_cache"]
@@ -89,7 +106,7 @@ class StreamVGGTAdapter(AlternatingAggregator):
         B, S = images.shape[:2]
         P, C = tokens.shape[-2:]
         keep = self.head_layers() if memory == "heads" else range(len(agg.global_blocks))
-        step = dict(use_cache=True) if cached else dict(attn_mask=block_causal_mask(S, P, tokens.dtype, tokens.device))
+        step = dict(use_cache=True) if cached else dict(attn_mask=BlockCausal(S, P))  # the causal layers need no dense mask
         outputs: list[torch.Tensor | None] = []
         for g in range(len(agg.global_blocks)):
             out = {}
