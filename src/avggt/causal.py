@@ -16,7 +16,6 @@ they compute the same numbers; with ``sigma=1, t_early=0`` they equal the unpatc
 
 from __future__ import annotations
 
-import dataclasses
 import weakref
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -27,7 +26,7 @@ from torch import nn
 from .config import AVGGTConfig
 from .kernels import KeySet, causal_subsampled_attention
 from .layers import FrameBlock, GlobalLayers, MeanAttention, SubsampledAttention, _Call, _current_call, _where, attention_qkv
-from .selection import Layout, is_data_rule, select_tokens
+from .selection import Layout, is_data_rule
 
 
 @dataclass(frozen=True)
@@ -272,12 +271,12 @@ class CausalSubsampledAttention(SubsampledAttention):
         q, k, v = attention_qkv(call.state, self, x, pos, dtype=self._avggt_dtype(x))
         P = layout.tokens_per_frame
         options = dict(diagonal=cfg.diagonal, mean=cfg.mean, mean_weight=cfg.mean_weight, scale=self.scale, backend=cfg.backend)
+        kept = call.selection.kept_in_chunks(P)  # each frame's kept tokens, counted from its first: constants of the layout
         outs = []
         for f in range(layout.frames):
-            frame = select_tokens(dataclasses.replace(layout, frames=1, frame_offset=layout.frame_offset + f), cfg.strides,
-                                  call.state.whole_frames, cfg.selection, q.device, cfg.selection_seed)
             rows = slice(f * P, (f + 1) * P)
-            out, past = causal_subsampled_attention(q[:, :, rows], k[:, :, rows], v[:, :, rows], frame.kept, frame.dropped, past, **options)
+            out, past = causal_subsampled_attention(q[:, :, rows], k[:, :, rows], v[:, :, rows], kept[f], call.selection.dropped[rows],
+                                                    past, **options)
             outs.append(out)
         out = self._avggt_project(outs[0] if len(outs) == 1 else torch.cat(outs, dim=2))
         if not bound.get("use_cache"):
