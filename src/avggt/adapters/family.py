@@ -39,7 +39,10 @@ class Family:
     builds the upstream class (for a checkpoint ``state``, or random weights with ``None``).
     ``random_stand_in``: why ``--weights random`` builds the stand-in even where upstream is
     installed; ``from_folder``: a hub id or folder is loaded with ``from_pretrained``;
-    ``image_tensor``: the forward takes one image tensor (not a list of views)."""
+    ``image_tensor``: the forward takes one image tensor (not a list of views);
+    ``frame_chunk``: the most frames a part of upstream's forward runs at once where it runs
+    them a chunk at a time (VGGT's DPT heads: 8; 0: no part does), so that the planner
+    traces frame counts of whole chunks (:func:`avggt.planning.fit.sample_counts`)."""
 
     name: str
     adapter: type
@@ -58,6 +61,7 @@ class Family:
     random_stand_in: str = ""
     from_folder: bool = False
     image_tensor: bool = True
+    frame_chunk: int = 0
 
     @property
     def config_group(self) -> str:
