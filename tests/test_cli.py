@@ -523,6 +523,24 @@ def _gb_a_frame(model, fake, frames, *args, phases=None, **kwargs):
     return 1, frames * 10**9
 
 
+def test_plan_shows_progress_only_once_it_takes_a_while(capsys, monkeypatch):
+    """A line a traced forward on stderr once the plan has run PLAN_QUIET_S (2 s), none before
+    nor with --quiet."""
+    import importlib
+
+    monkeypatch.setattr(importlib.import_module("avggt.planning.plan"), "forward_cost", _gb_a_frame)
+    assert run_cli("plan", "--model", "pi3", "--frames", 100, "--sigmas", 4) == 0
+    assert "avggt plan:" not in capsys.readouterr().err  # a plan of no time says nothing
+    monkeypatch.setattr(avggt.cli, "PLAN_QUIET_S", -1.0)
+    assert run_cli("plan", "--model", "pi3", "--frames", 100, "--sigmas", 4, "--quiet") == 0
+    assert "avggt plan:" not in capsys.readouterr().err
+    assert run_cli("plan", "--model", "pi3", "--frames", 100, "--sigmas", 4) == 0
+    lines = capsys.readouterr().err.splitlines()
+    assert all(line.endswith(" s so far)") for line in lines)
+    traced = [line.split(" (")[0] for line in lines]  # three small counts a setting, 100 frames read off their fits
+    assert traced == [f"avggt plan: {setting}: tracing {n} frames" for setting in ("original", "AVGGT(4)") for n in (16, 24, 9)]
+
+
 def test_plans_help_names_its_own_default_memory_mode():
     help_text = parser_help("plan")
     assert "memory mode (default: heads)" in help_text and "--config" not in help_text
