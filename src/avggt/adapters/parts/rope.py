@@ -11,8 +11,9 @@ its forward; a position past the bound fails the table lookup rather than being 
 wrongly. Outside its model's forward the module runs as upstream's.
 
 The rotation is the one these modules apply, each half of a head (rows, then columns) as
-``x * cos + rotate_half(x) * sin`` at its 1D position (:func:`rotate_2d`), in four
-operations on the tokens where upstream's halves, negations and concatenations take eleven.
+``x * cos + rotate_half(x) * sin`` at its 1D position (:func:`rotate_2d`), in five
+operations on the tokens (three on half of them) where upstream's halves, negations and
+concatenations take eleven.
 """
 
 from __future__ import annotations
@@ -76,8 +77,8 @@ def rotate_2d(tokens: torch.Tensor, positions: torch.Tensor, cos: torch.Tensor, 
     table ``cos, sin [length, D / 2]``: each half of a head (rows, then columns) becomes
     ``x * cos + rotate_half(x) * sin`` at its position, ``rotate_half([a, b]) = [-b, a]``.
 
-    Computed as ``tokens * C + swapped * S``: ``C`` the two halves' cos rows side by side,
-    ``swapped`` the quarters ``[a, b, c, d]`` as ``[b, a, d, c]``, ``S`` the sin rows with
+    Computed as ``tokens * C``, then to each quarter of a head the other quarter of its half
+    times ``S``: ``C`` the two halves' cos rows side by side, ``S`` the sin rows with
     rotate_half's minus on each half's first quarter. ``(-b) * s`` and ``b * (-s)`` are the
     same number, so this equals the halves rotated and joined bit for bit."""
     rows, cols = positions[..., 0], positions[..., 1]
@@ -85,8 +86,12 @@ def rotate_2d(tokens: torch.Tensor, positions: torch.Tensor, cos: torch.Tensor, 
     signed = torch.cat([-sin[:, :quarter], sin[:, quarter:]], dim=-1)
     c = torch.cat([F.embedding(rows, cos), F.embedding(cols, cos)], dim=-1).unsqueeze(1)
     s = torch.cat([F.embedding(rows, signed), F.embedding(cols, signed)], dim=-1).unsqueeze(1)
-    swapped = tokens.unflatten(-1, (2, 2, quarter)).flip(-2).flatten(-3)  # a copy: multiplied in place
-    return (tokens * c).add_(swapped.mul_(s))
+    out = tokens * c
+    # [..., half, quarter, D / 4] views: each half's first quarter takes its second's term, and back
+    o, t, s = (x.unflatten(-1, (2, 2, quarter)) for x in (out, tokens, s))
+    o[..., 0, :].add_(t[..., 1, :] * s[..., 0, :])
+    o[..., 1, :].add_(t[..., 0, :] * s[..., 1, :])
+    return out
 
 
 class _FreshCache:
