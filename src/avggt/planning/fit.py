@@ -1,17 +1,20 @@
 """What a plan reads off a few small traced forwards instead of tracing each frame count.
 
-With the layout fixed (model, image size, setting, memory mode), a forward's FLOPs are a
-polynomial of degree 2 in the frame count ``S`` (DESIGN.md section 4): per-frame work is
-linear in ``S``, dense attention quadratic in the ``S * P`` tokens, SGA linear in them
-times the kept keys, which are affine in ``S`` (every frame's specials, a fixed number of
-patches a subsampled frame, a first frame kept whole); work done in chunks of rows adds
-up to the same. Each phase's peak bytes (:class:`~.trace.PhasePeaks`) are affine in ``S``:
-whole-sequence tensors plus one chunk's transients. Both forms hold from the frame count
-at which every part that runs frames or tokens a chunk at a time runs at least two whole
-chunks (a part that runs all at once in one chunk runs other code: VGGT's DPT heads take
-no chunk loop at 8 frames or fewer, avggt's q / k / v are not streamed below
-``chunk_tokens`` tokens), the FLOPs already from more than one chunk; and the peak lines
-are exact through counts of whole chunks. :func:`sample_counts` picks such counts."""
+With the layout fixed (model, image size, setting, memory mode) and every part that runs
+frames or tokens a chunk at a time running more than one chunk (a part that fits one chunk
+runs other code: VGGT's DPT heads skip their chunk loop at 8 frames or fewer, avggt streams
+q / k / v only past ``chunk_tokens`` tokens):
+
+- a forward's FLOPs are a polynomial of degree 2 in the frame count ``S`` (DESIGN.md
+  section 4): per-frame work linear, dense attention quadratic in the ``S * P`` tokens,
+  SGA linear in them times the kept keys, which are affine in ``S`` (every frame's
+  specials, a fixed number of patches a subsampled frame, a first frame kept whole); work
+  done in chunks of rows adds up to the same;
+- each phase's peak bytes (:class:`~.trace.PhasePeaks`) are a line in ``S``: whole-sequence
+  tensors plus one chunk's transients, exact through counts that are whole numbers of
+  every chunk.
+
+:func:`sample_counts` picks the counts to trace."""
 
 from __future__ import annotations
 
