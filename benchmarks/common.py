@@ -51,10 +51,28 @@ TRUNKS = {  # the trunk of each family at its released depth (the width is a par
 }
 
 
-def build_trunk(family: str, width: int, heads: int, dtype: torch.dtype = torch.float32, device: str = "cpu") -> torch.nn.Module:
-    """A random-weight trunk of ``family`` (see :data:`TRUNKS`) of ``width``."""
+UPSTREAM_TRUNKS = {  # the part of each upstream class that trunk_call runs
+    "vggt": lambda model: model.aggregator,
+    "pi3": lambda model: model,
+}
+
+
+def build_trunk(
+    family: str, width: int, heads: int, dtype: torch.dtype = torch.float32, device: str = "cpu", upstream: bool = False
+) -> torch.nn.Module:
+    """A random-weight trunk of ``family`` (see :data:`TRUNKS`) of ``width``; with
+    ``upstream``, that of the family's installed upstream class at its own size instead
+    (:data:`UPSTREAM_TRUNKS`; ``width`` and ``heads`` unused)."""
     torch.manual_seed(0)
-    model = vggt_omega.init_bias_masks(TRUNKS[family](width, heads))
+    if upstream:
+        from avggt.adapters import registry
+        from avggt.weights import model_class
+
+        if family not in UPSTREAM_TRUNKS:
+            raise SystemExit(f"--upstream measures {', '.join(UPSTREAM_TRUNKS)}; not {family!r}")
+        model = UPSTREAM_TRUNKS[family](registry.family(family).construct(model_class(family), None))
+    else:
+        model = vggt_omega.init_bias_masks(TRUNKS[family](width, heads))
     return model.eval().requires_grad_(False).to(device=device, dtype=dtype)
 
 

@@ -10,6 +10,7 @@ FLOP-predicted speedup vs frames.
     python benchmarks/speed.py                                   # CPU defaults (width 256)
     python benchmarks/speed.py --full --frames 32 --methods original sigma4 sigma4-reference
     python benchmarks/speed.py --compile --methods original sigma4      # eager and torch.compile'd, in turns
+    python benchmarks/speed.py --upstream --frames 32 --methods original sigma4 --no-memory   # the upstream classes
 
 "speedup" is over the original run the same way (eager or compiled); "vs eager original"
 is over the eager original.
@@ -36,7 +37,7 @@ COLUMNS = ["family", "frames", "method", "seconds", "GFLOPs", "speedup", "FLOP-p
 def _setup(spec: dict):
     from avggt.inference import DTYPES
 
-    model = build_trunk(spec["family"], spec["width"], spec["heads"], DTYPES[spec["dtype"]], spec["device"])
+    model = build_trunk(spec["family"], spec["width"], spec["heads"], DTYPES[spec["dtype"]], spec["device"], spec["upstream"])
     return model, trunk_call(model, spec["family"], spec["frames"], spec["size"], spec["size"])
 
 
@@ -136,6 +137,8 @@ def main(argv=None) -> None:
     p.add_argument("--width", type=int, default=256)
     p.add_argument("--heads", type=int, default=4)
     p.add_argument("--full", action="store_true", help="the real width: 1024 channels, 16 heads")
+    p.add_argument("--upstream", action="store_true",
+                   help="the trunks of the families' upstream classes (installed or on PYTHONPATH; vggt, pi3) at their own size")
     p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16", "fp16"])
     p.add_argument("--device", default="cpu")
     p.add_argument("--repeats", type=int, default=3, help="timing rounds (each times every method once)")
@@ -160,7 +163,7 @@ def main(argv=None) -> None:
         usable = [m for m in methods if family == "vggt" or not m.endswith("-heads")]
         for frames in args.frames:
             spec = dict(family=family, frames=frames, size=args.size, width=args.width, heads=args.heads,
-                        dtype=args.dtype, device=args.device)
+                        dtype=args.dtype, device=args.device, upstream=args.upstream)
             timing = run_worker("timing", {**spec, "methods": usable, "repeats": args.repeats, "compile": args.compile,
                                           "compile_backend": args.compile_backend})
             for method in timing:
@@ -180,7 +183,8 @@ def main(argv=None) -> None:
     written = write_rows(rows, out / "speed", COLUMNS)
     if plot(rows, out / "speed.png"):
         written.append(out / "speed.png")
-    print(f"\nwidth {args.width}, {args.heads} heads, {args.size}x{args.size}, {args.dtype} on {args.device}\n{format_table(rows, COLUMNS)}")
+    what = "upstream classes" if args.upstream else f"width {args.width}, {args.heads} heads"
+    print(f"\n{what}, {args.size}x{args.size}, {args.dtype} on {args.device}\n{format_table(rows, COLUMNS)}")
     print("wrote " + ", ".join(map(str, written)) + ("" if len(written) == 3 else " (no plot: pip install matplotlib)"))
 
 

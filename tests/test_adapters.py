@@ -27,6 +27,29 @@ def test_global_blocks_in_depth_order():
     assert detect(pi3).global_blocks() == [pi3.decoder[i] for i in range(1, 36, 2)]
 
 
+@pytest.mark.parametrize("family", ["vggt", "pi3"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_layout_sized_rope_rotates_as_the_modules_own_forward_bit_for_bit(family, dtype):
+    """In a patched forward the RoPE module computes its own rotation (rotate_2d, the halves'
+    tables side by side): every call's output equals upstream's forward on the same
+    tokens and positions exactly."""
+    torch.manual_seed(0)
+    model = avggt.patch_model(build(family).to(dtype), sigma=4)
+    rope = model.aggregator.rope if family == "vggt" else model.rope
+    calls = []
+
+    def check(module, args, out):
+        calls.append(torch.equal(out, module._avggt_parent.forward(module, *args)))
+
+    handle = rope.register_forward_hook(check)
+    try:
+        with torch.no_grad():
+            model(random_images(1, 3, 70, 98, dtype=dtype))
+    finally:
+        handle.remove()
+    assert len(calls) >= 2 * 24 and all(calls)
+
+
 def model_and_images():
     torch.manual_seed(0)
     return make_sensitive(build("vggt")).requires_grad_(False), random_images(1, 3, 70, 98)

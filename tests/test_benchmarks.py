@@ -43,6 +43,13 @@ def test_speed_benchmark_compiled_beside_eager(tmp_path):
 
 
 @pytest.mark.slow
+def test_where_time_goes_profiles_both_methods():
+    out = run("where_time_goes.py", "--families", "vggt", "--frames", 2, "--size", 28, "--width", 32, "--heads", 2, "--top", 5)
+    assert "| op | original | sigma4 | sigma4 - original |" in out and "aten::" in out
+    assert "| module | original | sigma4 | sigma4 - original |" in out and "global_blocks.*.attn" in out
+
+
+@pytest.mark.slow
 def test_scaling_benchmark(tmp_path):
     run("scaling.py", "--families", "pi3", "--frames", 3, "--size", 28, "--width", 32, "--heads", 2, "--repeats", 1,
         "--model-frames", 2, "--gpus", 1, 2, "--out", tmp_path)

@@ -503,8 +503,8 @@ def test_t_early_reaches_run_eval_and_plan(scene, capsys, monkeypatch):
     planning = importlib.import_module("avggt.planning.plan")  # the module (the package's name plan is the function)
 
     patched = []
-    monkeypatch.setattr(planning, "patch_model", lambda model, **settings: patched.append(settings))
-    monkeypatch.setattr(planning, "forward_cost", lambda model, fake, frames, *a, **k: (1, frames * 10**9))  # 1 GB a frame
+    monkeypatch.setattr(planning, "patch_model", lambda model, **settings: patched.append(settings) or avggt.patch_model(model, **settings))
+    monkeypatch.setattr(planning, "forward_cost", _gb_a_frame)
     assert run_cli("plan", "--model", "vggt", "--frames", 2, "--sigmas", 4, 9, "--t-early", 0, "--quiet") == 0
     assert [p.get("t_early") for p in patched] == [0, 0, 0]  # the original, then AVGGT(4) and AVGGT(9) without G2F
     capsys.readouterr()
@@ -514,6 +514,31 @@ def test_t_early_reaches_run_eval_and_plan(scene, capsys, monkeypatch):
                        "--width", 70, "--configs", "vggt_sigma4", *t_early, "--out", scene / "ev", "--quiet") == 0
         gflops.append(json.loads((scene / "ev.json").read_text())[1]["GFLOPs"])
     assert gflops[1] > gflops[0]
+
+
+def _gb_a_frame(model, fake, frames, *args, phases=None, **kwargs):
+    """A planned forward that takes no time: 1 FLOP and 1 GB a frame."""
+    if phases is not None:
+        phases[""] = frames * 10**9
+    return 1, frames * 10**9
+
+
+def test_plan_shows_progress_only_once_it_takes_a_while(capsys, monkeypatch):
+    """A line a traced forward on stderr once the plan has run PLAN_QUIET_S (2 s), none before
+    nor with --quiet."""
+    import importlib
+
+    monkeypatch.setattr(importlib.import_module("avggt.planning.plan"), "forward_cost", _gb_a_frame)
+    assert run_cli("plan", "--model", "pi3", "--frames", 100, "--sigmas", 4) == 0
+    assert "avggt plan:" not in capsys.readouterr().err  # a plan of no time says nothing
+    monkeypatch.setattr(avggt.cli, "PLAN_QUIET_S", -1.0)
+    assert run_cli("plan", "--model", "pi3", "--frames", 100, "--sigmas", 4, "--quiet") == 0
+    assert "avggt plan:" not in capsys.readouterr().err
+    assert run_cli("plan", "--model", "pi3", "--frames", 100, "--sigmas", 4) == 0
+    lines = capsys.readouterr().err.splitlines()
+    assert all(line.endswith(" s so far)") for line in lines)
+    traced = [line.split(" (")[0] for line in lines]  # three small counts a setting, 100 frames read off their fits
+    assert traced == [f"avggt plan: {setting}: tracing {n} frames" for setting in ("original", "AVGGT(4)") for n in (16, 24, 9)]
 
 
 def test_plans_help_names_its_own_default_memory_mode():

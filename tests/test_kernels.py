@@ -214,3 +214,18 @@ def test_the_mean_column_joins_the_kept_keys_once_a_call():
         with _Cats() as cats:
             pieces = list(subsampled_attention_chunks(q, k, v, sel.kept, sel.dropped, chunk=chunk, backend="sdpa"))
         assert len(pieces) == calls and cats.count == 2, (chunk, cats.count)
+
+
+@pytest.mark.parametrize("flags", [dict(diagonal=True, mean=True, mean_weight="single"), dict(diagonal=False, mean=True, mean_weight="count")])
+def test_the_merged_output_is_laid_out_as_the_projection_reads_it(flags):
+    """The fused path's merged output is [B, T, heads, D] in memory, so the output
+    projection's ``transpose(1, 2).reshape(B, T, C)`` is a view, not a copy; under autograd
+    (which takes no ``out=``) it is made as any product is, with the same values."""
+    q, k, v, sel, _ = make_case(batch=2, frames=2, grid=(4, 6), sigma=4, heads=3)
+    q, k, v = q.float(), k.float(), v.float()
+    with torch.no_grad():
+        out = subsampled_attention(q, k, v, sel.kept, sel.dropped, backend="sdpa", **flags)
+    assert out.transpose(1, 2).is_contiguous()
+    q.requires_grad_(True)
+    with_grad = subsampled_attention(q, k, v, sel.kept, sel.dropped, backend="sdpa", **flags)
+    assert with_grad.requires_grad and torch.equal(with_grad.detach(), out)

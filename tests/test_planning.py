@@ -19,7 +19,10 @@ import avggt
 from avggt.bench import PeakMemory, count_flops
 from avggt.cli import main
 from avggt.inference import model_inputs
+from avggt.config import AVGGTConfig
 from avggt.planning import CudaAutocast, PositionBound, build_fake, forward_cost, plan, planned_model
+from avggt.planning.fit import PeakLines, exact_polynomial, sample_counts
+from avggt.planning.plan import _largest_fitting
 from avggt.testing import build, random_images
 
 SIZE = (70, 98)
@@ -256,6 +259,41 @@ def test_plan_rows_share_the_memory_mode_and_the_original_row_is_the_original_mo
     assert need(largest) <= 8.0 < need(int(largest * 1.03) + 1)
 
 
+FAST_VS_FULL = [  # family, memory mode, frame counts, whether the largest count that fits is searched by tracing too
+    ("vggt", "heads", [36, 300], True), ("vggt", "all", [36], False), ("vggt", "chunked", [36], True),
+    ("vggt", "offload", [36], False), ("vggt", "bf16", [36], False), ("pi3", "heads", [36, 300], True), ("pi3", "chunked", [36], True),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family,memory,frames,search", FAST_VS_FULL)
+def test_a_plan_read_off_small_traces_equals_tracing_every_count(family, memory, frames, search):
+    """``plan`` traces 9, 16 and 24 frames a setting (518 x 392) and reads larger counts off
+    the FLOP polynomial and the phases' peak lines. 36 frames are no whole number of 8-frame
+    chunks nor of 8192-token ones; 300 are hundreds of them. Against a trace of every count
+    (today's planner): the FLOPs are equal, the activation memory within 1% and, on a card 5% larger
+    than 36 frames of AVGGT(4) need, the largest count that fits (today found by tracing each
+    count its search tries) within the search's own step (1%, at least a frame)."""
+    fake = FakeTensorMode()
+    model, _ = planned_model(family, fake)
+    fixed = sum(t.numel() * t.element_size() for t in (*model.parameters(), *model.buffers())) / 1e9 + avggt.planning.CUDA_OVERHEAD_GB
+    full = {}
+    for setting, patch in (("original", dict(sigma=1, t_early=0)), ("AVGGT(4)", dict(sigma=4))):
+        avggt.patch_model(model, **patch, memory=memory)
+        full[setting] = {S: forward_cost(model, fake, S, 518, 392, "bf16") for S in frames}
+    card = 1.05 * (fixed + full["AVGGT(4)"][36][1] / 1e9)
+    rows = plan(family, frames=frames, sigmas=[4], memory=memory, mem_gb=card)
+    for row in rows:
+        flops, peak = full[row["setting"]][row["frames"]]
+        assert row["FLOPs"] == flops, row
+        assert row["memory GB"] - fixed == pytest.approx(peak / 1e9, rel=0.01), row  # the activations' alone
+    if search:  # the model is still patched with AVGGT(4)
+        traced = lambda S: fixed + forward_cost(model, fake, S, 518, 392, "bf16", flops=False)[1] / 1e9  # noqa: E731
+        largest = _largest_fitting(traced, {36: fixed + full["AVGGT(4)"][36][1] / 1e9}, card)
+        step = max(1, largest // 100)
+        assert rows[-1]["setting"] == "AVGGT(4)" and abs(rows[-1]["max frames"] - largest) <= step, (rows[-1], largest)
+
+
 @pytest.mark.slow
 def test_planned_flops_of_global_attention_are_the_cost_models():
     """DESIGN section 4, counted by hand: a dense global layer's attention costs ``4 T^2 C``
@@ -285,6 +323,30 @@ def test_planned_time_of_avggt9_at_800_frames_is_the_papers_measurement():
     avggt.patch_model(model, memory="chunked", chunk_frames=800, chunk_tokens=10**9, sigma=9)
     flops, _ = forward_cost(model, fake, 800, 518, 392, "bf16")
     assert flops / per_second == pytest.approx(50, rel=0.25)
+
+
+def test_the_flop_polynomial_is_exact_and_the_peak_is_the_largest_phase_line():
+    flops = lambda S: 4 * 1024 * (1041 * S) ** 2 + 24 * 1041 * S * 1024**2 + 7  # noqa: E731  integers past 2**53
+    polynomial = exact_polynomial({S: flops(S) for S in (9, 16, 24)})
+    assert all(polynomial(S) == flops(S) for S in (1, 300, 2000, 10**6))
+    lines = PeakLines.through(16, {"trunk": 100, "heads": 500, "once": 7}, 24, {"trunk": 260, "heads": 580})
+    assert set(lines.start) == {"trunk", "heads"}  # a phase seen at one count only has no line
+    assert lines.peak(16) == 500 and lines.peak(56) == 900 and lines.peak(100) == 100 + 20 * 84  # the heads', then the trunk's
+    assert lines.reach(900) == 56 and lines.reach(899) == 55 and lines.reach(10) == 0 and lines.bytes_per_frame == 20
+
+
+def test_plans_trace_counts_past_every_chunk_and_whole_chunks_for_the_peak_lines():
+    """The FLOPs' third count runs more than one chunk of each part that chunks frames
+    (upstream's frame chunk, avggt's ``chunk_frames``) or tokens (``chunk_tokens``); the peak
+    lines' two counts run at least two whole chunks of each (the frame chunks' least common
+    multiple), the second one chunk more."""
+    config = AVGGTConfig()
+    assert sample_counts("vggt", config, 518, 392) == (9, 16, 24)  # 8-frame DPT chunks; 8192 tokens of 37 x 28 patches
+    assert sample_counts("pi3", config, 518, 392) == (9, 16, 24)  # upstream runs every frame at once, avggt 8 at a time
+    assert sample_counts("pi3x", config, 518, 392) == (65, 128, 192)  # its conv heads: 64 frames at a time
+    assert sample_counts("vggt", config.replace(chunk_frames=6), 518, 392) == (9, 48, 72)
+    assert sample_counts("vggt", config, 98, 70) == (235, 472, 480)  # 35 patches a frame: over 8192 tokens from 235 frames
+    assert sample_counts("pi3", config.replace(chunk_frames=1, chunk_tokens=512), 518, 392) == (2, 3, 4)  # all distinct
 
 
 @pytest.mark.parametrize("kwargs,message", [

@@ -9,12 +9,11 @@ import time
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import torch
 from torch.utils import flop_counter
 from torch.utils._python_dispatch import TorchDispatchMode
-from torch.utils._pytree import tree_leaves
 
 
 @dataclass
@@ -59,21 +58,40 @@ class PeakMemory(TorchDispatchMode):
     def _free(self, key: int) -> None:
         self.current -= self._live.pop(key)
 
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        out = func(*args, **(kwargs or {}))
+    def _record(self, args: tuple, kwargs: dict, out: Any) -> None:
+        """Count the storages an op's outputs ``out`` hold that are new: not alive already,
+        not an input's (a view of a weight, say, or an in-place result, shares it)."""
         if not self._counting:
-            return out
-        # A view (of a weight, say) or an in-place result shares an input's storage: nothing new.
-        shared = {id(t.untyped_storage()) for t in tree_leaves((args, kwargs)) if isinstance(t, torch.Tensor)}
-        for t in tree_leaves(out):
-            if isinstance(t, torch.Tensor):
-                storage = t.untyped_storage()
-                if id(storage) not in self._live and id(storage) not in shared:
-                    self._live[id(storage)] = storage.nbytes()
-                    self.current += storage.nbytes()
-                    weakref.finalize(storage, self._free, id(storage))
+            return
+        shared = None
+        for t in _tensors(out if isinstance(out, (tuple, list)) else (out,)):
+            storage = t.untyped_storage()
+            key = id(storage)
+            if key in self._live:
+                continue
+            if shared is None:
+                shared = {id(a.untyped_storage()) for a in _tensors((*args, *kwargs.values()))}
+            if key not in shared:
+                self._live[key] = storage.nbytes()
+                self.current += storage.nbytes()
+                weakref.finalize(storage, self._free, key)
         self.peak = max(self.peak, self.current)
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        out = func(*args, **kwargs)
+        self._record(args, kwargs, out)
         return out
+
+
+def _tensors(values: Iterable[Any]) -> Iterator[torch.Tensor]:
+    """The tensors among an aten op's arguments or outputs: each one a tensor or a list of
+    them (``Tensor[]``, ``Tensor?[]``), as their schemas have them; a pytree walk costs more."""
+    for value in values:
+        if isinstance(value, torch.Tensor):
+            yield value
+        elif isinstance(value, (tuple, list)):
+            yield from (t for t in value if isinstance(t, torch.Tensor))
 
 
 def peak_rss_bytes() -> int:

@@ -550,6 +550,9 @@ def _stream_model(args: argparse.Namespace, fam: Family, config: AVGGTConfig | N
     return 1 if failures else 0
 
 
+PLAN_QUIET_S = 2.0  # avggt plan shows progress lines once it has run this long
+
+
 def _plan(args: argparse.Namespace) -> int:
     from .bench import write_rows
     from .planning import plan
@@ -561,13 +564,17 @@ def _plan(args: argparse.Namespace) -> int:
     memory = args.memory or "heads"
     _check_memory(FAMILIES[args.model], memory)
     _check_t_early(args.t_early)
-    feedback = Feedback(args, 1, "avggt plan")
-    feedback.step(f"tracing {args.model} on fake tensors for {len(args.frames)} frame counts")
+    started = time.perf_counter()
+
+    def progress(line: str) -> None:  # a line a traced forward on stderr, once the plan has taken a while
+        elapsed = time.perf_counter() - started
+        if elapsed > PLAN_QUIET_S and not args.quiet:
+            print(f"avggt plan: {line} ({elapsed:.0f} s so far)", file=sys.stderr, flush=True)
+
     patch = FAMILIES[args.model].patch
     args.size = args.size or f"{518 // patch * patch}x{392 // patch * patch}"
     rows = plan(args.model, args.frames, args.size, args.sigmas, args.dtype, args.gpu, args.tflops, args.mem_gb, args.efficiency,
-                memory=memory, t_early=args.t_early)
-    feedback.close()
+                memory=memory, t_early=args.t_early, progress=progress)
     first = rows[0]
     exact = "exact" if first["exact"] else "lossy"
     print(f"{args.model} at {args.size}, {args.dtype} (weights fp32, autocast), memory mode {memory} ({exact}), "

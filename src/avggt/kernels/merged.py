@@ -57,7 +57,12 @@ def merged_attention(
         top = torch.maximum(top, logit)
     weights = [torch.exp(lse - top)] + [torch.exp(logit - top) for logit, _ in extra]
     total = sum(weights)
-    out = out_kept * (weights[0] / total).unsqueeze(-1)
+    B, H, T, D = out_kept.shape
+    # laid out [B, T, H, D], as the output projection reads it (its transpose then a view, not a
+    # copy), except under autograd, which takes no out=
+    grad = torch.is_grad_enabled() and (out_kept.requires_grad or total.requires_grad)
+    into = None if grad else out_kept.new_empty((B, T, H, D), dtype=torch.promote_types(out_kept.dtype, total.dtype)).transpose(1, 2)
+    out = torch.mul(out_kept, (weights[0] / total).unsqueeze(-1), out=into)
     for weight, (_, value) in zip(weights[1:], extra):
-        out = out.addcmul_((weight / total).unsqueeze(-1), value)
+        out.addcmul_((weight / total).unsqueeze(-1), value)
     return out.to(q.dtype)

@@ -25,6 +25,7 @@ _CUDA_FP32 = frozenset(
     "binary_cross_entropy_with_logits cross_entropy dist pdist cdist renorm logsumexp softmax log_softmax softmin "
     "cumprod cumsum prod sum".split())
 _CUDA_PROMOTE = frozenset("addcdiv addcmul atan2 bilinear cross dot vdot grid_sample tensordot index_put scatter_add cat stack index_copy".split())
+_CUDA_CAST = _CUDA_LOWER | _CUDA_FP32 | _CUDA_PROMOTE
 
 
 class CudaAutocast(TorchFunctionMode):
@@ -71,6 +72,8 @@ class CudaAutocast(TorchFunctionMode):
             target = leaves[0].dtype
             for t in leaves[1:]:
                 target = torch.promote_types(target, t.dtype)
+        if all(t.dtype == target for t in leaves):
+            return args, kwargs
 
         def cast(x: Any) -> Any:
             if isinstance(x, torch.Tensor) and x.is_floating_point() and x.dtype not in (torch.float64, target):
@@ -82,10 +85,9 @@ class CudaAutocast(TorchFunctionMode):
     def __torch_function__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
         name = getattr(func, "__name__", "")
-        active = torch.is_autocast_enabled("cuda") and torch.is_autocast_enabled("cpu")
-        if active and kwargs.get("dtype") is None and name in _CUDA_LOWER | _CUDA_FP32 | _CUDA_PROMOTE:
-            args, kwargs = self._cast(name, args, kwargs)
         cpu = torch.is_autocast_enabled("cpu")
+        if name in _CUDA_CAST and cpu and torch.is_autocast_enabled("cuda") and kwargs.get("dtype") is None:
+            args, kwargs = self._cast(name, args, kwargs)
         torch.set_autocast_enabled("cpu", False)
         try:
             return func(*args, **kwargs)

@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from fractions import Fraction
 from typing import Any, Callable, Iterable
 
+from torch import nn
 from torch._subclasses.fake_tensor import FakeTensorMode
 
 from ..adapters import registry
 from ..config import sigma_to_strides
 from ..inference import DTYPES
 from ..modes import MEMORY_MODES, check_memory
-from ..patch import patch_model, unpatch_model
+from ..patch import patch_config, patch_model, unpatch_model
 from .fake import planned_model
+from .fit import PeakLines, exact_polynomial, sample_counts
 from .targets import CUDA_OVERHEAD_GB, EFFICIENCY, parse_size, target
 from .trace import forward_cost
 
@@ -28,16 +32,21 @@ def plan(
     efficiency: float = EFFICIENCY,
     memory: str = "heads",
     t_early: int | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> list[dict[str, Any]]:
     """One row per setting (the original model, then AVGGT(sigma) with the family's preset),
     all with the memory mode ``memory`` (a name of :data:`MEMORY_MODES`), and frame count:
-    FLOPs (``FlopCounterMode``'s count, and fvcore-style multiply-adds, half of it),
+    FLOPs (``FlopCounterMode``'s count, exact and in TFLOPs, and fvcore-style multiply-adds, half of it),
     predicted peak memory, predicted time, whether it fits the card, and the largest frame
     count that fits, to within 1% (a linear fit of the peak memory between two planned frame
     counts, checked by planning around it). ``gpu`` names a card of :data:`GPUS`; ``tflops``
     / ``mem_gb`` override its throughput and memory. Weights stay in float32 and ``dtype``
     runs under CUDA autocast's rules, as the upstream demos and ``avggt run`` run. ``t_early``
-    sets the AVGGT rows' converted layers (``None``: the family preset's)."""
+    sets the AVGGT rows' converted layers (``None``: the family preset's). The model is built
+    once and patched per setting; each setting traces a few small frame counts and reads
+    larger ones off the forms of :mod:`avggt.planning.fit` (the figures of tracing every count:
+    FLOPs exactly, memory to a fraction of a percent).
+    ``progress`` is called with a line before each traced forward."""
     registry.family(model)
     frames = sorted(set(frames))
     if not frames or any(not isinstance(f, int) or f < 1 for f in frames):
@@ -63,14 +72,14 @@ def plan(
     rows = []
     for label, patch in settings:
         patch_model(net, **patch, memory=memory)
-        found = {S: forward_cost(net, fake, S, width, height, dtype) for S in frames}
-        planned = {S: fixed_gb + peak / 1e9 for S, (_, peak) in found.items()}
-        largest = _largest_fitting(lambda S: fixed_gb + forward_cost(net, fake, S, width, height, dtype, flops=False)[1] / 1e9,
-                                   planned, memory_gb)
-        for S, (flops, _) in found.items():
+        costs = _Costs(net, fake, model, width, height, dtype, label, progress)
+        planned = {S: fixed_gb + costs.peak(S) / 1e9 for S in frames}
+        largest = _largest_fitting(lambda S: fixed_gb + costs.peak(S) / 1e9, planned, memory_gb)
+        for S in frames:
+            flops = costs.flops(S)
             rows.append({
                 "model": model, "setting": label, "memory": memory, "exact": MEMORY_MODES[memory], "frames": S,
-                "TFLOPs": flops / 1e12, "TMACs": flops / 2e12, "memory GB": planned[S],
+                "FLOPs": flops, "TFLOPs": flops / 1e12, "TMACs": flops / 2e12, "memory GB": planned[S],
                 "seconds": flops / (peak_tflops * 1e12 * efficiency), "fits": planned[S] <= memory_gb,
                 "max frames": largest, "gpu": card, "source": source,
             })
@@ -79,6 +88,63 @@ def plan(
     for r in rows:
         r["FLOP speedup"] = originals[r["frames"]] / r["TFLOPs"]
     return rows
+
+
+@dataclass(frozen=True)
+class _Traced:
+    flops: int
+    peak: int | None  # None: not measured
+    phases: dict[str, int] | None  # PhasePeaks' peaks; None: not kept
+
+
+class _Costs:
+    """FLOPs and peak bytes of ``net`` as patched now (one setting and memory mode, at one
+    size and dtype) at any frame count: counts up to :func:`~.fit.sample_counts`' traced, each
+    once (this setting's cache of traces), larger ones read off the FLOP polynomial through
+    the three and the phases' peak lines through the larger two."""
+
+    def __init__(self, net: nn.Module, fake: FakeTensorMode, family: str, width: int, height: int, dtype: str, label: str,
+                 progress: Callable[[str], None] | None) -> None:
+        self.net, self.fake, self.width, self.height, self.dtype = net, fake, width, height, dtype
+        self.label, self.progress = label, progress
+        self.samples = sample_counts(family, patch_config(net), width, height)
+        self.traced: dict[int, _Traced] = {}
+        self._flops: Callable[[int], Fraction] | None = None
+        self._lines: PeakLines | None = None
+
+    def _trace(self, frames: int, peak: bool = True, phases: bool = False) -> _Traced:
+        """The FLOPs at ``frames``, and its peak bytes, and each phase's, where asked."""
+        have = self.traced.get(frames)
+        if have is not None and (have.peak is not None or not peak) and (have.phases is not None or not phases):
+            return have
+        if self.progress is not None:
+            self.progress(f"{self.label}: tracing {frames} frames")
+        found = {} if phases else None
+        flops, most = forward_cost(self.net, self.fake, frames, self.width, self.height, self.dtype, phases=found, peak=peak or phases)
+        self.traced[frames] = _Traced(flops, most if peak or phases else None, found)
+        return self.traced[frames]
+
+    def flops(self, frames: int) -> int:
+        least, first, second = self.samples
+        if frames <= second:
+            return self._trace(frames).flops
+        if self._flops is None:  # degree 2: three counts, the peak lines' two and the least
+            a, b = self._sampled()
+            self._flops = exact_polynomial({least: self._trace(least, peak=False).flops, first: a.flops, second: b.flops})
+        value = self._flops(frames)  # not an integer: no polynomial of degree 2 after all, so the count is traced
+        return int(value) if value.denominator == 1 else self._trace(frames).flops
+
+    def peak(self, frames: int) -> float:
+        _, first, second = self.samples
+        if frames <= second:
+            return self._trace(frames).peak
+        if self._lines is None:
+            a, b = self._sampled()
+            self._lines = PeakLines.through(first, a.phases, second, b.phases)
+        return self._lines.peak(frames)
+
+    def _sampled(self) -> tuple[_Traced, _Traced]:
+        return tuple(self._trace(S, phases=True) for S in self.samples[1:])
 
 
 def frames_that_fit(
@@ -100,14 +166,8 @@ def frames_that_fit(
     found: list[dict[str, int]] = [{}, {}]
     for S, phases in zip(probe, found):
         forward_cost(net, fake, S, width, height, dtype, flops=False, phases=phases)
-    span = probe[1] - probe[0]
-    lines = [(fixed + found[0][p], (found[1][p] - found[0][p]) / span) for p in found[0].keys() & found[1].keys()]
-
-    def fits(budget: float) -> int:
-        reach = [probe[0] + (budget - start) / slope if slope > 0 else (float("inf") if start <= budget else 0) for start, slope in lines]
-        return max(0, int(min(reach)))
-
-    return {g: fits(g * 1e9) for g in budgets_gb}, max(slope for _, slope in lines) / 1e6, source
+    lines = PeakLines.through(probe[0], found[0], probe[1], found[1])
+    return {g: lines.reach(g * 1e9 - fixed) for g in budgets_gb}, lines.bytes_per_frame / 1e6, source
 
 
 def _largest_fitting(memory_at: Callable[[int], float], planned: dict[int, float], budget_gb: float) -> int:

@@ -10,7 +10,7 @@ from typing import Any
 import torch
 from torch import nn
 from torch._subclasses.fake_tensor import FakeTensorMode
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import flop_registry
 
 from ..adapters import registry
 from ..bench import PeakMemory
@@ -61,16 +61,21 @@ def _host_memory(model: nn.Module, meter: PeakMemory, images_on_host: bool) -> c
 
 class PhasePeaks(PeakMemory):
     """:class:`PeakMemory`, and in ``phases`` the most bytes alive while each module of
-    ``model`` (by name; "" outside them) is the innermost one running. A phase's peak is
-    linear in the frame count (whole-sequence tensors plus a fixed chunk's transients), but
-    which phase holds the overall peak can change with it (VGGT's heads at 100 frames, its
-    last trunk layer at 1,000), so a larger count's peak is the largest of the phases' lines."""
+    ``model`` (by name; "" outside them) is the innermost one running; none without a model.
+    A phase's peak is linear in the frame count (whole-sequence tensors plus a fixed chunk's
+    transients), but which phase holds the overall peak can change with it (VGGT's heads at
+    100 frames, its last trunk layer at 1,000), so a larger count's peak is the largest of the
+    phases' lines. With ``flops`` it also sums, in the same pass, ``FlopCounterMode``'s
+    formulas (matrix products, convolutions, attention) over the ops (``flops``): its count
+    without its module tracker, and one dispatch mode fewer (each costs every op a call)."""
 
-    def __init__(self, model: nn.Module) -> None:
+    def __init__(self, model: nn.Module | None = None, flops: bool = False) -> None:
         super().__init__()
-        self._names = {id(m): name for name, m in model.named_modules()}
+        self._names = None if model is None else {id(m): name for name, m in model.named_modules()}
+        self._formulas = flop_registry if flops else {}
         self._running: list[str] = []
         self.phases: dict[str, int] = {}
+        self.flops = 0
 
     def __enter__(self):
         from torch.nn.modules.module import register_module_forward_hook, register_module_forward_pre_hook
@@ -81,7 +86,7 @@ class PhasePeaks(PeakMemory):
         def leave(module: nn.Module, args: tuple, out: Any) -> None:
             self._running.pop()
 
-        self._hooks = [register_module_forward_pre_hook(enter), register_module_forward_hook(leave, always_call=True)]
+        self._hooks = [] if self._names is None else [register_module_forward_pre_hook(enter), register_module_forward_hook(leave, always_call=True)]
         return super().__enter__()
 
     def __exit__(self, *exc):
@@ -90,29 +95,34 @@ class PhasePeaks(PeakMemory):
         return super().__exit__(*exc)
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        out = super().__torch_dispatch__(func, types, args, kwargs)
-        phase = self._running[-1] if self._running else ""
-        self.phases[phase] = max(self.phases.get(phase, 0), self.current)
+        kwargs = kwargs or {}
+        out = func(*args, **kwargs)
+        formula = self._formulas.get(func._overloadpacket)
+        if formula is not None:
+            self.flops += formula(*args, **kwargs, out_val=out)
+        self._record(args, kwargs, out)
+        if self._names is not None:
+            phase = self._running[-1] if self._running else ""
+            self.phases[phase] = max(self.phases.get(phase, 0), self.current)
         return out
 
 
 def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int, height: int, dtype: str = "fp32",
-                 device: str = "cuda", flops: bool = True, phases: dict[str, int] | None = None) -> tuple[int, int]:
+                 device: str = "cuda", flops: bool = True, phases: dict[str, int] | None = None, peak: bool = True) -> tuple[int, int]:
     """FLOPs and peak bytes of one forward of ``model`` (built under ``fake``) on one scene of
     ``frames`` fake ``width x height`` images, under the autocast rules of ``device`` for
     bf16 / fp16. The peak counts what is alive at once from the input images on: images
     (on a CUDA target not where the model moves them to the device a chunk of frames at a
     time, :func:`avggt.patch.takes_host_images`: then each chunk), activations, what the
     heads read and the outputs (weights are not counted here).
-    ``flops=False`` skips the FLOP counter (0 FLOPs; about a third faster). A ``phases``
-    dict is filled with :class:`PhasePeaks`' peak of each module."""
+    ``flops=False`` counts no FLOPs (0) and ``peak=False`` no bytes (0), each a little faster.
+    A ``phases`` dict is filled with :class:`PhasePeaks`' peak of each module."""
     fam = registry.family(registry.detect(model).family_of())
     with fake, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*CUDA is not available.*")
         warnings.filterwarnings("ignore", message=".*torch.cuda.amp.autocast.*deprecated.*", category=FutureWarning)
-        counter = FlopCounterMode(display=False) if flops else contextlib.nullcontext()
-        meter = PeakMemory() if phases is None else PhasePeaks(model)
-        with torch.no_grad(), PositionBound(max(width, height)), counter, meter as memory:
+        memory = PhasePeaks(None if phases is None else model, flops=flops)
+        with torch.no_grad(), PositionBound(max(width, height)), memory, contextlib.nullcontext() if peak else memory.excluding():
             on_host = device == "cuda" and takes_host_images(model)
             with memory.excluding() if on_host else contextlib.nullcontext():
                 args = fam.inputs(torch.empty(frames, 3, height, width))
@@ -121,4 +131,4 @@ def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int
             del out, args
     if phases is not None:
         phases.update(memory.phases)
-    return counter.get_total_flops() if flops else 0, memory.peak
+    return memory.flops, memory.peak

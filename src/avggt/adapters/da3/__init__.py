@@ -55,4 +55,5 @@ FAMILY = Family(
     # DA3-Large (its configs/da3-large.yaml: ViT-L, out_layers 11, 15, 19, 23, alt_start 8)
     stand_in_sizes=dict(embed_dim=1024, depth=24, num_heads=16, alt_start=8, out_layers=(11, 15, 19, 23)),
     stand_in_parts="its DINOv2-L backbone and a linear head in place of its DualDPT head", construct=construct,
+    frame_chunk=8,  # its DualDPT head's chunk_size
 )

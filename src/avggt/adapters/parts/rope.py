@@ -6,9 +6,14 @@ graph break on every call: ``Tensor.item()`` is not traced). Inside a patched mo
 forward the call's layout bounds every position: patches sit at their grid index (+1 where
 special tokens take position 0), so ``max(n_h, n_w) + 1`` table rows cover them. The
 table's rows do not depend on its length (row ``p`` is ``cos/sin(p * inv_freq)`` whatever
-the length), so the module's own table and 1D rotation, called with that length, give the
-same numbers as its forward; a position past the bound fails the table lookup rather than
-being rotated wrongly. Outside its model's forward the module runs as upstream's.
+the length), so the module's own table, called with that length, gives the same numbers as
+its forward; a position past the bound fails the table lookup rather than being rotated
+wrongly. Outside its model's forward the module runs as upstream's.
+
+The rotation is the one these modules apply, each half of a head (rows, then columns) as
+``x * cos + rotate_half(x) * sin`` at its 1D position (:func:`rotate_2d`), in five
+operations on the tokens (three on half of them) where upstream's halves, negations and
+concatenations take eleven.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from functools import cache
 from typing import Any, Callable
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from ...context import STATE
@@ -26,8 +32,9 @@ from ...context import STATE
 @dataclass(frozen=True)
 class RopeTable:
     """The names of a RoPE module's two parts: ``table(dim, length, device, dtype) -> (cos,
-    sin)`` and ``rotate(tokens, positions_1d, cos, sin) -> tokens``, applied to each half of
-    a head (rows, then columns)."""
+    sin)`` and ``rotate(tokens, positions_1d, cos, sin) -> tokens``, upstream's rotate-half
+    rotation of each half of a head (rows, then columns), which :func:`rotate_2d` computes:
+    a module with both is one of these RoPEs."""
 
     table: str
     rotate: str
@@ -58,13 +65,33 @@ def layout_sized(parts: RopeTable) -> type:
         if call is None or call.state is not self._avggt_state:
             return super(mixin, self).forward(tokens, positions)
         cos, sin = parts.lookup(self, tokens.size(-1) // 2, max(call.layout.grid) + 1, tokens.device, tokens.dtype)
-        rotate = getattr(self, parts.rotate)
-        rows, cols = tokens.chunk(2, dim=-1)
-        return torch.cat([rotate(rows, positions[..., 0], cos, sin), rotate(cols, positions[..., 1], cos, sin)], dim=-1)
+        return rotate_2d(tokens, positions, cos, sin)
 
     doc = "RoPE with its cos/sin table sized from the patched call's layout, not from int(positions.max())."
     mixin = type("LayoutSizedRope", (), {"forward": forward, "__doc__": doc})
     return mixin
+
+
+def rotate_2d(tokens: torch.Tensor, positions: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """2D RoPE of ``tokens [B, heads, N, D]`` at ``positions [B, N, 2]`` (row, column) from a
+    table ``cos, sin [length, D / 2]``: each half of a head (rows, then columns) becomes
+    ``x * cos + rotate_half(x) * sin`` at its position, ``rotate_half([a, b]) = [-b, a]``.
+
+    Computed as ``tokens * C``, then to each quarter of a head the other quarter of its half
+    times ``S``: ``C`` the two halves' cos rows side by side, ``S`` the sin rows with
+    rotate_half's minus on each half's first quarter. ``(-b) * s`` and ``b * (-s)`` are the
+    same number, so this equals the halves rotated and joined bit for bit."""
+    rows, cols = positions[..., 0], positions[..., 1]
+    quarter = sin.shape[-1] // 2
+    signed = torch.cat([-sin[:, :quarter], sin[:, quarter:]], dim=-1)
+    c = torch.cat([F.embedding(rows, cos), F.embedding(cols, cos)], dim=-1).unsqueeze(1)
+    s = torch.cat([F.embedding(rows, signed), F.embedding(cols, signed)], dim=-1).unsqueeze(1)
+    out = tokens * c
+    # [..., half, quarter, D / 4] views: each half's first quarter takes its second's term, and back
+    o, t, s = (x.unflatten(-1, (2, 2, quarter)) for x in (out, tokens, s))
+    o[..., 0, :].add_(t[..., 1, :] * s[..., 0, :])
+    o[..., 1, :].add_(t[..., 0, :] * s[..., 1, :])
+    return out
 
 
 class _FreshCache:

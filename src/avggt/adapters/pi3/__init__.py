@@ -39,4 +39,5 @@ PI3X = Family(
     name="pi3x", adapter=Pi3XAdapter, memory=Pi3XMemory, upstream=Upstream("pi3.models.pi3x", "Pi3X", INSTALL, "yyfz233/Pi3X"),
     key_marks=("decoder.", "register_token", "metric_token"), inputs=one_scene, outputs=outputs, stand_in="pi3x",
     stand_in_sizes=SIZES, stand_in_parts=PARTS, group="pi3",
+    frame_chunk=64,  # its _chunked_conv_head's chunk_size
 )

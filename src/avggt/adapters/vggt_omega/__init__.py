@@ -39,4 +39,5 @@ FAMILY = Family(
     key_marks=("aggregator.inter_frame_blocks.",), inputs=one_scene, outputs=outputs, stand_in="vggt_omega",
     stand_in_sizes=dict(embed_dim=1024, num_heads=16),  # 24 + 24 blocks of 1024 (its encoder a conv patch embedding here)
     stand_in_parts="a conv patch embedding and linear heads", patch=16, width=512, construct=construct,
+    frame_chunk=8,  # its dense heads' frames_chunk_size
 )
