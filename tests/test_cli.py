@@ -516,10 +516,10 @@ def test_t_early_reaches_run_eval_and_plan(scene, capsys, monkeypatch):
     assert gflops[1] > gflops[0]
 
 
-def _gb_a_frame(model, fake, frames, *args, phases=None, **kwargs):
+def _gb_a_frame(model, fake, frames, *args, segments=None, **kwargs):
     """A planned forward that takes no time: 1 FLOP and 1 GB a frame."""
-    if phases is not None:
-        phases[""] = frames * 10**9
+    if segments is not None:
+        segments[("", "")] = frames * 10**9
     return 1, frames * 10**9
 
 

@@ -20,7 +20,7 @@ from avggt.bench import PeakMemory, count_flops
 from avggt.cli import main
 from avggt.inference import model_inputs
 from avggt.config import AVGGTConfig
-from avggt.planning import CudaAutocast, PositionBound, build_fake, forward_cost, plan, planned_model
+from avggt.planning import CudaAutocast, PhasePeaks, PositionBound, build_fake, forward_cost, plan, planned_model
 from avggt.planning.fit import PeakLines, exact_polynomial, sample_counts
 from avggt.planning.plan import _largest_fitting
 from avggt.testing import build, random_images
@@ -91,6 +91,59 @@ def test_peak_memory_counts_new_storages_while_they_live():
     assert memory.peak == 768 * 1024
     assert memory.current == 1024 + w.numel() * 4  # the attention output; its log-sum-exp freed again
     del c, w
+
+
+def test_phase_peaks_keep_each_stretch_of_a_modules_own_code():
+    """A module's own code before its first child and after each child returns are separate
+    stretches (``segments``); ``phases`` holds each module's largest."""
+
+    class Two(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.scale, self.join = torch.nn.Linear(256, 256, bias=False), torch.nn.Identity()
+
+        def forward(self, x):
+            y = x * 2  # 1 KiB
+            y = self.scale(y)  # 1 KiB more, in the child's own stretch
+            return self.join(torch.cat([y, y]))  # 2 KiB more, after "scale" returned
+
+    model, x = Two().requires_grad_(False), torch.zeros(1, 256)
+    with PhasePeaks(model) as meter:
+        model(x)
+    assert meter.segments == {("", ""): 1024, ("scale", ""): 2048, ("", "scale"): 3072}  # the first y freed by then
+    assert meter.phases == {"": 3072, "scale": 2048}
+
+
+def test_lines_of_each_stretch_of_code_see_a_later_stretch_overtake_an_earlier_one():
+    """pi3's first SGA layer in the chunked modes, in small: one module whose own code first
+    holds a large fixed transient beside one whole-sequence tensor, then (after a child
+    returns) several whole-sequence tensors. At 16 and 24 frames the first stretch holds the
+    peak, at 300 the second: a line of the module's peak misses it, the stretches' lines
+    (PhasePeaks' segments) do not."""
+
+    class Crossing(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.mid = torch.nn.Identity()
+
+        def forward(self, x):  # x: [S, 64] float32, 256 bytes a frame
+            transient = torch.empty(16384)  # 64 KiB, whatever the frame count
+            a = x * 2
+            del transient
+            a = self.mid(a)
+            b, c = x * 3, x * 4
+            return a + b + c  # 5 x 256 bytes a frame alive at once
+
+    model, found = Crossing(), {}
+    for S in (16, 24, 300):
+        x = torch.zeros(S, 64)
+        with PhasePeaks(model) as meter:
+            model(x)
+        found[S] = meter
+    assert found[300].peak == 5 * 256 * 300
+    for parts, right in ((lambda m: m.phases, False), (lambda m: m.segments, True)):
+        lines = PeakLines.through(16, parts(found[16]), 24, parts(found[24]))
+        assert (lines.peak(300) == found[300].peak) is right, lines.peak(300)
 
 
 class _Escapes(TorchDispatchMode):
@@ -269,11 +322,12 @@ FAST_VS_FULL = [  # family, memory mode, frame counts, whether the largest count
 @pytest.mark.parametrize("family,memory,frames,search", FAST_VS_FULL)
 def test_a_plan_read_off_small_traces_equals_tracing_every_count(family, memory, frames, search):
     """``plan`` traces 9, 16 and 24 frames a setting (518 x 392) and reads larger counts off
-    the FLOP polynomial and the phases' peak lines. 36 frames are no whole number of 8-frame
-    chunks nor of 8192-token ones; 300 are hundreds of them. Against a trace of every count
-    (today's planner): the FLOPs are equal, the activation memory within 1% and, on a card 5% larger
-    than 36 frames of AVGGT(4) need, the largest count that fits (today found by tracing each
-    count its search tries) within the search's own step (1%, at least a frame)."""
+    the FLOP polynomial and the peak lines of each stretch of code. 36 frames are no whole
+    number of 8-frame chunks nor of 8192-token ones; 300 are hundreds of them. Against a
+    trace of every count (today's planner): the FLOPs are equal, the activation memory within
+    1% and, on a card 5% larger than 36 frames of AVGGT(4) need, the largest count that fits
+    (today found by tracing each count its search tries) within the search's own step (1%,
+    at least a frame)."""
     fake = FakeTensorMode()
     model, _ = planned_model(family, fake)
     fixed = sum(t.numel() * t.element_size() for t in (*model.parameters(), *model.buffers())) / 1e9 + avggt.planning.CUDA_OVERHEAD_GB
@@ -325,12 +379,12 @@ def test_planned_time_of_avggt9_at_800_frames_is_the_papers_measurement():
     assert flops / per_second == pytest.approx(50, rel=0.25)
 
 
-def test_the_flop_polynomial_is_exact_and_the_peak_is_the_largest_phase_line():
+def test_the_flop_polynomial_is_exact_and_the_peak_is_the_largest_line():
     flops = lambda S: 4 * 1024 * (1041 * S) ** 2 + 24 * 1041 * S * 1024**2 + 7  # noqa: E731  integers past 2**53
     polynomial = exact_polynomial({S: flops(S) for S in (9, 16, 24)})
     assert all(polynomial(S) == flops(S) for S in (1, 300, 2000, 10**6))
     lines = PeakLines.through(16, {"trunk": 100, "heads": 500, "once": 7}, 24, {"trunk": 260, "heads": 580})
-    assert set(lines.start) == {"trunk", "heads"}  # a phase seen at one count only has no line
+    assert set(lines.start) == {"trunk", "heads"}  # a part seen at one count only has no line
     assert lines.peak(16) == 500 and lines.peak(56) == 900 and lines.peak(100) == 100 + 20 * 84  # the heads', then the trunk's
     assert lines.reach(900) == 56 and lines.reach(899) == 55 and lines.reach(10) == 0 and lines.bytes_per_frame == 20
 

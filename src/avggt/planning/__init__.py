@@ -1,9 +1,10 @@
 """Plan a run before it starts: FLOPs, peak memory and time for any frame count and sigma.
 
-The model runs one forward per setting on fake tensors (``FakeTensorMode``): every shape,
+The model runs a few forwards per setting at small frame counts on fake tensors
+(``FakeTensorMode``), and larger counts are read off their fits (:mod:`.fit`): every shape,
 FLOP and allocation is that of a real run, but no weight or activation is allocated, so
 VGGT-1B at 5,000 frames is planned in seconds on a laptop. FLOPs come from
-``FlopCounterMode``; memory from :class:`avggt.bench.PeakMemory` (the weights, plus the
+``FlopCounterMode``'s formulas; memory from :class:`avggt.bench.PeakMemory` (the weights, plus the
 most bytes alive at once during the forward, input images and outputs included, plus a
 fixed allowance for the CUDA context); time from the FLOPs at a fraction of the card's
 peak throughput. Every row, the original model's included, is planned with the same

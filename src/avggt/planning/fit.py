@@ -10,9 +10,9 @@ q / k / v only past ``chunk_tokens`` tokens):
   SGA linear in them times the kept keys, which are affine in ``S`` (every frame's
   specials, a fixed number of patches a subsampled frame, a first frame kept whole); work
   done in chunks of rows adds up to the same;
-- each phase's peak bytes (:class:`~.trace.PhasePeaks`) are a line in ``S``: whole-sequence
-  tensors plus one chunk's transients, exact through counts that are whole numbers of
-  every chunk.
+- the peak bytes of each stretch of a module's own code (:class:`~.trace.PhasePeaks`'
+  segments) are a line in ``S``: whole-sequence tensors plus one chunk's transients, exact
+  through counts that are whole numbers of every chunk.
 
 :func:`sample_counts` picks the counts to trace."""
 
@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Callable
+from typing import Callable, Hashable
 
 from ..adapters import registry
 from ..config import AVGGTConfig
@@ -62,19 +62,20 @@ def exact_polynomial(points: dict[int, int]) -> Callable[[int], Fraction]:
 
 @dataclass(frozen=True)
 class PeakLines:
-    """Each phase's peak bytes as a line in the frame count, through two traced counts; the
-    peak at a count is the largest of the lines (which phase holds the peak changes with the
-    count: VGGT's heads at 100 frames, its trunk at 1,000)."""
+    """The peak bytes of each part of a forward (:class:`~.trace.PhasePeaks`' segments) as a
+    line in the frame count, through two traced counts; the peak at a count is the largest of
+    the lines (which part holds the peak changes with the count: VGGT's heads at 100 frames,
+    its trunk at 1,000)."""
 
     frames: int  # the first traced count
-    start: dict[str, int]  # each phase's peak there
-    slope: dict[str, float]  # and its bytes a frame
+    start: dict[Hashable, int]  # each part's peak there
+    slope: dict[Hashable, float]  # and its bytes a frame
 
     @classmethod
-    def through(cls, a: int, phases_a: dict[str, int], b: int, phases_b: dict[str, int]) -> PeakLines:
-        """The lines through the phases' peaks at ``a`` and ``b`` frames (phases seen at both)."""
-        both = phases_a.keys() & phases_b.keys()
-        return cls(a, {p: phases_a[p] for p in both}, {p: (phases_b[p] - phases_a[p]) / (b - a) for p in both})
+    def through(cls, a: int, parts_a: dict[Hashable, int], b: int, parts_b: dict[Hashable, int]) -> PeakLines:
+        """The lines through the parts' peaks at ``a`` and ``b`` frames (parts seen at both)."""
+        both = parts_a.keys() & parts_b.keys()
+        return cls(a, {p: parts_a[p] for p in both}, {p: (parts_b[p] - parts_a[p]) / (b - a) for p in both})
 
     def peak(self, frames: int) -> float:
         """The planned peak bytes at ``frames``."""

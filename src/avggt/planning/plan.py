@@ -94,14 +94,15 @@ def plan(
 class _Traced:
     flops: int
     peak: int | None  # None: not measured
-    phases: dict[str, int] | None  # PhasePeaks' peaks; None: not kept
+    segments: dict[tuple[str, str], int] | None  # PhasePeaks' peaks of each stretch of code; None: not kept
 
 
 class _Costs:
     """FLOPs and peak bytes of ``net`` as patched now (one setting and memory mode, at one
     size and dtype) at any frame count: counts up to :func:`~.fit.sample_counts`' traced, each
     once (this setting's cache of traces), larger ones read off the FLOP polynomial through
-    the three and the phases' peak lines through the larger two."""
+    the three and the peak lines of each stretch of code (:class:`~.trace.PhasePeaks`' segments)
+    through the larger two."""
 
     def __init__(self, net: nn.Module, fake: FakeTensorMode, family: str, width: int, height: int, dtype: str, label: str,
                  progress: Callable[[str], None] | None) -> None:
@@ -112,16 +113,17 @@ class _Costs:
         self._flops: Callable[[int], Fraction] | None = None
         self._lines: PeakLines | None = None
 
-    def _trace(self, frames: int, peak: bool = True, phases: bool = False) -> _Traced:
-        """The FLOPs at ``frames``, and its peak bytes, and each phase's, where asked."""
+    def _trace(self, frames: int, peak: bool = True, segments: bool = False) -> _Traced:
+        """The FLOPs at ``frames``, and its peak bytes, and each segment's, where asked."""
         have = self.traced.get(frames)
-        if have is not None and (have.peak is not None or not peak) and (have.phases is not None or not phases):
+        if have is not None and (have.peak is not None or not peak) and (have.segments is not None or not segments):
             return have
         if self.progress is not None:
             self.progress(f"{self.label}: tracing {frames} frames")
-        found = {} if phases else None
-        flops, most = forward_cost(self.net, self.fake, frames, self.width, self.height, self.dtype, phases=found, peak=peak or phases)
-        self.traced[frames] = _Traced(flops, most if peak or phases else None, found)
+        found = {} if segments else None
+        measured = peak or segments
+        flops, most = forward_cost(self.net, self.fake, frames, self.width, self.height, self.dtype, peak=measured, segments=found)
+        self.traced[frames] = _Traced(flops, most if measured else None, found)
         return self.traced[frames]
 
     def flops(self, frames: int) -> int:
@@ -140,11 +142,11 @@ class _Costs:
             return self._trace(frames).peak
         if self._lines is None:
             a, b = self._sampled()
-            self._lines = PeakLines.through(first, a.phases, second, b.phases)
+            self._lines = PeakLines.through(first, a.segments, second, b.segments)
         return self._lines.peak(frames)
 
     def _sampled(self) -> tuple[_Traced, _Traced]:
-        return tuple(self._trace(S, phases=True) for S in self.samples[1:])
+        return tuple(self._trace(S, segments=True) for S in self.samples[1:])
 
 
 def frames_that_fit(
@@ -154,18 +156,18 @@ def frames_that_fit(
     """For a table of many cards: the frame count of ``model`` (the original with
     ``sigma=None``, else AVGGT(sigma)) under ``memory`` whose planned memory reaches each of
     ``budgets_gb``; the planned MB a frame at large counts; the model's source sentence.
-    Each phase's peak (:class:`PhasePeaks`) is a straight line through the two ``probe``
-    counts, and the memory at a count the largest of them (:func:`plan` checks its largest
-    count by planning it)."""
+    The peak of each stretch of code (:class:`PhasePeaks`' segments) is a straight line
+    through the two ``probe`` counts, and the memory at a count the largest of them
+    (:func:`plan` checks its largest count by planning it)."""
     check_memory(memory)
     width, height = parse_size(size, registry.family(model).patch)
     fake = FakeTensorMode()
     net, source = planned_model(model, fake)
     fixed = sum(t.numel() * t.element_size() for t in (*net.parameters(), *net.buffers())) + CUDA_OVERHEAD_GB * 1e9
     patch_model(net, **(dict(sigma=1, t_early=0) if sigma is None else dict(sigma=sigma)), memory=memory)
-    found: list[dict[str, int]] = [{}, {}]
-    for S, phases in zip(probe, found):
-        forward_cost(net, fake, S, width, height, dtype, flops=False, phases=phases)
+    found: list[dict[tuple[str, str], int]] = [{}, {}]
+    for S, segments in zip(probe, found):
+        forward_cost(net, fake, S, width, height, dtype, flops=False, segments=segments)
     lines = PeakLines.through(probe[0], found[0], probe[1], found[1])
     return {g: lines.reach(g * 1e9 - fixed) for g in budgets_gb}, lines.bytes_per_frame / 1e6, source
 

@@ -60,31 +60,45 @@ def _host_memory(model: nn.Module, meter: PeakMemory, images_on_host: bool) -> c
 
 
 class PhasePeaks(PeakMemory):
-    """:class:`PeakMemory`, and in ``phases`` the most bytes alive while each module of
-    ``model`` (by name; "" outside them) is the innermost one running; none without a model.
-    A phase's peak is linear in the frame count (whole-sequence tensors plus a fixed chunk's
-    transients), but which phase holds the overall peak can change with it (VGGT's heads at
-    100 frames, its last trunk layer at 1,000), so a larger count's peak is the largest of the
-    phases' lines. With ``flops`` it also sums, in the same pass, ``FlopCounterMode``'s
-    formulas (matrix products, convolutions, attention) over the ops (``flops``): its count
-    without its module tracker, and one dispatch mode fewer (each costs every op a call)."""
+    """:class:`PeakMemory`, and the most bytes alive while each module of ``model`` (by name;
+    "" outside them) is the innermost one running: in ``segments`` for each stretch of its own
+    code, keyed ``(module, the child module that returned last in it)`` ("" before the first),
+    and in ``phases`` for the whole module; none without a model. A stretch's peak is linear
+    in the frame count (whole-sequence tensors plus a fixed chunk's transients), but which
+    one holds the overall peak can change with it (VGGT's heads at 100 frames, its last trunk
+    layer at 1,000), even within one module (pi3's first SGA layer: computing its keys a chunk
+    at a time up to about 150 frames, its output a chunk at a time after, with one more
+    whole-sequence tensor), so a larger count's peak is the largest of the stretches' lines.
+    With ``flops`` it also sums, in the same pass, ``FlopCounterMode``'s formulas (matrix
+    products, convolutions, attention) over the ops (``flops``): its count without its
+    module tracker, and one dispatch mode fewer (each costs every op a call)."""
 
     def __init__(self, model: nn.Module | None = None, flops: bool = False) -> None:
         super().__init__()
         self._names = None if model is None else {id(m): name for name, m in model.named_modules()}
         self._formulas = flop_registry if flops else {}
-        self._running: list[str] = []
-        self.phases: dict[str, int] = {}
+        self._running: list[tuple[str, str]] = []  # (module, its child that returned last), innermost last
+        self.segments: dict[tuple[str, str], int] = {}
         self.flops = 0
+
+    @property
+    def phases(self) -> dict[str, int]:
+        """The most bytes alive while each module is the innermost one running."""
+        found: dict[str, int] = {}
+        for (module, _), peak in self.segments.items():
+            found[module] = max(found.get(module, 0), peak)
+        return found
 
     def __enter__(self):
         from torch.nn.modules.module import register_module_forward_hook, register_module_forward_pre_hook
 
         def enter(module: nn.Module, args: tuple) -> None:
-            self._running.append(self._names.get(id(module), type(module).__name__))
+            self._running.append((self._names.get(id(module), type(module).__name__), ""))
 
         def leave(module: nn.Module, args: tuple, out: Any) -> None:
-            self._running.pop()
+            name, _ = self._running.pop()
+            if self._running:
+                self._running[-1] = (self._running[-1][0], name)
 
         self._hooks = [] if self._names is None else [register_module_forward_pre_hook(enter), register_module_forward_hook(leave, always_call=True)]
         return super().__enter__()
@@ -102,13 +116,14 @@ class PhasePeaks(PeakMemory):
             self.flops += formula(*args, **kwargs, out_val=out)
         self._record(args, kwargs, out)
         if self._names is not None:
-            phase = self._running[-1] if self._running else ""
-            self.phases[phase] = max(self.phases.get(phase, 0), self.current)
+            segment = self._running[-1] if self._running else ("", "")
+            self.segments[segment] = max(self.segments.get(segment, 0), self.current)
         return out
 
 
 def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int, height: int, dtype: str = "fp32",
-                 device: str = "cuda", flops: bool = True, phases: dict[str, int] | None = None, peak: bool = True) -> tuple[int, int]:
+                 device: str = "cuda", flops: bool = True, phases: dict[str, int] | None = None, peak: bool = True,
+                 segments: dict[tuple[str, str], int] | None = None) -> tuple[int, int]:
     """FLOPs and peak bytes of one forward of ``model`` (built under ``fake``) on one scene of
     ``frames`` fake ``width x height`` images, under the autocast rules of ``device`` for
     bf16 / fp16. The peak counts what is alive at once from the input images on: images
@@ -116,12 +131,13 @@ def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int
     time, :func:`avggt.patch.takes_host_images`: then each chunk), activations, what the
     heads read and the outputs (weights are not counted here).
     ``flops=False`` counts no FLOPs (0) and ``peak=False`` no bytes (0), each a little faster.
-    A ``phases`` dict is filled with :class:`PhasePeaks`' peak of each module."""
+    A ``phases`` dict is filled with :class:`PhasePeaks`' peak of each module, a ``segments``
+    dict with its peak of each stretch of a module's own code."""
     fam = registry.family(registry.detect(model).family_of())
     with fake, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*CUDA is not available.*")
         warnings.filterwarnings("ignore", message=".*torch.cuda.amp.autocast.*deprecated.*", category=FutureWarning)
-        memory = PhasePeaks(None if phases is None else model, flops=flops)
+        memory = PhasePeaks(None if phases is None and segments is None else model, flops=flops)
         with torch.no_grad(), PositionBound(max(width, height)), memory, contextlib.nullcontext() if peak else memory.excluding():
             on_host = device == "cuda" and takes_host_images(model)
             with memory.excluding() if on_host else contextlib.nullcontext():
@@ -131,4 +147,6 @@ def forward_cost(model: nn.Module, fake: FakeTensorMode, frames: int, width: int
             del out, args
     if phases is not None:
         phases.update(memory.phases)
+    if segments is not None:
+        segments.update(memory.segments)
     return memory.flops, memory.peak
