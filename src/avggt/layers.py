@@ -136,16 +136,16 @@ class PatchedAttention:
         q, k, v = attention_qkv(call.state, self, x, pos, norm=norm, dtype=self._avggt_dtype(x), selection=self._avggt_streamed_split(call))
         h = None
         for rows, piece in self._avggt_pieces(call, q, k, v, query_rows(call.state, x.shape[1], x.shape[0])):
-            piece = x[:, rows] + layer_scale(self._avggt_project(piece))
+            update = layer_scale(self._avggt_project(piece))
             if h is None:
-                whole = rows.stop is None or rows.stop - rows.start == x.shape[1]
-                if out is not None and out.dtype == piece.dtype and out.shape == (*x.shape[:2], *piece.shape[2:]):
+                dtype, shape = torch.result_type(x, update), (*x.shape[:2], *update.shape[2:])
+                if out is not None and out.dtype == dtype and out.shape == shape:
                     h = out
-                elif whole:
-                    return piece
+                elif rows.stop is None or rows.stop - rows.start == x.shape[1]:
+                    return x + update
                 else:
-                    h = piece.new_empty((*x.shape[:2], *piece.shape[2:]))
-            h[:, rows] = piece
+                    h = update.new_empty(shape, dtype=dtype)
+            torch.add(x[:, rows], update, out=h[:, rows])  # the residual add written in place, not a piece copied in
         return h
 
 
