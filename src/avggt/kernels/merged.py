@@ -56,7 +56,9 @@ def merged_attention(
     for logit, _ in extra:
         top = torch.maximum(top, logit)
     weights = [torch.exp(lse - top)] + [torch.exp(logit - top) for logit, _ in extra]
-    total = sum(weights)
+    total = weights[0]
+    for weight in weights[1:]:
+        total = total + weight
     B, H, T, D = out_kept.shape
     # laid out [B, T, H, D], as the output projection reads it (its transpose then a view, not a
     # copy), except under autograd, which takes no out=
