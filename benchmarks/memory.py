@@ -14,6 +14,7 @@ same setting.
 
     python benchmarks/memory.py                       # defaults below; table, CSV and PNG in benchmarks/results
     python benchmarks/memory.py --smoke               # tiny sizes, for the tests
+    python benchmarks/memory.py --time-only --settings "AVGGT(4)" --families vggt pi3   # only the modes' times
 """
 
 from __future__ import annotations
@@ -70,6 +71,7 @@ def image_size(family: str, height: int, width_px: int) -> tuple[int, int]:
 
 COLUMNS = ["family", "setting", "memory", "exact", "frames", "peak RSS MB", "peak tensors MB", "RSS MB / frame",
            "tensors MB / frame", "floor MB / frame", "slope / floor", "time vs all"]
+TIME_COLUMNS = ["family", "setting", "memory", "exact", "time vs all"]
 
 
 def _model(spec: dict) -> torch.nn.Module:
@@ -142,6 +144,11 @@ def measure(args) -> list[dict]:
         for setting in args.settings:
             ratios = time_ratios(args, family, setting)
             for memory in [m for m in args.modes if m in modes_of(family)]:
+                if args.time_only:
+                    rows.append({"family": family, "setting": setting, "memory": memory, "exact": MEMORY_MODES[memory],
+                                 "time vs all": ratios[memory]})
+                    print(format_table(rows[-1:], TIME_COLUMNS), flush=True)
+                    continue
                 spec = dict(family=family, setting=setting, memory=memory, frames=args.frames, width=args.width, heads=args.heads,
                             height=args.height, width_px=args.width_px, chunk_tokens=args.chunk_tokens,
                             chunk_frames=args.chunk_frames, threads=args.threads)
@@ -192,6 +199,7 @@ def main(argv=None) -> None:
     p.add_argument("--chunk-frames", type=int, default=8)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--time-only", action="store_true", help="only the modes' times, no memory runs (no CSV or plot)")
     p.add_argument("--smoke", action="store_true", help="tiny sizes: VGGT, the original maths, 'all' and 'chunked', two frame counts, one repeat, one thread")
     p.add_argument("--out", default="benchmarks/results")
     p.add_argument("--worker", help=argparse.SUPPRESS)
@@ -204,6 +212,10 @@ def main(argv=None) -> None:
         args.chunk_tokens, args.chunk_frames = 16, 2
         args.families, args.settings, args.modes = ["vggt"], ["original"], ["all", "chunked"]
     rows = measure(args)
+    if args.time_only:
+        print(f"\n{args.time_frames} frames of {args.height}x{args.width_px}, width {args.width}, fp32, {args.threads} thread(s), "
+              f"chunks of {args.chunk_tokens} tokens / {args.chunk_frames} frames, {args.repeats} rounds\n{format_table(rows, TIME_COLUMNS)}")
+        return
     out = Path(args.out)
     written = write_rows(rows, out / "memory", COLUMNS)
     if plot(rows, out / "memory.png"):
