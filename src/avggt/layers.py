@@ -138,14 +138,17 @@ class PatchedAttention:
         for rows, piece in self._avggt_pieces(call, q, k, v, query_rows(call.state, x.shape[1], x.shape[0])):
             update = layer_scale(self._avggt_project(piece))
             if h is None:
-                dtype, shape = torch.result_type(x, update), (*x.shape[:2], *update.shape[2:])
+                dtype, shape = torch.promote_types(x.dtype, update.dtype), (*x.shape[:2], *update.shape[2:])
                 if out is not None and out.dtype == dtype and out.shape == shape:
                     h = out
                 elif rows.stop is None or rows.stop - rows.start == x.shape[1]:
                     return x + update
                 else:
                     h = update.new_empty(shape, dtype=dtype)
-            torch.add(x[:, rows], update, out=h[:, rows])  # the residual add written in place, not a piece copied in
+            if torch.compiler.is_compiling():  # Dynamo takes no out= into a view; Inductor fuses the add and the copy
+                h[:, rows] = x[:, rows] + update
+            else:  # the residual add written in place, not a piece copied in
+                torch.add(x[:, rows], update, out=h[:, rows])
         return h
 
 

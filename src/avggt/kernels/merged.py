@@ -61,9 +61,10 @@ def merged_attention(
         total = total + weight
     B, H, T, D = out_kept.shape
     # laid out [B, T, H, D], as the output projection reads it (its transpose then a view, not a
-    # copy), except under autograd, which takes no out=
+    # copy), except under autograd, which takes no out=, and under Dynamo, which takes none into a
+    # view (Inductor picks the layout itself)
     grad = torch.is_grad_enabled() and (out_kept.requires_grad or total.requires_grad)
-    into = None if grad else out_kept.new_empty((B, T, H, D), dtype=torch.promote_types(out_kept.dtype, total.dtype)).transpose(1, 2)
+    into = None if grad or torch.compiler.is_compiling() else out_kept.new_empty((B, T, H, D), dtype=torch.promote_types(out_kept.dtype, total.dtype)).transpose(1, 2)
     out = torch.mul(out_kept, (weights[0] / total).unsqueeze(-1), out=into)
     for weight, (_, value) in zip(weights[1:], extra):
         out.addcmul_((weight / total).unsqueeze(-1), value)
