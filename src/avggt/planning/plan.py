@@ -64,8 +64,7 @@ def plan(
 
     fake = FakeTensorMode()
     net, source = planned_model(model, fake)
-    weight_bytes = sum(t.numel() * t.element_size() for t in (*net.parameters(), *net.buffers()))
-    fixed_gb = weight_bytes / 1e9 + CUDA_OVERHEAD_GB
+    fixed_gb = _fixed_bytes(net) / 1e9
 
     avggt_settings = {} if t_early is None else dict(t_early=t_early)
     settings = [("original", dict(sigma=1, t_early=0))] + [(f"AVGGT({s})", dict(sigma=s, **avggt_settings)) for s in sigmas]
@@ -163,13 +162,18 @@ def frames_that_fit(
     width, height = parse_size(size, registry.family(model).patch)
     fake = FakeTensorMode()
     net, source = planned_model(model, fake)
-    fixed = sum(t.numel() * t.element_size() for t in (*net.parameters(), *net.buffers())) + CUDA_OVERHEAD_GB * 1e9
+    fixed = _fixed_bytes(net)
     patch_model(net, **(dict(sigma=1, t_early=0) if sigma is None else dict(sigma=sigma)), memory=memory)
     found: list[dict[tuple[str, str], int]] = [{}, {}]
     for S, segments in zip(probe, found):
         forward_cost(net, fake, S, width, height, dtype, flops=False, segments=segments)
     lines = PeakLines.through(probe[0], found[0], probe[1], found[1])
     return {g: lines.reach(g * 1e9 - fixed) for g in budgets_gb}, lines.bytes_per_frame / 1e6, source
+
+
+def _fixed_bytes(net: nn.Module) -> float:
+    """What a plan adds to every forward's peak: the weights and buffers, and the CUDA context."""
+    return sum(t.numel() * t.element_size() for t in (*net.parameters(), *net.buffers())) + CUDA_OVERHEAD_GB * 1e9
 
 
 def _largest_fitting(memory_at: Callable[[int], float], planned: dict[int, float], budget_gb: float) -> int:
