@@ -44,9 +44,14 @@ def test_speed_benchmark_compiled_beside_eager(tmp_path):
 
 @pytest.mark.slow
 def test_where_time_goes_profiles_both_methods():
-    out = run("where_time_goes.py", "--families", "vggt", "--frames", 2, "--size", 28, "--width", 32, "--heads", 2, "--top", 5)
-    assert "| op | original | sigma4 | sigma4 - original |" in out and "aten::" in out
-    assert "| module | original | sigma4 | sigma4 - original |" in out and "global_blocks.*.attn" in out
+    # Every row of both tables (about 35 modules here): at this width the modules' times are too
+    # close to say which few come first.
+    out = run("where_time_goes.py", "--families", "vggt", "--frames", 2, "--size", 28, "--width", 32, "--heads", 2, "--top", 100)
+    assert "| op | original | sigma4 | sigma4 - original |" in out and "| aten::" in out
+    assert "| module | original | sigma4 | sigma4 - original |" in out
+    modules = {line.split(" | ")[0][2:]: line.split(" | ")[1:3] for line in out.splitlines() if line.startswith("| ")}
+    assert {"(whole)", "global_blocks.*.attn", "frame_blocks.*.attn"} <= modules.keys()
+    assert all(float(s) > 0 for s in modules["global_blocks.*.attn"])
 
 
 @pytest.mark.slow
