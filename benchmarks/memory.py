@@ -10,7 +10,8 @@ each against frames is the memory a frame costs; beside it the floor: the bytes 
 must hold at the peak (its residual stream, what the heads read in the mode's dtype, its
 input image and its outputs, fp32). The time of each mode is measured in one process, the
 modes taking turns (``avggt.bench.measure_in_turns``), as a ratio to ``"all"`` with the
-same setting.
+same setting; ``--time-only`` times ``"all"`` a second time in each round as a control, whose
+ratio shows how much of a mode's difference this machine's noise could make.
 
     python benchmarks/memory.py                       # defaults below; table, CSV and PNG in benchmarks/results
     python benchmarks/memory.py --smoke               # tiny sizes, for the tests
@@ -119,18 +120,24 @@ def _slope(xs: list[int], ys: list[float]) -> float:
     return sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
 
 
+CONTROL = "all (again)"
+
+
 def time_ratios(args, family: str, setting: str) -> dict[str, float]:
-    """Seconds of each mode over those of ``"all"``, the modes taking turns in this process."""
+    """Seconds of each mode over those of ``"all"``, the modes taking turns in this process
+    (with :data:`CONTROL` last under ``--time-only``)."""
     torch.set_num_threads(args.threads)
     spec = dict(family=family, setting=setting, memory="all", width=args.width, heads=args.heads,
                 chunk_tokens=args.chunk_tokens, chunk_frames=args.chunk_frames)
     model = _model(spec)
     images = random_images(1, args.time_frames, *image_size(family, args.height, args.width_px))
     settings = dict(chunk_tokens=args.chunk_tokens, chunk_frames=args.chunk_frames, **SETTINGS[setting])
-    modes = [m for m in args.modes if m in modes_of(family)]
+    modes = ["all"] + [m for m in args.modes if m in modes_of(family) and m != "all"]  # the ratios' baseline
     setups = {m: (lambda m=m: avggt.patch_model(model, memory=m, **settings)) for m in modes}
+    if args.time_only:
+        setups[CONTROL] = setups["all"]
     found = measure_in_turns(setups, lambda: model(images), repeats=args.repeats)
-    return {m: found[m].seconds / found["all"].seconds for m in modes}
+    return {m: found[m].seconds / found["all"].seconds for m in setups}
 
 
 def modes_of(family: str) -> tuple[str, ...]:
@@ -143,12 +150,12 @@ def measure(args) -> list[dict]:
     for family in args.families:
         for setting in args.settings:
             ratios = time_ratios(args, family, setting)
+            if args.time_only:
+                rows += [{"family": family, "setting": setting, "memory": memory, "exact": MEMORY_MODES.get(memory, True),
+                          "time vs all": ratio} for memory, ratio in ratios.items()]
+                print(format_table(rows[-len(ratios):], TIME_COLUMNS), flush=True)
+                continue
             for memory in [m for m in args.modes if m in modes_of(family)]:
-                if args.time_only:
-                    rows.append({"family": family, "setting": setting, "memory": memory, "exact": MEMORY_MODES[memory],
-                                 "time vs all": ratios[memory]})
-                    print(format_table(rows[-1:], TIME_COLUMNS), flush=True)
-                    continue
                 spec = dict(family=family, setting=setting, memory=memory, frames=args.frames, width=args.width, heads=args.heads,
                             height=args.height, width_px=args.width_px, chunk_tokens=args.chunk_tokens,
                             chunk_frames=args.chunk_frames, threads=args.threads)

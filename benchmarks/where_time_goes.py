@@ -9,6 +9,7 @@ difference to the original's.
 
     python benchmarks/where_time_goes.py --families vggt --frames 16 --full
     python benchmarks/where_time_goes.py --upstream --families vggt pi3 --frames 16   # the upstream classes
+    python benchmarks/where_time_goes.py --upstream --families pi3 --frames 16 --dtype bf16
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from common import METHOD_HELP, TRUNKS, Method, build_trunk, trunk_call  # noqa:
 
 import avggt  # noqa: E402
 from avggt.bench import format_table  # noqa: E402
+from avggt.inference import DTYPES  # noqa: E402
 
 
 def op_seconds(call) -> dict[str, float]:
@@ -91,7 +93,7 @@ def median_dicts(runs: list[dict[str, float]]) -> dict[str, float]:
 
 @torch.no_grad()
 def profile(family: str, args) -> None:
-    model = build_trunk(family, args.width, args.heads, upstream=args.upstream)
+    model = build_trunk(family, args.width, args.heads, DTYPES[args.dtype], upstream=args.upstream)
     call = trunk_call(model, family, args.frames, args.size, args.size)
     methods = [Method.parse(m) for m in args.methods]
     ops, modules, seconds = ({m.name: [] for m in methods} for _ in range(3))
@@ -108,7 +110,7 @@ def profile(family: str, args) -> None:
             seconds[method.name].append(time.perf_counter() - start)
     avggt.unpatch_model(model)
     what = "upstream" if args.upstream else f"stand-in, width {args.width}, {args.heads} heads"
-    print(f"\n## {family} ({what}), {args.frames} frames of {args.size}x{args.size}, fp32, {torch.get_num_threads()} threads")
+    print(f"\n## {family} ({what}), {args.frames} frames of {args.size}x{args.size}, {args.dtype}, {torch.get_num_threads()} threads")
     print("plain forward seconds (median): " + ", ".join(f"{m} {statistics.median(s):.3f}" for m, s in seconds.items()))
     print(f"\nper op, self CPU seconds under the profiler (median of {args.repeats}):\n")
     print(table({m: median_dicts(r) for m, r in ops.items()}, "op", args.top))
@@ -125,6 +127,7 @@ def main(argv=None) -> None:
     p.add_argument("--width", type=int, default=256)
     p.add_argument("--heads", type=int, default=4)
     p.add_argument("--full", action="store_true", help="the real width: 1024 channels, 16 heads")
+    p.add_argument("--dtype", default="fp32", choices=sorted(DTYPES))
     p.add_argument("--upstream", action="store_true", help="the families' upstream classes (installed or on PYTHONPATH), at their size")
     p.add_argument("--repeats", type=int, default=1, help="profiled rounds (each profiles every method once)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")

@@ -89,3 +89,11 @@ def test_memory_benchmark_smoke(tmp_path):
     assert [(r["memory"], r["frames"]) for r in rows] == [("all", "2"), ("all", "3"), ("chunked", "2"), ("chunked", "3")]
     assert all(float(r["peak tensors MB"]) > 0 and float(r["time vs all"]) > 0 for r in rows)
     assert (tmp_path / "memory.png").stat().st_size > 1000 and "wrote" in out
+
+
+@pytest.mark.slow
+def test_memory_benchmark_times_all_again_as_a_control():
+    out = run("memory.py", "--smoke", "--time-only", "--modes", "chunked")
+    rows = [line.split(" | ") for line in out.splitlines()[-3:]]
+    assert [r[2] for r in rows] == ["all", "chunked", "all (again)"] and float(rows[0][4].rstrip(" |")) == 1
+    assert all(float(r[4].rstrip(" |")) > 0 for r in rows)
