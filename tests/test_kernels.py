@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from avggt import BackendUnavailable, select_tokens, sigma_to_strides, subsampled_attention
-from avggt.kernels import KeyStream, attention_dtype, subsampled_attention_chunks
+from avggt.kernels import MEAN_WEIGHTS, KeyStream, attention_dtype, subsampled_attention_chunks
 from avggt.kernels.reference import reference_attention
 from avggt.kernels.terms import local_keys, own_key_dots
 from avggt.selection import Layout, Selection
@@ -192,28 +192,31 @@ def test_unavailable_backend_is_refused_with_the_reason():
         subsampled_attention(q, k, v, sel.kept, sel.dropped, backend="flash_attn")
 
 
-class _Cats(torch.overrides.TorchFunctionMode):
-    """Counts ``torch.cat`` calls."""
+class _Copies(torch.overrides.TorchFunctionMode):
+    """Counts the calls that copy keys: ``torch.cat`` and ``index_select``."""
 
     def __init__(self):
         super().__init__()
-        self.count = 0
+        self.cats = self.gathers = 0
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
-        self.count += func is torch.cat
+        self.cats += func is torch.cat
+        self.gathers += func in (torch.index_select, torch.Tensor.index_select)
         return func(*args, **(kwargs or {}))
 
 
-def test_the_mean_column_joins_the_kept_keys_once_a_call():
-    """Each chunk of queries attends to the same fused keys: the unweighted mean key and
-    value are appended to the kept ones once a call, not once a chunk."""
+@pytest.mark.parametrize("mean_weight", MEAN_WEIGHTS)
+def test_the_kept_keys_are_gathered_once_a_call_and_never_copied(mean_weight):
+    """Each chunk of queries attends to the one gathered set of kept keys and values: the
+    mean column merges in closed form, so no second set (kept keys and the mean key joined)
+    is made, once a call or once a chunk."""
     layout = Layout(batch=1, frames=3, grid=(4, 6), specials=2)
     sel = select_tokens(layout, (2, 2), (), "grid", "cpu")
     q, k, v = (torch.randn(1, 2, layout.num_tokens, 8) for _ in range(3))
     for chunk, calls in ((layout.num_tokens, 1), (7, -(-layout.num_tokens // 7))):
-        with _Cats() as cats:
-            pieces = list(subsampled_attention_chunks(q, k, v, sel.kept, sel.dropped, chunk=chunk, backend="sdpa"))
-        assert len(pieces) == calls and cats.count == 2, (chunk, cats.count)
+        with _Copies() as copies:
+            pieces = list(subsampled_attention_chunks(q, k, v, sel.kept, sel.dropped, chunk=chunk, mean_weight=mean_weight, backend="sdpa"))
+        assert len(pieces) == calls and (copies.cats, copies.gathers) == (0, 2), (chunk, copies.cats, copies.gathers)
 
 
 @pytest.mark.parametrize("flags", [dict(diagonal=True, mean=True, mean_weight="single"), dict(diagonal=False, mean=True, mean_weight="count")])

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from .lse import BackendUnavailable, flash_attn_support, flash_attn_with_lse, sdpa_support, sdpa_with_lse
-from .merged import fused_keys, merged_attention
+from .merged import merged_attention
 from .reference import reference_attention
 from .terms import KeySet, KeyStream, join_keys, local_keys, own_key_dots, rowwise_dot
 
@@ -116,7 +116,6 @@ def _prepared(q, k, v, kept, dropped, diagonal, mean, mean_weight, scale, backen
     if combine is not None:
         keys = combine(keys)
     options = dict(diagonal=diagonal, mean=mean, count=mean_weight == "count", scale=scale)
-    fused = None if name == "reference" else fused_keys(keys, q.dtype, mean=mean, count=options["count"])
 
     def attend(rows: slice) -> torch.Tensor:
         q_r, v_r, dropped_r = q[:, :, rows], v[:, :, rows], dropped[rows]
@@ -127,7 +126,7 @@ def _prepared(q, k, v, kept, dropped, diagonal, mean, mean_weight, scale, backen
             own = k.own_dots[:, :, rows] if streamed else (own_key_dots if name == "reference" else rowwise_dot)(q_r, k[:, :, rows])
         if name == "reference":
             return reference_attention(q_r, v_r, own, dropped_r, keys, **options)
-        return merged_attention(q_r, v_r, own, dropped_r, keys, fused, attend=_ATTEND[name], **options)
+        return merged_attention(q_r, v_r, own, dropped_r, keys, attend=_ATTEND[name], **options)
 
     return attend
 

@@ -12,24 +12,12 @@ from .terms import KeySet, accumulation_dtype, diagonal_logits, mean_logits
 AttentionWithLSE = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, float], tuple[torch.Tensor, torch.Tensor]]
 
 
-def fused_keys(keys: KeySet, dtype: torch.dtype, *, mean: bool, count: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """The keys and values of the one fused call, made once a call (every chunk of queries
-    attends to them): the kept ones and, an unweighted mean column being just one more key,
-    the dropped tokens' mean key and value after them."""
-    if not (mean and not count and keys.num_dropped > 0):
-        return keys.keys, keys.values
-    k_mean, v_mean = keys.means()
-    return (torch.cat([keys.keys, k_mean.to(dtype).unsqueeze(2)], dim=2),
-            torch.cat([keys.values, v_mean.to(dtype).unsqueeze(2)], dim=2))
-
-
 def merged_attention(
     q: torch.Tensor,
     v: torch.Tensor,
     own_dots: torch.Tensor | None,
     dropped: torch.Tensor,
     keys: KeySet,
-    fused: tuple[torch.Tensor, torch.Tensor],
     *,
     diagonal: bool,
     mean: bool,
@@ -37,17 +25,17 @@ def merged_attention(
     scale: float,
     attend: AttentionWithLSE,
 ) -> torch.Tensor:
-    """The queries ``q`` over the ``fused`` keys and values (:func:`fused_keys` of ``keys``)
-    in one call, the diagonal and (count-weighted) mean columns merged in closed form."""
+    """The queries ``q`` over the kept keys and values of ``keys`` in one call, the diagonal
+    and mean columns merged in closed form. The mean joins there, not as one more key of the
+    call: appended to the kept keys it would copy them, a second set alive beside the first."""
     diagonal = diagonal and keys.num_dropped > 0
     mean = mean and keys.num_dropped > 0
-    if mean:
-        k_mean, v_mean = keys.means()
-    out_kept, lse = attend(q, *fused, scale)
+    out_kept, lse = attend(q, keys.keys, keys.values, scale)
     extra: list[tuple[torch.Tensor, torch.Tensor]] = []  # (logit [B,H,T], value [B,H,T|1,D])
     if diagonal:
         extra.append((diagonal_logits(own_dots, dropped, scale), v))
-    if mean and count:
+    if mean:
+        k_mean, v_mean = keys.means()
         extra.append((mean_logits(q, k_mean, scale, keys.num_dropped, count), v_mean.unsqueeze(-2)))
     if not extra:
         return out_kept
