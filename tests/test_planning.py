@@ -20,7 +20,7 @@ from avggt.bench import PeakMemory, count_flops
 from avggt.cli import main
 from avggt.inference import model_inputs
 from avggt.config import AVGGTConfig
-from avggt.planning import CudaAutocast, PhasePeaks, PositionBound, build_fake, forward_cost, plan, planned_model
+from avggt.planning import CudaAutocast, PhasePeaks, PositionBound, build_fake, forward_cost, frames_that_fit, plan, planned_model
 from avggt.planning.fit import PeakLines, exact_polynomial, sample_counts
 from avggt.planning.plan import _largest_fitting
 from avggt.testing import build, random_images
@@ -346,6 +346,22 @@ def test_a_plan_read_off_small_traces_equals_tracing_every_count(family, memory,
         largest = _largest_fitting(traced, {36: fixed + full["AVGGT(4)"][36][1] / 1e9}, card)
         step = max(1, largest // 100)
         assert rows[-1]["setting"] == "AVGGT(4)" and abs(rows[-1]["max frames"] - largest) <= step, (rows[-1], largest)
+
+
+@pytest.mark.slow
+def test_frames_that_fit_agree_with_the_plan_and_avggt_holds_less_a_frame_offloaded():
+    """``frames_that_fit`` (the docs' tables: lines through 32 and 96 frames) and ``plan``
+    (three small traces, then its search) find the same largest count for pi3 ``"offload"``
+    on 80 GB, within the search's 1% step. AVGGT(4) plans under 0.95 of the original's MB a
+    frame there: a subsampled layer holds its kept keys and values once (a quarter of the
+    tokens) where a dense one holds all of them; a second copy of the kept set (the mean key
+    joined to it) put it 1.4% above the original's."""
+    rows = plan("pi3", frames=[300], sigmas=[4], memory="offload", mem_gb=80)
+    slopes = {}
+    for row, sigma in zip(rows, (None, 4)):
+        fits, slopes[sigma], _ = frames_that_fit("pi3", (80.0,), sigma, "offload")
+        assert abs(fits[80.0] - row["max frames"]) <= max(1, row["max frames"] // 100), (row, fits)
+    assert slopes[4] < 0.95 * slopes[None], slopes
 
 
 @pytest.mark.slow
