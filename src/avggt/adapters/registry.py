@@ -18,12 +18,13 @@ from .pi3 import PI3, PI3X
 from .streamvggt import FAMILY as STREAMVGGT
 from .vggt import FAMILY as VGGT
 from .vggt_omega import FAMILY as VGGT_OMEGA
+from .worldmirror import FAMILY as WORLDMIRROR
 
-FAMILIES: dict[str, Family] = {f.name: f for f in (VGGT, PI3, PI3X, VGGT_OMEGA, DA3, MAPANYTHING, STREAMVGGT)}
+FAMILIES: dict[str, Family] = {f.name: f for f in (VGGT, PI3, PI3X, VGGT_OMEGA, DA3, MAPANYTHING, STREAMVGGT, WORLDMIRROR)}
 # StreamVGGT's aggregator is VGGT's with causal layers: asked first, so VGGT's adapter sees only the rest
 ADAPTERS: tuple[type[FamilyAdapter], ...] = (STREAMVGGT.adapter,) + tuple(f.adapter for f in FAMILIES.values() if f is not STREAMVGGT)
 DEFAULT_FAMILY = VGGT.name  # what the command line and the planner run when no family is named
-SUPPORTED = "a VGGT (or its Aggregator), StreamVGGT, VGGT-Omega, Pi3, Pi3X, Depth Anything 3 or MapAnything model"
+SUPPORTED = "a VGGT (or its Aggregator), StreamVGGT, VGGT-Omega, Pi3, Pi3X, Depth Anything 3, MapAnything or WorldMirror model"
 # Families without a calibrated t_early convert VGGT's share of its global layers (9 of 24),
 # rounded half up: a starting point; `avggt analyze` calibrates it on real weights.
 T_EARLY_SHARE = 9 / 24

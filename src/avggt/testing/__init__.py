@@ -1,5 +1,5 @@
 """Small random-weight stand-ins for every family (VGGT, pi3, Pi3X, VGGT-Omega, Depth
-Anything 3, MapAnything, StreamVGGT), for tests, benchmarks, the demo and the planner.
+Anything 3, MapAnything, StreamVGGT, WorldMirror 2.0), for tests, benchmarks, the demo and the planner.
 
 They mirror the upstream module trees and forward semantics (so ``patch_model`` treats
 them as it treats the real classes) and are written here; no upstream code is used.
@@ -10,16 +10,17 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from . import da3, mapanything, streamvggt, vggt_omega
+from . import da3, mapanything, streamvggt, vggt_omega, worldmirror
 from .da3 import DepthAnything3Net
 from .mapanything import MapAnything
 from .pi3 import Pi3, Pi3X
 from .streamvggt import StreamVGGT
 from .vggt import VGGT, Aggregator
 from .vggt_omega import VGGTOmega
+from .worldmirror import WorldMirror
 
 __all__ = [
-    "Aggregator", "DepthAnything3Net", "MapAnything", "Pi3", "Pi3X", "StreamVGGT", "VGGT", "VGGTOmega", "build", "make_sensitive", "random_images",
+    "Aggregator", "DepthAnything3Net", "MapAnything", "Pi3", "Pi3X", "StreamVGGT", "VGGT", "VGGTOmega", "WorldMirror", "build", "make_sensitive", "random_images",
 ]
 
 CLASSES = {
@@ -28,6 +29,7 @@ CLASSES = {
     "da3": DepthAnything3Net, "da3_backbone": da3.DinoVisionTransformer,
     "mapanything": MapAnything, "mapanything_trunk": mapanything.MultiViewAlternatingAttentionTransformerIFR,
     "streamvggt": StreamVGGT, "streamvggt_aggregator": streamvggt.Aggregator,
+    "worldmirror": WorldMirror, "worldmirror_trunk": worldmirror.VisualGeometryTransformer,
 }
 
 
@@ -47,7 +49,7 @@ def make_sensitive(model: nn.Module, gamma: float = 0.5, special_std: float = 1.
     for name, param in model.named_parameters():
         if name.endswith(("ls1.gamma", "ls2.gamma")):
             param.fill_(gamma)
-        elif name.split(".")[-1] in ("camera_token", "register_token"):
+        elif name.split(".")[-1] in ("camera_token", "register_token", "cam_token", "reg_token"):
             param.normal_(std=special_std)
     return model
 

@@ -17,12 +17,17 @@ from ..base import FamilyAdapter
 
 class AggregatorAdapter(FamilyAdapter):
     """An aggregator entry, found by ``aggregator_attributes`` on the model or its
-    ``aggregator``. ``positions_per_frame``: whether the entry builds the first block's
-    positions a frame at a time (``[B*S, P, 2]``) rather than one table for every frame."""
+    ``entry_name`` attribute (``aggregator``). ``positions_per_frame``: whether the entry
+    builds the first block's positions a frame at a time (``[B*S, P, 2]``) rather than one
+    table for every frame. ``special_tokens``: the entry's parameters ``(1, 2, n, C)`` that
+    give frame 0 its own special tokens (index 0) and every later frame the others, in the
+    order they open a frame."""
 
     entry_method = "forward"
+    entry_name = "aggregator"
     aggregator_attributes: tuple[str, ...]
     positions_per_frame = True
+    special_tokens = ("camera_token", "register_token")
 
     @classmethod
     def is_aggregator(cls, module: nn.Module) -> bool:
@@ -30,20 +35,21 @@ class AggregatorAdapter(FamilyAdapter):
 
     @classmethod
     def matches(cls, model: nn.Module) -> bool:
-        aggregator = getattr(model, "aggregator", None)
+        aggregator = getattr(model, cls.entry_name, None)
         return cls.is_aggregator(model) or (isinstance(aggregator, nn.Module) and cls.is_aggregator(aggregator))
 
     def entry(self) -> nn.Module:
-        return self.model if self.is_aggregator(self.model) else self.model.aggregator
+        return self.model if self.is_aggregator(self.model) else getattr(self.model, self.entry_name)
 
     def first_block(self) -> nn.Module:
         """The block upstream's entry runs first (where the trunk's inputs are taken)."""
         raise NotImplementedError
 
     def later_frame_specials(self) -> torch.Tensor:
-        """``[1, specials, C]``: the camera and register tokens of every frame but frame 0."""
+        """``[1, n, C]``: the first ``n`` special tokens of every frame but frame 0 (the camera
+        and register tokens; special tokens after them, such as prior tokens, are not frame 0's own)."""
         agg = self.entry()
-        return torch.cat([agg.camera_token[:, 1], agg.register_token[:, 1]], dim=1)
+        return torch.cat([getattr(agg, name)[:, 1] for name in self.special_tokens], dim=1)
 
     def inputs_in_chunks(self, method, images: torch.Tensor, size: int, memory: str) -> tuple[torch.Tensor, Any]:
         """The trunk's tokens ``[B*S, P, C]`` and positions from upstream's entry run on

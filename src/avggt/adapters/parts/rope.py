@@ -1,5 +1,7 @@
 """RoPE without upstream's host sync: a capability for families whose 2D RoPE sizes its
-cos/sin table with ``int(positions.max()) + 1``.
+cos/sin table with ``int(positions.max()) + 1`` (:class:`LayoutSizedRope`), or builds one
+row per cell of a grid read from ``positions.max()`` (DINOv3's normalised RoPE:
+:class:`GridSizedRope`).
 
 That ``int()`` reads a device tensor on the host (a CUDA sync, and a ``torch.compile``
 graph break on every call: ``Tensor.item()`` is not traced). Inside a patched model's
@@ -92,6 +94,63 @@ def rotate_2d(tokens: torch.Tensor, positions: torch.Tensor, cos: torch.Tensor, 
     o[..., 0, :].add_(t[..., 1, :] * s[..., 0, :])
     o[..., 1, :].add_(t[..., 0, :] * s[..., 1, :])
     return out
+
+
+@dataclass(frozen=True)
+class GridRopeTable:
+    """A RoPE whose table has a row per cell of an ``H x W`` position grid, built by
+    ``table(H, W, device, dtype) -> (sin, cos)`` (each ``[H*W, head_dim]``) and read at row
+    ``row * W + column``, rotating a whole head as ``x * cos + rotate_half(x) * sin``;
+    its forward reads ``H, W`` from ``positions.max()`` per call (a host sync). The grid's
+    cell ``(0, 0)``, where special tokens sit, has angles of its own: they are rotated too."""
+
+    table: str
+
+    def fits(self, rope: object) -> bool:
+        return isinstance(rope, nn.Module) and callable(getattr(rope, self.table, None))
+
+
+NORMALIZED_ROPE = GridRopeTable("_get_sincos_for_grid")  # DINOv3-style NormalizedRotaryPositionEmbedding2D (WorldMirror 2.0)
+
+
+def rotate_half(x: torch.Tensor) -> torch.Tensor:
+    """``[a, b] -> [-b, a]`` over the last axis."""
+    first, second = x.chunk(2, dim=-1)
+    return torch.cat((-second, first), dim=-1)
+
+
+@cache
+def grid_sized(parts: GridRopeTable) -> type:
+    """The mixin that runs a ``parts``-shaped RoPE with its grid read from the call's layout:
+    the patch grid, one more row and column where special tokens take position ``(0, 0)``
+    and the patches sit at their grid index + 1 (the rows and columns ``positions.max()``
+    finds). The table is the module's own, so the numbers are its forward's."""
+
+    def forward(self, tokens: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+        call = STATE.call
+        if call is None or call.state is not self._avggt_state:
+            return super(mixin, self).forward(tokens, positions)
+        shift = 1 if call.layout.specials else 0
+        rows, cols = (n + shift for n in call.layout.grid)
+        sin, cos = getattr(self, parts.table)(rows, cols, tokens.device, tokens.dtype)
+        cell = (positions[..., 0] * cols + positions[..., 1]).long()
+        return tokens * F.embedding(cell, cos).unsqueeze(1) + rotate_half(tokens) * F.embedding(cell, sin).unsqueeze(1)
+
+    doc = "RoPE with its position grid read from the patched call's layout, not from positions.max()."
+    mixin = type("GridSizedRope", (), {"forward": forward, "__doc__": doc})
+    return mixin
+
+
+@dataclass(frozen=True)
+class GridSizedRope:
+    """The part that makes the RoPE module ``where(adapter)`` names grid-sized, where it has ``parts``."""
+
+    parts: GridRopeTable
+    where: Callable[[Any], object]
+
+    def swaps(self, adapter: Any, config: Any) -> list[tuple[nn.Module, type]]:
+        rope = self.where(adapter)
+        return [(rope, grid_sized(self.parts))] if self.parts.fits(rope) else []
 
 
 class _FreshCache:
