@@ -74,6 +74,25 @@ def dense_causal_sga(q, k, v, keep, tokens_per_frame, *, diagonal=True, mean=Tru
     return probs[..., :T] @ v + probs[..., T:] * v_mean
 
 
+def normalized_rope_by_hand(tokens, positions, base=100.0):
+    """DINOv3-style normalised 2D RoPE written out per token: the grid is ``positions.max() + 1``
+    rows and columns, cell ``(r, c)`` at coordinates ``y = 2 (r + 1/2) / H - 1``,
+    ``x = 2 (c + 1/2) / W - 1``; frequency ``i`` of ``D / 4`` turns dimension ``i`` (by ``y``)
+    and ``D / 4 + i`` (by ``x``) with their partners ``D / 2`` further on, by
+    ``2 pi coordinate / base ** (4 i / D)``."""
+    B, heads, N, D = tokens.shape
+    H, W = int(positions[..., 0].max()) + 1, int(positions[..., 1].max()) + 1
+    y = 2 * (positions[..., 0].double() + 0.5) / H - 1  # [B, N]
+    x = 2 * (positions[..., 1].double() + 0.5) / W - 1
+    quarter = D // 4
+    period = base ** (4 * torch.arange(quarter, dtype=torch.float64) / D)
+    angle = torch.cat([y[..., None], x[..., None]], dim=-1).repeat_interleave(quarter, -1)  # [B, N, D / 2]
+    angle = 2 * math.pi * angle / period.repeat(2)
+    cos, sin = angle.cos()[:, None].to(tokens.dtype), angle.sin()[:, None].to(tokens.dtype)
+    first, second = tokens[..., : D // 2], tokens[..., D // 2 :]
+    return torch.cat([first * cos - second * sin, second * cos + first * sin], dim=-1)
+
+
 def _qkv_by_hand(attn, h, pos):
     B, N, C = h.shape
     qkv = attn.qkv(h).view(B, N, 3, attn.num_heads, C // attn.num_heads)
@@ -105,7 +124,7 @@ def global_blocks_of(model):
             return [b for i, b in enumerate(m.blocks) if i >= m.alt_start and i % 2 == 1]
         if hasattr(m, "self_attention_blocks"):  # MapAnything: even layers
             return list(m.self_attention_blocks)[0::2]
-    return list(getattr(model, "aggregator", model).global_blocks)
+    return list(next(m for m in model.modules() if hasattr(m, "global_blocks")).global_blocks)  # VGGT's aggregator, WorldMirror's trunk
 
 
 @contextmanager
@@ -172,7 +191,7 @@ def tensors_of(found):
 
 def trunk_module(model):
     """The module whose output is what the trunk hands the heads, per stand-in family."""
-    for name in ("info_sharing", "backbone", "aggregator"):
+    for name in ("info_sharing", "backbone", "aggregator", "visual_geometry_transformer"):
         if hasattr(model, name):
             return getattr(model, name)
     return model
