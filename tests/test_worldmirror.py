@@ -315,3 +315,45 @@ def test_real_trunk_rope_is_the_formula_and_its_sequence_parallel_blocks_are_ref
     trunk.global_blocks[0].__class__ = block.DistBlock
     with pytest.raises(TypeError, match="its blocks are DistBlock"):
         avggt.patch_model(trunk)
+
+
+# ---- frame-parallel: the trunk split over two processes ---------------------------------------
+
+def _trunk_for_shards():
+    torch.manual_seed(0)
+    return avggt.patch_model(make_sensitive(build("worldmirror_trunk")).requires_grad_(False), mean_weight="count")
+
+
+def _shard_worker(rank, world, init, out_dir):
+    import datetime
+
+    torch.distributed.init_process_group("gloo", init_method=init, rank=rank, world_size=world, timeout=datetime.timedelta(seconds=60))
+    try:
+        stats = avggt.distributed.CommStats()
+        with torch.no_grad():
+            out = avggt.distributed.run(_trunk_for_shards(), views(1, 5)[0]["img"], stats=stats)
+        try:
+            avggt.distributed.run(_trunk_for_shards(), views(1, 5)[0]["img"], priors=real_priors(1, 5, torch.float32)[1])
+        except ValueError as err:
+            refused = str(err)
+        if rank == 0:
+            torch.save((torch.stack(out[0]), stats.total("kept keys and values"), refused), f"{out_dir}/rank0.pt")
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_two_processes_run_the_trunk_as_one_and_send_the_kept_keys(tmp_path):
+    """Shards [3, 2]: the outputs of one process; rank 0 receives rank 1's kept keys and values
+    (frames 3 and 4: 7 specials + 2 x 3 kept patches each, float32) at each of the 15 SGA
+    layers, the figure docs/families.md's comparison with Ulysses counts; priors, given per
+    frame and normalised over the scene, refused by name."""
+    import torch.multiprocessing as mp
+
+    mp.start_processes(_shard_worker, args=(2, f"file://{tmp_path}/init", str(tmp_path)), nprocs=2, start_method="spawn")
+    got, received, refused = torch.load(tmp_path / "rank0.pt")
+    with torch.no_grad():
+        want = torch.stack(_trunk_for_shards()(views(1, 5)[0]["img"])[0])
+    assert rel(got, want) < FP32_TOL
+    assert received == 15 * 2 * 2 * 2 * (7 + 2 * 3) * 16 * 4  # layers, k and v, heads, frames, kept a frame, head_dim, float32
+    assert "cannot run frame-parallel with priors" in refused
