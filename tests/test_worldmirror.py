@@ -357,3 +357,18 @@ def test_two_processes_run_the_trunk_as_one_and_send_the_kept_keys(tmp_path):
     assert rel(got, want) < FP32_TOL
     assert received == 15 * 2 * 2 * 2 * (7 + 2 * 3) * 16 * 4  # layers, k and v, heads, frames, kept a frame, head_dim, float32
     assert "cannot run frame-parallel with priors" in refused
+
+
+@pytest.mark.slow
+def test_patched_compiles_to_one_graph_where_upstreams_rope_breaks():
+    """Unpatched, the normalised RoPE's positions.max().item() breaks the graph; patched (its
+    grid from the layout), the whole model, heads included, is one graph, in both memory modes."""
+    from test_compile import explain, graphs_and_breaks
+
+    model = stand_in()
+    inputs = views(1, 2, True)
+    call = lambda data: model(data[0], cond_flags=data[1])  # noqa: E731
+    assert explain(call, inputs).graph_break_count > 0
+    for settings in (dict(), dict(memory="heads", sigma=1, t_early=0)):
+        avggt.patch_model(model, **settings)
+        assert graphs_and_breaks(call, inputs) == (1, 0), settings
