@@ -33,7 +33,7 @@ SMALL = dict(embed_dim=32, num_heads=2)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything"])
+@pytest.mark.parametrize("family", ["vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything", "worldmirror"])
 def test_fake_forward_counts_the_flops_of_a_real_run(family):
     images = random_images(1, 3, 64 if family == "vggt_omega" else 70, 96 if family == "vggt_omega" else 98)
     torch.manual_seed(0)
