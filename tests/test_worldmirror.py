@@ -14,7 +14,7 @@ import torch
 import avggt
 from avggt.testing import build, make_sensitive, random_images
 from avggt.testing.worldmirror import NormalizedRotaryPositionEmbedding2D
-from oracle import kept_mask_loop, normalized_rope_by_hand, reference_model, rel, schedule, tensors_of, trunk_outputs
+from oracle import assert_same_in_two_threads, kept_mask_loop, normalized_rope_by_hand, reference_model, rel, schedule, tensors_of, trunk_outputs
 
 FP32_TOL = 1e-5
 GRID = (3, 5)  # 42 x 70 images: a non-square grid that strides 2 do not divide
@@ -177,6 +177,13 @@ def test_normalized_rope_rotates_the_specials_and_is_sized_from_the_layout():
     (q, p), o = calls[-1]
     assert torch.equal(o, type(patched)._avggt_parent.forward(patched, q, p))
     assert type(patched).__name__.startswith("AVGGTGridSizedRope")
+
+
+def test_two_threads_with_different_shapes_and_priors():
+    model = avggt.patch_model(stand_in(), mean_weight="count")
+    inputs = [views(1, 3, True, seed=1), views(2, 2, False, seed=2)]
+    want = [_whole(model, *x)[1] for x in inputs]
+    assert_same_in_two_threads(lambda x: tensors_of(model(x[0], cond_flags=x[1])), inputs, want)
 
 
 # ---- refusals ---------------------------------------------------------------------------------
