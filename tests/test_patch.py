@@ -235,7 +235,7 @@ def test_selection_is_built_once_per_forward(monkeypatch):
 
 
 def test_unsupported_model_is_named():
-    with pytest.raises(TypeError, match="must be a VGGT \\(or its Aggregator\\), StreamVGGT, VGGT-Omega, Pi3, Pi3X, Depth Anything 3 or MapAnything model; got Linear"):
+    with pytest.raises(TypeError, match="must be a VGGT \\(or its Aggregator\\), StreamVGGT, VGGT-Omega, Pi3, Pi3X, Depth Anything 3, MapAnything or WorldMirror model; got Linear"):
         avggt.patch_model(torch.nn.Linear(2, 2))
     with pytest.raises(TypeError, match="must be a torch.nn.Module"):
         avggt.patch_model("vggt")

@@ -258,15 +258,15 @@ def _cpu_imports():
             del sys.modules[name]
 
 
-def real_trunk(seed=0):
+def real_trunk(seed=0, normalized_rope=True):
     """Upstream's ``VisualGeometryTransformer`` as WorldMirror builds it (normalised RoPE, priors
-    enabled), narrow, with a conv patch embedding, random weights."""
+    enabled; or with its VGGT-style RoPE), narrow, with a conv patch embedding, random weights."""
     if importlib.util.find_spec("hyworld2") is None:
         pytest.skip("HY-World-2.0's source is not on PYTHONPATH (no package on the index)")
     with _cpu_imports():
         module = importlib.import_module(f"{UPSTREAM}.models.visual_transformer")
     torch.manual_seed(seed)
-    trunk = module.VisualGeometryTransformer(embed_dim=64, depth=24, num_heads=4, patch_embed="conv", normalized_rope=True,
+    trunk = module.VisualGeometryTransformer(embed_dim=64, depth=24, num_heads=4, patch_embed="conv", normalized_rope=normalized_rope,
                                              enable_cond=True, init_values=0.5)
     return make_sensitive(trunk).eval().requires_grad_(False)
 
@@ -308,6 +308,19 @@ def test_real_trunk_matches_the_dense_oracle_with_and_without_priors(settings):
         assert rel(trunk_outputs(model, images.float())[0], want) < FP32_TOL, flags
     assert rel(want, original) > 1e-3
     avggt.unpatch_model(trunk)
+
+
+def test_real_trunk_with_its_vggt_style_rope_matches_the_oracle():
+    trunk = real_trunk(normalized_rope=False).double()
+    images, priors = real_priors(1, 3, torch.float64)
+    model = _Trunk(trunk, priors, [1, 1, 1])
+    keep = kept_mask_loop(3, GRID, 7, (2, 2), (0,))
+    with torch.no_grad():
+        with reference_model(trunk, schedule(24, 9), 3, GRID, 7, keep):
+            want = trunk_outputs(model, images)[0]
+        avggt.patch_model(trunk, backend="reference")
+        assert type(trunk.rope).__name__.startswith("AVGGTLayoutSizedRope")
+        assert rel(trunk_outputs(model, images)[0], want) < 1e-10
 
 
 def test_real_trunk_rope_is_the_formula_and_its_sequence_parallel_blocks_are_refused():
