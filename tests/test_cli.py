@@ -374,7 +374,7 @@ def test_help_shows_every_flag_with_help_and_an_example():
 def test_every_family_is_a_choice_of_run_eval_and_plan():
     from avggt.cli import parser
 
-    families = {"vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything", "streamvggt"}
+    families = {"vggt", "pi3", "pi3x", "vggt_omega", "da3", "mapanything", "streamvggt", "worldmirror"}
     commands = parser()._subparsers._group_actions[0].choices
     for name in ("run", "eval", "plan", "analyze"):
         model = next(a for a in commands[name]._actions if a.dest == "model")
