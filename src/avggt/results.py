@@ -1,10 +1,23 @@
 """What ``avggt run`` writes (one scene's outputs as numpy arrays) and the views of it that the
-PLY, COLMAP, preview and viewer outputs share: confident points, colours, cameras."""
+PLY, COLMAP, preview and viewer outputs share: confident points, colours, cameras; and how
+every output reaches its path (:func:`atomic_output`: a temporary file beside it, then a
+rename, so an interrupted write leaves the earlier file as it was).
+
+A result is a mapping of arrays with the frame first: the arrays of an ``.npz``, or a
+:class:`avggt.framestore.FrameStore`, whose ``iter_frames`` lets the PLY writer take one
+frame at a time (:func:`frames`)."""
 
 from __future__ import annotations
 
+import contextlib
+import math
+import os
+import shutil
+import tempfile
+import uuid
+import zipfile
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterable, Iterator, Mapping
 
 import numpy as np
 import torch
@@ -27,6 +40,12 @@ def load_result(path: str | Path) -> dict[str, np.ndarray]:
             result = {k: data[k] for k in data.files}
     except Exception as err:  # noqa: BLE001 - numpy raises several kinds for a bad file
         raise ValueError(f"{path} is not a readable .npz: {err}") from None
+    check_result(result, path)
+    return result
+
+
+def check_result(result: Result, path: str | Path) -> Result:
+    """``result`` (read from ``path``) holds the keys the views need; a clear error otherwise."""
     missing = [k for k in REQUIRED if k not in result]
     if missing:
         raise ValueError(f"{path} lacks {', '.join(missing)}: write it with 'avggt run'")
@@ -85,29 +104,205 @@ def check_cameras(K: np.ndarray) -> None:
                          f"fy={focal[i, 1]:.4g}); cameras need finite positive focals (random weights give such cameras)")
 
 
+PLY_RECORD = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+
+
 def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray) -> None:
-    """A binary little-endian PLY of ``points [N, 3]`` with ``colors [N, 3]`` in [0, 1].
+    """A binary little-endian PLY of ``points [N, 3]`` with ``colors [N, 3]`` in [0, 1]."""
+    write_ply_parts(path, [(points, colors)])
+
+
+def write_ply_parts(path: str | Path, parts: Iterable[tuple[np.ndarray, np.ndarray]]) -> int:
+    """One PLY of the ``(points [N, 3], colors [N, 3] in [0, 1])`` pairs of ``parts`` in turn
+    (a frame at a time: only one part is in memory); returns the number of points.
 
     The format is a short header and one packed record per point, so no PLY library is needed.
-    """
-    points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-    colors = (np.clip(np.asarray(colors, dtype=np.float32).reshape(-1, 3), 0, 1) * 255).round().astype(np.uint8)
-    record = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-    data = np.empty(len(points), dtype=record)
-    for i, axis in enumerate("xyz"):
-        data[axis] = points[:, i]
-    for i, channel in enumerate(("red", "green", "blue")):
-        data[channel] = colors[:, i]
-    header = (
-        "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {len(points)}\n"
-        "property float x\nproperty float y\nproperty float z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
-    )
-    with open(path, "wb") as fh:
-        fh.write(header.encode("ascii"))
-        fh.write(data.tobytes())
+    The header holds the count, known at the end: the records go to a temporary file first."""
+    count = 0
+    with atomic_output(path) as tmp, tempfile.TemporaryFile(dir=tmp.parent) as body:
+        for points, colors in parts:
+            points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+            rgb = (np.clip(np.asarray(colors, dtype=np.float32).reshape(-1, 3), 0, 1) * 255).round().astype(np.uint8)
+            data = np.empty(len(points), dtype=PLY_RECORD)
+            for i, axis in enumerate("xyz"):
+                data[axis] = points[:, i]
+            for i, channel in enumerate(("red", "green", "blue")):
+                data[channel] = rgb[:, i]
+            body.write(data.tobytes())
+            count += len(points)
+        header = (
+            "ply\nformat binary_little_endian 1.0\n"
+            f"element vertex {count}\n"
+            "property float x\nproperty float y\nproperty float z\n"
+            "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+        )
+        with open(tmp, "wb") as fh:
+            fh.write(header.encode("ascii"))
+            body.seek(0)
+            shutil.copyfileobj(body, fh)
+    return count
+
+
+def frames(result: Result, keys: Iterable[str]) -> Iterator[dict[str, np.ndarray]]:
+    """The arrays ``keys`` of each frame of ``result`` in turn: a store's own ``iter_frames``
+    (read from disk a frame at a time), else slices of the arrays in memory."""
+    keys = list(keys)
+    if hasattr(result, "iter_frames"):
+        yield from result.iter_frames(keys)
+        return
+    for i in range(len(result["conf"])):
+        yield {k: np.asarray(result[k][i]) for k in keys}
+
+
+def write_confident_ply(path: str | Path, result: Result, quantile: float = CONF_QUANTILE) -> str:
+    """The PLY of :func:`confident`'s points of ``result`` in their colours, read a frame at a
+    time (a store of any length fits in memory: two passes find the threshold, one writes);
+    returns :func:`kept_points`' words. Equal to ``write_ply(path, points[keep], colors[keep])``."""
+    threshold, finite, constant = _threshold(result, quantile)
+    kept = [0]
+
+    def parts() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        for frame in frames(result, ("points", "conf", "images")):
+            keep = np.isfinite(frame["points"]).all(-1) & np.isfinite(frame["conf"])
+            if threshold is not None:
+                keep &= frame["conf"] >= threshold
+            kept[0] += int(keep.sum())
+            yield frame["points"][keep], colors({"images": frame["images"][None]})[0][keep]
+
+    write_ply_parts(path, parts())
+    if constant:
+        return f"{kept[0]:,} points: all the finite ones, the confidence being one value everywhere"
+    return f"{kept[0]:,} of {finite:,} points, confidence at least its median"
+
+
+def _threshold(result: Result, quantile: float) -> tuple[Any, int, bool]:
+    """``np.quantile`` of the finite confidences of ``result`` (where its point is finite too),
+    found exactly a frame at a time: two 16-bit radix-select passes over the float32 bits find
+    the two order statistics the quantile lies between, and ``np.quantile`` of those two at the
+    same fraction gives numpy's own rounding. Also the finite count and whether the finite
+    confidences are all one value. ``None`` as the threshold where no point is finite."""
+    if not 0 <= quantile <= 1:
+        raise ValueError(f"quantile must be in [0, 1]; got {quantile}")
+
+    def keys() -> Iterator[np.ndarray]:
+        for frame in frames(result, ("points", "conf")):
+            conf = np.asarray(frame["conf"], dtype=np.float32)
+            finite = np.isfinite(frame["points"]).all(-1) & np.isfinite(conf)
+            bits = conf[finite].view(np.uint32)  # float order as unsigned order: negatives flipped, positives' sign bit set
+            yield np.where(bits >> 31 == 1, ~bits, bits | np.uint32(0x80000000))
+
+    count, low, high = 0, None, None
+    for key in keys():
+        count += len(key)
+        if len(key):
+            low = key.min() if low is None else min(low, key.min())
+            high = key.max() if high is None else max(high, key.max())
+    if count == 0:
+        return None, 0, False
+    virtual = quantile * (count - 1)
+    ranks = [int(np.floor(virtual)), min(int(np.floor(virtual)) + 1, count - 1)]
+    prefixes: list[Any] = [None, None]  # the high digits found so far of each rank's key
+    for shift in (16, 0):
+        hist = np.zeros((2, 1 << 16), dtype=np.int64)
+        for key in keys():
+            for j, prefix in enumerate(prefixes):
+                part = key if prefix is None else key[key >> 16 == prefix]
+                hist[j] += np.bincount((part >> shift) & 0xFFFF, minlength=1 << 16)
+        for j in range(2):
+            cum = np.cumsum(hist[j])
+            digit = int(np.searchsorted(cum, ranks[j], side="right"))
+            ranks[j] -= int(cum[digit - 1]) if digit else 0
+            prefixes[j] = digit if prefixes[j] is None else (prefixes[j] << 16) | digit
+    values = _from_keys(np.array(prefixes, dtype=np.uint32))
+    threshold = np.quantile(values, virtual - math.floor(virtual))  # python floats, as np.quantile's own fraction
+    low, high = _from_keys(np.array([low, high], dtype=np.uint32))
+    return threshold, count, bool(low == high)  # -0.0 == 0.0, as np.ptp has it
+
+
+def _from_keys(keys: np.ndarray) -> np.ndarray:
+    """The float32 values of radix-select keys (the inverse of the map in :func:`_threshold`)."""
+    return np.where(keys >> 31 == 1, keys & np.uint32(0x7FFFFFFF), ~keys).astype(np.uint32).view(np.float32)
 
 
 def to_numpy(outputs: dict[str, Any]) -> dict[str, np.ndarray]:
     return {k: v.detach().float().cpu().numpy() for k, v in outputs.items() if torch.is_tensor(v)}
+
+
+def write_npz(path: str | Path, arrays: Mapping[str, np.ndarray]) -> Path:
+    """``arrays`` as a compressed ``.npz`` at ``path`` (``np.savez_compressed``), written atomically."""
+    with atomic_output(path) as tmp:
+        np.savez_compressed(tmp, **arrays)
+    return Path(path)
+
+
+def write_npz_members(path: str | Path, members: Iterable[tuple[str, np.dtype, tuple[int, ...], Iterable[np.ndarray]]]) -> Path:
+    """A compressed ``.npz`` that ``np.load`` reads as ``np.savez_compressed`` wrote it, each
+    member written from pieces: ``(name, dtype, shape, pieces)``, whose pieces are the array's
+    C-order blocks along its first axis (one frame each), so no array is ever held whole."""
+    with atomic_output(path) as tmp, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for name, dtype, shape, pieces in members:
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                header = {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False, "shape": tuple(shape)}
+                np.lib.format.write_array_header_2_0(member, header)
+                written = 0
+                for piece in pieces:
+                    piece = np.ascontiguousarray(piece, dtype=dtype)
+                    member.write(piece.tobytes())
+                    written += piece.size
+                if written != int(np.prod(shape)):
+                    raise ValueError(f"npz member {name!r}: pieces gave {written} values, its shape {tuple(shape)} needs {int(np.prod(shape))}")
+    return Path(path)
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | Path, folder: bool = False) -> Iterator[Path]:
+    """A temporary path beside ``path`` (same folder and suffix, so format-by-suffix writers
+    such as ``np.savez`` and ``savefig`` keep working) to write to; on success it is fsynced
+    and renamed over ``path`` (``os.replace``: readers see the old file or the new, never a
+    part). On any failure the temporary file is removed, the earlier file at ``path`` is left
+    as it was, and an ``OSError`` says which path could not be written.
+
+    ``folder=True``: the temporary path is a folder (COLMAP's model); the earlier folder is
+    moved aside only once the new one is complete, then the new one renamed in and the old
+    one removed."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
+    if folder:
+        tmp.mkdir()
+    try:
+        yield tmp
+        _fsync(tmp)
+        if folder and path.is_dir():
+            old = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.old")
+            os.replace(path, old)
+            try:
+                os.replace(tmp, path)
+            except BaseException:
+                os.replace(old, path)
+                raise
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+        _fsync(path.parent)
+    except BaseException as err:
+        if tmp.is_dir() and not tmp.is_symlink():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
+        if isinstance(err, OSError):  # the temporary name would only confuse: say the user's path
+            why = f"[Errno {err.errno}] {err.strerror}" if err.errno and err.strerror else str(err)
+            failure = OSError(f"could not write {path}: {why}")
+            failure.errno = err.errno
+            raise failure from err
+        raise
+
+
+def _fsync(path: Path) -> None:
+    """Flush ``path`` (a file, or a folder's entries and files) to the disk."""
+    targets = [path] if not path.is_dir() else [*(p for p in path.rglob("*") if p.is_file()), path]
+    for target in targets:
+        fd = os.open(target, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
