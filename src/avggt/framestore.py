@@ -106,8 +106,8 @@ class FrameStore(Mapping[str, np.ndarray]):
         frame = {k: np.asarray(v) for k, v in frame.items()}
         if not self._arrays:
             self._start(frame)
-        expected = {k: (a.shape[1:], a.dtype) for k, a in self._arrays.items()}
-        given = {k: (v.shape, v.dtype) for k, v in frame.items()}
+        expected = {k: f"{list(a.shape[1:])} {np.dtype(a.dtype)}" for k, a in self._arrays.items()}
+        given = {k: f"{list(v.shape)} {v.dtype}" for k, v in frame.items()}
         if given != expected:
             wrong = sorted(k for k in expected.keys() | given.keys() if expected.get(k) != given.get(k))
             raise ValueError(f"frame {len(self)} of {self.path} differs from the first frame in {', '.join(wrong)}: "
