@@ -124,3 +124,32 @@ def test_image_names_may_name_subfolders_of_the_images_folder(tmp_path):
     assert sorted(p.relative_to(tmp_path / "images").as_posix() for p in (tmp_path / "images").rglob("*.png")) == [
         "a.png", "left/b.png", "left/c.png"]
     assert sorted(image.name for image in read(tmp_path).images.values()) == ["a.png", "left/b.png", "left/c.png"]
+
+
+def test_an_interrupted_export_leaves_the_earlier_model(tmp_path, monkeypatch):
+    """The model is written beside the folder and swapped in whole: a failure midway (the disk
+    full while the second image is saved) leaves the earlier model as it was, and nothing else."""
+    from PIL import Image
+
+    result, _ = consistent_result(seed=1)
+    folder = tmp_path / "model"
+    write_colmap(result, folder)
+    before = {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+    saved = []
+    original = Image.Image.save
+
+    def save(self, path, *args, **kwargs):
+        if saved:
+            raise OSError(28, "No space left on device")
+        saved.append(path)
+        return original(self, path, *args, **kwargs)
+
+    monkeypatch.setattr(Image.Image, "save", save)
+    with pytest.raises(OSError, match=f"could not write {re.escape(str(folder))}: \\[Errno 28\\] No space left on device"):
+        write_colmap(consistent_result(seed=2)[0], folder)
+    assert {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()} == before
+    assert [p.name for p in tmp_path.iterdir()] == ["model"]
+    monkeypatch.undo()
+    (folder / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="holds more than a COLMAP model \\(notes.txt\\)"):
+        write_colmap(result, folder)

@@ -23,3 +23,22 @@ def test_preview_draws_points_and_cameras(tmp_path):
     result["points"][:] = np.nan  # nothing to draw but the cameras: still a picture, no red
     empty = np.asarray(Image.open(save_preview(result, tmp_path / "q.png")).convert("RGB")).astype(int)
     assert count(empty, (230, 26, 26)) == 0 and count(empty, green) > 300
+
+
+def test_an_interrupted_preview_leaves_the_earlier_picture(tmp_path, monkeypatch):
+    import matplotlib.figure
+    import pytest
+
+    result, _ = consistent_result(seed=5)
+    path = save_preview(result, tmp_path / "p.png")
+    before = path.read_bytes()
+
+    def savefig(self, target, *args, **kwargs):
+        with open(target, "wb") as fh:
+            fh.write(b"\x89PNG half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", savefig)
+    with pytest.raises(OSError, match=f"could not write {path}: \\[Errno 28\\] No space left on device"):
+        save_preview(result, path)
+    assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["p.png"]

@@ -15,6 +15,8 @@ import torch
 from torch.utils import flop_counter
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from . import results
+
 
 @dataclass
 class Measurement:
@@ -233,10 +235,10 @@ def write_rows(rows: list[dict[str, Any]], path: str | Path, columns: list[str] 
     path.parent.mkdir(parents=True, exist_ok=True)
     columns = columns or list(dict.fromkeys(k for r in rows for k in r))
     written = [path.with_suffix(".csv"), path.with_suffix(".md")]
-    with open(written[0], "w", newline="") as fh:
+    with results.atomic_output(written[0]) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
-    written[1].write_text(format_table(rows, columns) + "\n")
+    results.write_text(written[1], format_table(rows, columns) + "\n")
     return written
 

@@ -13,6 +13,7 @@ import numpy as np
 from . import results
 
 MAX_POINTS = 500_000
+MODEL_PARTS = ("sparse", "images")  # what a model folder holds; an earlier model there is replaced whole
 
 
 def require_pycolmap(purpose: str = "writing a COLMAP model") -> ModuleType:
@@ -49,11 +50,12 @@ def write_colmap(
       is a path relative to ``images/`` (``sub/a.png`` makes ``images/sub``) and must stay
       inside it: an absolute name or a ``..`` part is refused before anything is written.
 
-    Binary files by default, ``text=True`` for ``.txt``.
+    Binary files by default, ``text=True`` for ``.txt``. The model is written into a
+    temporary folder beside ``folder`` and renamed into place whole
+    (:func:`avggt.results.atomic_output`): an interrupted write leaves an earlier model as it was.
+    A ``folder`` that holds anything but ``sparse/`` and ``images/`` is refused.
     """
     pycolmap = require_pycolmap()
-    from PIL import Image
-
     K = results.intrinsics(result)
     results.check_cameras(K)
     frames, height, width = np.asarray(result["conf"]).shape
@@ -73,6 +75,20 @@ def write_colmap(
     rgb = (results.colors(result)[frame_of, row, col] * 255).round().astype(np.uint8)
 
     folder = Path(folder)
+    others = sorted(p.name for p in folder.iterdir() if p.name not in MODEL_PARTS) if folder.is_dir() else []
+    if others:  # the model replaces the folder whole: refuse to take anything else with it
+        raise ValueError(f"{folder} holds more than a COLMAP model ({', '.join(others[:5])}{', ...' if len(others) > 5 else ''}); "
+                         "give a new folder or one that holds only sparse/ and images/")
+    with results.atomic_output(folder, folder=True) as tmp:  # the earlier model stays until this one is whole
+        _write_model(pycolmap, tmp, result, K, names, frame_of, row, col, xyz, rgb, text)
+    return {"cameras": frames, "images": frames, "points": len(xyz)}
+
+
+def _write_model(pycolmap: ModuleType, folder: Path, result: results.Result, K: np.ndarray, names: list[str],
+                 frame_of: np.ndarray, row: np.ndarray, col: np.ndarray, xyz: np.ndarray, rgb: np.ndarray, text: bool) -> None:
+    from PIL import Image
+
+    frames, height, width = np.asarray(result["conf"]).shape
     sparse, image_dir = folder / "sparse" / "0", folder / "images"
     sparse.mkdir(parents=True, exist_ok=True)
     image_dir.mkdir(parents=True, exist_ok=True)
@@ -95,7 +111,6 @@ def write_colmap(
         track.add_element(int(frame_of[p]) + 1, int(p - first_index[frame_of[p]]))
         model.add_point3D(xyz[p], track, rgb[p])
     (model.write_text if text else model.write_binary)(str(sparse))
-    return {"cameras": frames, "images": frames, "points": len(xyz)}
 
 
 def _check_image_name(name: str) -> None:

@@ -18,6 +18,7 @@ from .datasets import Scene, load_depth
 from .inference import predict
 from .images import load_images, resize_plan
 from .patch import patch_model, unpatch_model
+from .results import write_text
 
 ConfigLike = AVGGTConfig | str | Path
 THRESHOLDS = (5, 15, 30)
@@ -86,7 +87,7 @@ def compare(
                      "speedup": reference.seconds / m.seconds, **agreement(m.output, reference.output)})
     unpatch_model(model)
     if json_path is not None:
-        Path(json_path).write_text(json.dumps(rows, indent=2))
+        write_text(json_path, json.dumps(rows, indent=2))
     return rows
 
 

@@ -74,6 +74,9 @@ def save_preview(result: results.Result, path: str | Path, conf_quantile: float 
     fig.suptitle(f"{frames} frames, {int(keep.sum()):,} confident points ({len(xyz):,} drawn); {path_note}")
     fig.tight_layout(rect=(0, 0.05, 1, 0.94))
     path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
+    try:
+        with results.atomic_output(path) as tmp:  # the earlier preview stays until this one is whole
+            fig.savefig(tmp)
+    finally:
+        plt.close(fig)
     return path

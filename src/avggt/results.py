@@ -254,6 +254,13 @@ def write_npz_members(path: str | Path, members: Iterable[tuple[str, np.dtype, t
     return Path(path)
 
 
+def write_text(path: str | Path, text: str) -> Path:
+    """``text`` (UTF-8) at ``path``, written atomically (:func:`atomic_output`)."""
+    with atomic_output(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | Path, folder: bool = False) -> Iterator[Path]:
     """A temporary path beside ``path`` (same folder and suffix, so format-by-suffix writers

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import torch
 
+from ..results import atomic_output
 from .stats import LayerStats
 
 
@@ -40,7 +41,8 @@ def plot_layer_curves(stats: list[LayerStats], path: str | Path, t_early: int | 
                 ax.text(mark, ax.get_ylim()[1], label, ha="center", va="bottom", fontsize=8)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    with atomic_output(path) as tmp:  # an earlier plot stays until this one is whole
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
     return Path(path)
 
@@ -75,7 +77,8 @@ def plot_layer_attention(stats: LayerStats, images: torch.Tensor, path: str | Pa
         axes[0, 2].imshow(stats.matrix[:zoom, :zoom].numpy(), cmap="viridis")
         axes[0, 2].set(title=f"zoom: first {zoom} tokens")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    with atomic_output(path) as tmp:  # an earlier plot stays until this one is whole
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
     return Path(path)
 
@@ -97,6 +100,7 @@ def plot_sweep(rows: list[dict], param: str, path: str | Path) -> Path:
     ax_speed.set(title="speedup", xlabel=param)
     ax_speed.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    with atomic_output(path) as tmp:  # an earlier plot stays until this one is whole
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
     return Path(path)
