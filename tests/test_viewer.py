@@ -5,6 +5,7 @@ run's result, the page opened in headless Chromium, and its screenshots polled u
 Needs Debian's ``chromium`` (``.ci/run`` installs it). All traffic stays on 127.0.0.1."""
 
 import base64
+import contextlib
 import io
 import json
 import os
@@ -38,11 +39,35 @@ def chromium_binary():
     return chromium
 
 
-def wait_for_drawing(url, path, profile, drawn, deadline=120.0):
-    """Open ``url`` in headless Chromium and screenshot the page (DevTools protocol) every
-    half second until ``drawn(pixels)`` holds or ``deadline`` seconds pass: the points come
-    over a websocket after the page loads, sooner or later on a loaded machine. Saves and
-    returns the last screenshot."""
+class Page:
+    """A page open in headless Chromium, driven over the DevTools protocol."""
+
+    def __init__(self, call, path, end):
+        self.call, self.path, self.end = call, path, end
+
+    def screenshot(self):
+        png = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+        self.path.write_bytes(png)
+        return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+
+    def text(self):
+        return self.call("Runtime.evaluate", expression="document.body.innerText")["result"].get("value", "")
+
+    def until(self, drawn):
+        """Screenshots every half second until ``drawn(pixels, text)`` holds or the deadline
+        passes: what the server sends comes over a websocket, sooner or later on a loaded
+        machine. Saves and returns the last screenshot and the page's text."""
+        while True:
+            pixels, text = self.screenshot(), self.text()
+            if drawn(pixels, text) or time.monotonic() > self.end:
+                return pixels, text
+            time.sleep(0.5)
+
+
+@contextlib.contextmanager
+def browser_page(url, path, profile, deadline=120.0):
+    """``url`` open in headless Chromium (nothing but loopback reachable) as a :class:`Page`
+    whose calls must all be done within ``deadline`` seconds."""
     from websockets.sync.client import connect
 
     flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
@@ -76,17 +101,17 @@ def wait_for_drawing(url, path, profile, drawn, deadline=120.0):
                         assert "error" not in message, message
                         return message["result"]
 
-            while True:
-                png = base64.b64decode(call("Page.captureScreenshot", format="png")["data"])
-                path.write_bytes(png)
-                pixels = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
-                if drawn(pixels) or time.monotonic() > end:
-                    return pixels
-                time.sleep(0.5)
+            yield Page(call, path, end)
     finally:
         browser.kill()
         browser.wait()
         log.close()
+
+
+def wait_for_drawing(url, path, profile, drawn, deadline=120.0):
+    """Open ``url`` and screenshot it until ``drawn(pixels)`` holds or ``deadline`` seconds pass."""
+    with browser_page(url, path, profile, deadline) as page:
+        return page.until(lambda pixels, _: drawn(pixels))[0]
 
 
 def point_pixels(pixels):
@@ -141,3 +166,42 @@ def test_view_refuses_what_it_cannot_show(tmp_path, capsys):
     np.savez(tmp_path / "partial.npz", points=np.zeros((1, 2, 2, 3)), conf=np.ones((1, 2, 2)))
     assert main(["view", str(tmp_path / "partial.npz")]) == 2
     assert "lacks images, extrinsic, camera_to_world" in capsys.readouterr().err
+
+
+def band(i, rows=20, cols=60):
+    """Frame ``i`` of a live scene: red points on a horizontal band 3 m in front of the camera
+    at the origin, each frame's band beside the one before (0 in the middle, then above, below)."""
+    top = (-0.05, 0.15, -0.25)[i]
+    y, x = np.meshgrid(top + np.linspace(0, 0.1, rows), np.linspace(-0.5, 0.5, cols), indexing="ij")
+    points = np.stack([x, y, np.full_like(x, 3.0)], -1).astype(np.float32)
+    return {"points": points, "conf": np.ones((rows, cols), np.float32),
+            "images": np.broadcast_to(np.array(RED, np.float32)[:, None, None] / 255, (3, rows, cols)).copy(),
+            "camera_to_world": np.eye(4, dtype=np.float32),
+            "intrinsic": np.array([[60, 0, cols / 2], [0, 60, rows / 2], [0, 0, 1]], np.float32)}
+
+
+@pytest.mark.slow
+def test_a_live_scene_grows_in_an_open_page(tmp_path):
+    """A stream's viewer: the page, open since the first frame, shows the later frames' points
+    as they are added (more red on screen, and the panel's count)."""
+    from avggt.viewer import LiveScene
+
+    port = free_port()
+    said = io.StringIO()
+    live = LiveScene(port=port, log=said)
+    try:
+        assert f"http://127.0.0.1:{port} (bound to 127.0.0.1: this machine only" in said.getvalue()
+        live.add_frame(band(0), "0.png")
+        url = f"http://127.0.0.1:{port}/"
+        with browser_page(url, tmp_path / "live.png", tmp_path / "profile", deadline=150) as page:
+            pixels, text = page.until(lambda shot, text: "1 frame, 1,200 points" in text and point_pixels(shot) > ENOUGH)
+            first = point_pixels(pixels)
+            assert "1 frame, 1,200 points (the last: 0.png)" in text and first > ENOUGH, (first, text)
+            live.add_frame(band(1), "1.png")
+            live.add_frame(band(2), "2.png")
+            pixels, text = page.until(lambda shot, text: "3 frames" in text and point_pixels(shot) > 2.2 * first)
+            assert "3 frames, 3,600 points (the last: 2.png)" in text, text
+            assert point_pixels(pixels) > 2.2 * first, f"{point_pixels(pixels)} point pixels after 3 frames, {first} after 1"
+    finally:
+        live.stop()
+    assert live.frames == 3 and live.points == 3 * 1200

@@ -1,17 +1,19 @@
 """An interactive web viewer of a run: coloured points with a confidence slider and a frame
-range, and the camera frusta, served by viser (the ``view`` extra) to a browser."""
+range, and the camera frusta, served by viser (the ``view`` extra) to a browser; and
+:class:`LiveScene`, the viewer of a stream while it runs, which grows a frame at a time."""
 
 from __future__ import annotations
 
 import math
 import sys
-from typing import Any, TextIO
+from typing import Any, Mapping, TextIO
 
 import numpy as np
 
 from . import results
 
 MAX_POINTS = 300_000  # what a browser draws smoothly; a seeded random subset of the pixels
+FRAME_POINTS = 5_000  # a live scene's points a frame: 60 frames make MAX_POINTS
 
 
 def _viser():
@@ -63,13 +65,8 @@ def serve(result: results.Result, host: str = "127.0.0.1", port: int = 8080, max
     K = results.intrinsics(result)
     c2w = np.asarray(result["camera_to_world"], dtype=np.float64)
     usable = np.isfinite(K[:, [0, 1], [0, 1]]).all(-1) & (K[:, [0, 1], [0, 1]] > 0).all(-1)
-    thumbnails = (results.colors(result)[:, :: max(height // 64, 1), :: max(width // 64, 1)] * 255).astype(np.uint8)
-    frusta = {}
-    for i in np.flatnonzero(usable):
-        frusta[i] = server.scene.add_camera_frustum(
-            f"/cameras/{i}", fov=2 * math.atan(height / (2 * K[i, 1, 1])), aspect=width / height, scale=0.1 * radius,
-            image=thumbnails[i], wxyz=viser.transforms.SO3.from_matrix(c2w[i, :3, :3]).wxyz, position=c2w[i, :3, 3],
-            color=(0, 160, 0))
+    thumbnails = _thumbnails(results.colors(result))
+    frusta = {i: _frustum(server, f"/cameras/{i}", K[i], c2w[i], (height, width), thumbnails[i], radius) for i in np.flatnonzero(usable)}
     note = "" if usable.all() else f" {int((~usable).sum())} of {frames} frames have unusable intrinsics: no frustum."
 
     names = [str(n) for n in result["names"]] if "names" in result else [f"frame {i}" for i in range(frames)]
@@ -86,11 +83,85 @@ def serve(result: results.Result, host: str = "127.0.0.1", port: int = 8080, max
     for handle in (percentile, frame_range, size, show_cameras):
         handle.on_update(update)
     update()
-    # Start behind the first camera, looking at the middle of the points from far enough to see them all.
+    _aim(server, centre, radius, c2w[0])
+    _announce(server, host, log)
+    return server
+
+
+class LiveScene:
+    """A viser server whose scene grows while a stream runs: :meth:`add_frame` adds each frame's
+    confident points (at least its own median confidence: the stream's is not known yet; a
+    seeded random ``frame_points`` of them) and its camera, and the panel says "N frames, M
+    points". Browsers already open see each frame arrive; new ones start behind the first
+    camera. Binds ``host`` only, as :func:`serve` does; serves until :meth:`stop`."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 8080, frame_points: int = FRAME_POINTS, seed: int = 0,
+                 log: TextIO = sys.stderr) -> None:
+        if frame_points < 1:
+            raise ValueError(f"frame_points must be a positive integer; got {frame_points}")
+        viser = _viser()
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server.scene.set_up_direction("-y")  # OpenCV axes: y points down
+        self.status = self.server.gui.add_markdown("0 frames, 0 points: waiting for the first frame")
+        self.frame_points, self.frames, self.points = frame_points, 0, 0
+        self._rng = np.random.default_rng(seed)
+        self._radius = self._size = 0.0
+        _announce(self.server, host, log)
+
+    def add_frame(self, frame: Mapping[str, np.ndarray], name: str | None = None) -> None:
+        """Add one frame: its arrays as a stream step gives them and the frame store holds them
+        (``points [H, W, 3]``, ``conf [H, W]``, ``images [3, H, W]``, ``camera_to_world [4, 4]``,
+        ``intrinsic [3, 3]`` or ``local_points``), ``name`` its input's, shown in the panel."""
+        one = {k: np.asarray(v)[None] for k, v in frame.items()}
+        keep = results.confident(one)[0]
+        points, rgb = np.asarray(one["points"][0], dtype=np.float32)[keep], results.colors(one)[0][keep]
+        if len(points) > self.frame_points:
+            pick = np.sort(self._rng.choice(len(points), self.frame_points, replace=False))
+            points, rgb = points[pick], rgb[pick]
+        c2w = np.asarray(one["camera_to_world"][0], dtype=np.float64)
+        if self.frames == 0:  # the scale of the scene, and where new browsers start, from the first frame
+            centre = np.median(points, 0) if len(points) else c2w[:3, 3]
+            self._radius = float(np.percentile(np.linalg.norm(points - centre, axis=-1), 90)) if len(points) else 1.0
+            self._size = 2 * self._radius / math.sqrt(max(len(points) / 2, 1))
+            _aim(self.server, centre, self._radius, c2w)
+        i = self.frames
+        self.server.scene.add_point_cloud(f"/frames/{i}", points, (rgb * 255).round().astype(np.uint8), point_size=self._size)
+        K = results.intrinsics(one)[0]
+        if np.isfinite(K[[0, 1], [0, 1]]).all() and (K[[0, 1], [0, 1]] > 0).all():
+            _frustum(self.server, f"/cameras/{i}", K, c2w, keep.shape, _thumbnails(results.colors(one))[0], self._radius)
+        self.frames, self.points = self.frames + 1, self.points + len(points)
+        plural = "s" if self.frames != 1 else ""
+        self.status.content = f"{self.frames:,} frame{plural}, {self.points:,} points" + (f" (the last: {name})" if name else "")
+
+    def stop(self) -> None:
+        self.server.stop()
+
+
+def _thumbnails(rgb: np.ndarray) -> np.ndarray:
+    """``[S, H, W, 3]`` colours in [0, 1] -> uint8 images about 64 pixels across, for the frusta."""
+    height, width = rgb.shape[1:3]
+    return (rgb[:, :: max(height // 64, 1), :: max(width // 64, 1)] * 255).astype(np.uint8)
+
+
+def _frustum(server: Any, name: str, K: np.ndarray, c2w: np.ndarray, size: tuple[int, int], thumbnail: np.ndarray,
+             radius: float) -> Any:
+    """A green camera frustum at ``c2w`` with the field of view of ``K`` on an image of ``size``
+    (height, width) pixels, showing ``thumbnail``."""
+    viser = _viser()
+    height, width = size
+    return server.scene.add_camera_frustum(
+        name, fov=2 * math.atan(height / (2 * K[1, 1])), aspect=width / height, scale=0.1 * radius, image=thumbnail,
+        wxyz=viser.transforms.SO3.from_matrix(c2w[:3, :3]).wxyz, position=c2w[:3, 3], color=(0, 160, 0))
+
+
+def _aim(server: Any, centre: np.ndarray, radius: float, c2w: np.ndarray) -> None:
+    """Start new browsers behind the camera ``c2w``, looking at ``centre`` from far enough to see ``radius``."""
     server.initial_camera.look_at = tuple(centre)
-    server.initial_camera.position = tuple(centre - 2.5 * radius * c2w[0, :3, 2] - 0.5 * radius * c2w[0, :3, 1])
-    server.initial_camera.up = tuple(-c2w[0, :3, 1])
+    server.initial_camera.position = tuple(centre - 2.5 * radius * c2w[:3, 2] - 0.5 * radius * c2w[:3, 1])
+    server.initial_camera.up = tuple(-c2w[:3, 1])
+
+
+def _announce(server: Any, host: str, log: TextIO) -> None:
     reach = "this machine only" if host in ("127.0.0.1", "localhost", "::1") else "other machines too"
     print(f"avggt view: http://{host}:{server.get_port()} (bound to {host}: {reach}; --host changes it); Ctrl-C stops",
           file=log, flush=True)
-    return server
