@@ -4,8 +4,9 @@ to a Zarr v3 folder (the ``stream`` extra), readable while it grows and after a 
 Why Zarr: a Zarr directory store is plain files, one a chunk plus a small JSON document a
 node, and zarr-python (3.1.3 and later) writes every one of them to a temporary file and
 renames it into place. With one frame a chunk along the frame axis, appending a frame writes
-that frame's chunks (new files; nothing written before is touched again) and rewrites the
-arrays' small metadata; the frame count is then written, last, into the group's metadata
+that frame's chunks (new files; nothing written before is touched again; the arrays'
+small metadata is rewritten when their length doubles); the frame count is then written,
+last, into the group's metadata
 (``attributes.frames``), itself renamed into place. A process killed at any instant (``kill
 -9``, the OOM killer, Ctrl-C) therefore leaves every file whole, and a reader sees frames
 ``0 .. frames-1`` complete, with their input names: at most the frames appended since the
@@ -113,11 +114,11 @@ class FrameStore(Mapping[str, np.ndarray]):
             raise ValueError(f"frame {len(self)} of {self.path} differs from the first frame in {', '.join(wrong)}: "
                              + "; ".join(f"{k}: {given.get(k)} given, {expected.get(k)} stored" for k in wrong))
         count = self._pending  # a failed append (a full disk) is written again at the same index
+        for array in (*self._arrays.values(), self._names_array):
+            if array.shape[0] <= count:  # room for twice the frames: a metadata rewrite only every doubling
+                array.resize((max(2 * count, 1), *array.shape[1:]))
         for key, value in frame.items():
-            array = self._arrays[key]
-            array.resize((count + 1, *array.shape[1:]))
-            array[count] = value
-        self._names_array.resize((count + 1,))
+            self._arrays[key][count] = value
         self._names_array[count] = str(name)
         self._pending = count + 1
         if self._pending - self._frames >= self.flush_every:
