@@ -97,3 +97,12 @@ def test_memory_benchmark_times_all_again_as_a_control():
     rows = [line.split(" | ") for line in out.splitlines()[-3:]]
     assert [r[2] for r in rows] == ["all", "chunked", "all (again)"] and float(rows[0][4].rstrip(" |")) == 1
     assert all(float(r[4].rstrip(" |")) > 0 for r in rows)
+
+
+@pytest.mark.slow
+def test_stream_store_benchmark():
+    pytest.importorskip("zarr", minversion="3.1.3", reason="the frame store needs zarr 3.1.3 (the stream extra)")
+    out = run("stream_store.py", "--frames", 4, "--size", "28x28", "--at", 1, 4, "--model")
+    assert "4 frames of 28x28 (a StreamVGGT stand-in's outputs" in out
+    rows = [line.split("|")[1].strip() for line in out.splitlines() if line.startswith("| ") and "RSS" not in line]
+    assert rows == ["1", "4", "npz assembled"], out

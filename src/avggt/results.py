@@ -74,9 +74,13 @@ def kept_points(result: Result, keep: np.ndarray) -> str:
     """What :func:`confident` kept of ``result``, in words: ``keep``'s count and the rule that
     chose it (every finite point where the confidence is one value everywhere)."""
     conf, finite = _finite(result)
-    if finite.any() and np.ptp(conf[finite]) == 0:
-        return f"{int(keep.sum()):,} points: all the finite ones, the confidence being one value everywhere"
-    return f"{int(keep.sum()):,} of {int(finite.sum()):,} points, confidence at least its median"
+    return _kept_words(int(keep.sum()), int(finite.sum()), bool(finite.any() and np.ptp(conf[finite]) == 0))
+
+
+def _kept_words(kept: int, finite: int, constant: bool) -> str:
+    if constant:
+        return f"{kept:,} points: all the finite ones, the confidence being one value everywhere"
+    return f"{kept:,} of {finite:,} points, confidence at least its median"
 
 
 def colors(result: Result) -> np.ndarray:
@@ -170,9 +174,7 @@ def write_confident_ply(path: str | Path, result: Result, quantile: float = CONF
             yield frame["points"][keep], colors({"images": frame["images"][None]})[0][keep]
 
     write_ply_parts(path, parts())
-    if constant:
-        return f"{kept[0]:,} points: all the finite ones, the confidence being one value everywhere"
-    return f"{kept[0]:,} of {finite:,} points, confidence at least its median"
+    return _kept_words(kept[0], finite, constant)
 
 
 def _threshold(result: Result, quantile: float) -> tuple[Any, int, bool]:
