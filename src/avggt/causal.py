@@ -12,6 +12,12 @@ attention is causal (StreamVGGT), in both of upstream's paths.
 
 Both paths run :func:`avggt.kernels.causal_subsampled_attention` one frame at a time, so
 they compute the same numbers; with ``sigma=1, t_early=0`` they equal the unpatched model.
+
+A windowed model (DESIGN.md section 9) lets frame ``t`` see only some earlier frames, a
+:class:`FrameWindow` its family gives for each mask upstream builds and for its cached path;
+such a layer's cache keeps each window frame's own kept keys and dropped sums
+(:class:`FrameKeys`), so a frame that leaves the window is let go. How a family's layers take
+their mask and cache (the keywords) is its adapter's :class:`CausalCalls`.
 """
 
 from __future__ import annotations
@@ -24,9 +30,97 @@ import torch
 from torch import nn
 
 from .config import AVGGTConfig
-from .kernels import KeySet, causal_subsampled_attention
+from .kernels import KeySet, causal_subsampled_attention, join_keys, subsampled_attention
 from .layers import FrameBlock, GlobalLayers, MeanAttention, SubsampledAttention, _Call, _current_call, _where, attention_qkv
 from .selection import Layout, is_data_rule
+
+
+@dataclass(frozen=True)
+class FrameWindow:
+    """Which earlier frames frame ``t`` sees: the first ``anchors`` frames and the ``recent``
+    frames just before ``t``; every earlier frame when ``recent`` is ``None`` (the causal rule
+    of DESIGN.md section 8). A frame that leaves a window never comes back to it."""
+
+    anchors: int = 0
+    recent: int | None = None
+
+    @property
+    def bounded(self) -> bool:
+        return self.recent is not None
+
+    def seen(self, t: int) -> tuple[int, ...]:
+        """The earlier frames frame ``t`` sees, in order."""
+        if self.recent is None:
+            return tuple(range(t))
+        return tuple(u for u in range(t) if u < self.anchors or u >= t - self.recent)
+
+    def visibility(self, frames: int, device: torch.device | str = "cpu") -> torch.Tensor:
+        """Bool ``[frames, frames]``: whether frame ``t`` (row) sees frame ``u`` (column), itself included."""
+        seen = torch.eye(frames, dtype=torch.bool)
+        for t in range(frames):
+            seen[t, list(self.seen(t))] = True
+        return seen.to(device)
+
+
+class FrameKeys(dict):
+    """A windowed layer's cache: each window frame's own :class:`~avggt.kernels.KeySet`
+    (its kept keys and values, its dropped sums and count), by frame index, in order."""
+
+    def joined(self, frames: tuple[int, ...]) -> KeySet | None:
+        """One key set of ``frames`` (kept keys concatenated in frame order, sums added); ``None`` for none."""
+        return join_sets([self[u] for u in frames])
+
+    def tensors(self) -> list[torch.Tensor]:
+        return [t for keys in self.values() for t in (keys.keys, keys.values, keys.k_sum, keys.v_sum) if t is not None]
+
+    def num_kept(self) -> int:
+        return sum(keys.keys.shape[2] for keys in self.values())
+
+
+def join_sets(sets: list[KeySet]) -> KeySet | None:
+    """The key set of several frames' (in their order): kept keys and values concatenated,
+    dropped sums and counts added; ``None`` for none."""
+    if not sets:
+        return None
+    if len(sets) == 1:
+        return sets[0]
+    sums = None if any(s.k_sum is None for s in sets) else (sum(s.k_sum for s in sets), sum(s.v_sum for s in sets))
+    return KeySet(torch.cat([s.keys for s in sets], dim=2), torch.cat([s.values for s in sets], dim=2),
+                  sum(s.num_dropped for s in sets), *(sums or (None, None)))
+
+
+@dataclass(frozen=True)
+class CausalCalls:
+    """How a causal family's global blocks and attentions take their mask and cache: the
+    keywords of the cache entry (``cache``), of the flag that asks for the cached path
+    (``flag``; ``None`` where a cache given asks for it) and of the mask; the windows of the
+    masks upstream builds (a mask of any other is refused); ``full_without_mask``: a call with
+    neither mask nor cache is the offline method (every frame sees every frame), not refused."""
+
+    cache: str = "past_key_values"
+    flag: str | None = "use_cache"
+    mask: str = "attn_mask"
+    windows: tuple[FrameWindow, ...] = (FrameWindow(),)
+    full_without_mask: bool = False
+
+    def cached(self, bound: dict[str, Any]) -> bool:
+        return bool(bound.get(self.flag)) if self.flag else bound.get(self.cache) is not None
+
+
+DEFAULT_CALLS = CausalCalls()  # StreamVGGT's: past_key_values with use_cache, a block-causal attn_mask
+
+
+def causal_calls(adapter: Any) -> CausalCalls:
+    """The :class:`CausalCalls` of a causal family's adapter (``causal_calls``; StreamVGGT's by default)."""
+    return getattr(adapter, "causal_calls", DEFAULT_CALLS)
+
+
+@dataclass(frozen=True)
+class StreamStart:
+    """The cache entry a family's cached loop gives a global layer on a stream's first frame,
+    in place of upstream's empty one: the window of frames the stream's cache keeps."""
+
+    window: FrameWindow = FrameWindow()
 
 
 @dataclass(frozen=True)
@@ -76,6 +170,11 @@ class CacheSide:
     def __repr__(self) -> str:
         return f"CacheSide(shape={tuple(self.shape)})"
 
+    def __getitem__(self, index: Any) -> None:
+        raise TypeError("avggt: a patched causal model's cache holds kept keys and dropped sums, not upstream's key "
+                        "tensors, so it cannot be sliced; a windowed cache lets go of the frames that leave its window "
+                        "itself: drive the stream with avggt.stream (or the model alone), not with code that trims it")
+
 
 class LayerCache(tuple):
     """One global layer's cache after ``frames`` frames of a stream, made by a patched causal
@@ -85,19 +184,23 @@ class LayerCache(tuple):
 
     owner: StreamOwner
     frames: int
-    keys: KeySet | None
+    keys: KeySet | FrameKeys | None
+    window: FrameWindow
 
-    def __new__(cls, owner: StreamOwner, frames: int, keys: KeySet | None, heads: int, head_dim: int) -> "LayerCache":
-        tokens = 0 if keys is None else keys.keys.shape[2]
+    def __new__(cls, owner: StreamOwner, frames: int, keys: KeySet | FrameKeys | None, heads: int, head_dim: int,
+                window: FrameWindow = FrameWindow()) -> "LayerCache":
+        tokens = 0 if keys is None else keys.num_kept() if isinstance(keys, FrameKeys) else keys.keys.shape[2]
         side = CacheSide((owner.batch, heads, frames, tokens, head_dim))
         self = super().__new__(cls, (side, side))
-        self.owner, self.frames, self.keys = owner, frames, keys
+        self.owner, self.frames, self.keys, self.window = owner, frames, keys, window
         return self
 
     def tensors(self) -> list[torch.Tensor]:
         """The tensors this entry holds."""
         if self.keys is None:
             return []
+        if isinstance(self.keys, FrameKeys):
+            return self.keys.tensors()
         k = self.keys
         return [t for t in (k.keys, k.values, k.k_sum, k.v_sum) if t is not None]
 
@@ -129,64 +232,75 @@ def cache_bytes(cache: Any) -> int:
     return sum(seen.values())
 
 
-def stream_frames(past: Any, owner: StreamOwner, depth: int, device: torch.device, dtype: torch.dtype) -> int:
-    """The number of frames a stream's cache ``past_key_values`` (one entry a global layer)
-    holds, checked against the call that reads it (``owner``, computing in ``dtype`` on
-    ``device``): ``0`` for upstream's fresh ``[None] * depth``; a clear error for anything
-    else, before any layer runs (so the cache is left as it was)."""
+def stream_frames(past: Any, owner: StreamOwner, depth: int, device: torch.device, dtype: torch.dtype,
+                  window: FrameWindow = FrameWindow(), name: str = "past_key_values", start: str = "") -> int:
+    """The number of frames a stream's cache ``past`` (the argument ``name``, one entry a
+    global layer) holds, checked against the call that reads it (``owner``, computing in
+    ``dtype`` on ``device``, keeping ``window``): ``0`` for upstream's fresh one (``start``,
+    ``[None] * depth`` by default); a clear error for anything else, before any layer runs
+    (so the cache is left as it was)."""
+    start = start or f"[None] * {depth}"
     if not isinstance(past, list) or len(past) != depth:
         got = f"a {type(past).__name__} of {len(past)}" if isinstance(past, (list, tuple)) else type(past).__name__
-        raise ValueError(f"past_key_values must be a list of one entry a global layer ({depth}), as [None] * {depth} "
+        raise ValueError(f"{name} must be a list of one entry a global layer ({depth}), as {start} "
                          f"starts a stream (each step writes its layers' entries into it); got {got}")
     if all(entry is None for entry in past):
         return 0
     for g, entry in enumerate(past):
         if not isinstance(entry, LayerCache):
-            what = ("upstream's own (k, v) cache, made by the unpatched model" if isinstance(entry, tuple)
+            what = ("upstream's own (k, v) cache, made by the unpatched model" if isinstance(entry, (tuple, list))
                     else "None" if entry is None else type(entry).__name__)
-            raise ValueError(f"past_key_values[{g}] is {what}, not a cache of this patched model: start the stream "
-                             f"again from [None] * {depth} (avggt's cache holds different tensors)")
+            raise ValueError(f"{name}[{g}] is {what}, not a cache of this patched model: start the stream "
+                             f"again from {start} (avggt's cache holds different tensors)")
         if (why := entry.owner.mismatch(owner)) is not None:
-            raise ValueError(f"past_key_values[{g}] cannot continue this stream: {why}; start it again from [None] * {depth}")
+            raise ValueError(f"{name}[{g}] cannot continue this stream: {why}; start it again from {start}")
+        if entry.window != window:
+            raise ValueError(f"{name}[{g}] cannot continue this stream: it keeps {entry.window} but this call keeps "
+                             f"{window} (another mode); start it again from {start}")
         held = entry.tensors()
         if held and held[0].device != device:
-            raise ValueError(f"past_key_values[{g}] is on {held[0].device} but the model runs on {device}")
+            raise ValueError(f"{name}[{g}] is on {held[0].device} but the model runs on {device}")
         if held and held[0].dtype != dtype:
-            raise ValueError(f"past_key_values[{g}] holds {held[0].dtype} keys but this step computes in {dtype}: keep one "
+            raise ValueError(f"{name}[{g}] holds {held[0].dtype} keys but this step computes in {dtype}: keep one "
                              "autocast setting (and model dtype) for a whole stream, or start it again")
     counts = {entry.frames for entry in past}
     if len(counts) != 1:
-        raise ValueError(f"past_key_values holds different numbers of frames per layer ({sorted(counts)}): "
+        raise ValueError(f"{name} holds different numbers of frames per layer ({sorted(counts)}): "
                          "a step that failed part way left it so; start the stream again")
     return counts.pop()
 
 
-def block_causal_mask(frames: int, tokens_per_frame: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """The additive block-causal mask ``[S*P, S*P]`` a causal model gives its global layers (as
-    StreamVGGT builds it): 0 where the key's frame is not later than the query's, the dtype's
-    lowest value where it is; what :func:`check_block_causal` accepts."""
+def block_causal_mask(frames: int, tokens_per_frame: int, dtype: torch.dtype, device: torch.device,
+                      window: FrameWindow = FrameWindow()) -> torch.Tensor:
+    """The additive block mask ``[S*P, S*P]`` a causal model gives its global layers (as
+    StreamVGGT builds it, for the default ``window``): 0 where the query's frame sees the
+    key's (its own, and the earlier ones of ``window``), the dtype's lowest value elsewhere;
+    what :func:`check_block_causal` accepts."""
     frame = torch.arange(frames * tokens_per_frame, device=device) // tokens_per_frame
-    return (frame[:, None] < frame[None, :]).to(dtype) * torch.finfo(dtype).min
+    seen = window.visibility(frames, device)
+    return (~seen[frame][:, frame]).to(dtype) * torch.finfo(dtype).min
 
 
 @dataclass(frozen=True)
 class BlockCausal:
-    """The block-causal mask of ``frames`` frames of ``tokens_per_frame`` tokens, named rather
-    than built: what avggt's own block loop hands the causal layers (which compute the rule
-    without a mask), instead of a dense ``[S*P, S*P]`` tensor."""
+    """The block mask of ``frames`` frames of ``tokens_per_frame`` tokens under ``window``,
+    named rather than built: what avggt's own block loop hands the causal layers (which
+    compute the rule without a mask), instead of a dense ``[S*P, S*P]`` tensor."""
 
     frames: int
     tokens_per_frame: int
+    window: FrameWindow = FrameWindow()
 
     def dense(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-        return block_causal_mask(self.frames, self.tokens_per_frame, dtype, device)
+        return block_causal_mask(self.frames, self.tokens_per_frame, dtype, device, self.window)
 
 
-def check_block_causal(mask: Any, layout: Layout, where: Callable[[], str]) -> None:
-    """Raise unless ``mask`` is upstream's block-causal mask of ``layout``: additive, ``[N, N]``
-    (leading sizes of 1 allowed), ``0`` where the key's frame is not later than the query's
-    and the dtype's lowest value (or ``-inf``) where it is. Read block by block, so the
-    check holds nothing of the mask's size."""
+def check_block_causal(mask: Any, layout: Layout, where: Callable[[], str],
+                       windows: tuple[FrameWindow, ...] = (FrameWindow(),)) -> FrameWindow:
+    """The window of ``mask``, one of ``windows`` (the masks upstream builds; by default the
+    block-causal one); raise unless it is one: additive, ``[N, N]`` (leading sizes of 1
+    allowed), ``0`` where the query's frame sees the key's and the dtype's lowest value (or
+    ``-inf``) elsewhere. Read block by block, so the check holds nothing of the mask's size."""
     if mask is None:
         raise ValueError(
             f"avggt: {where()} received no attn_mask and no cache: a causal model's global layer runs either "
@@ -195,9 +309,9 @@ def check_block_causal(mask: Any, layout: Layout, where: Callable[[], str]) -> N
         )
     n, S, P = layout.num_tokens, layout.frames, layout.tokens_per_frame
     if isinstance(mask, BlockCausal):
-        if (mask.frames, mask.tokens_per_frame) != (S, P) or layout.extra:
+        if (mask.frames, mask.tokens_per_frame) != (S, P) or layout.extra or mask.window not in windows:
             raise ValueError(f"avggt: {where()} received {mask}, but this call's layout is {layout.describe()}")
-        return
+        return mask.window
     what = f"attn_mask of shape {tuple(mask.shape)}, {mask.dtype}" if torch.is_tensor(mask) else f"attn_mask={type(mask).__name__}"
     if not (torch.is_tensor(mask) and mask.is_floating_point() and mask.shape[-2:] == (n, n)
             and all(d == 1 for d in mask.shape[:-2]) and layout.extra == 0):
@@ -205,36 +319,45 @@ def check_block_causal(mask: Any, layout: Layout, where: Callable[[], str]) -> N
                          f"a float [{n}, {n}] for {layout.describe()}")
     blocks = mask.reshape(S, P, S, P)
     low, high = blocks.amin(dim=(1, 3)), blocks.amax(dim=(1, 3))
-    future = torch.ones(S, S, dtype=torch.bool, device=mask.device).triu(1)
-    causal = torch.equal(low, high) and bool(torch.where(future, low <= torch.finfo(mask.dtype).min, low == 0).all())
-    if not causal:
-        raise ValueError(f"avggt: {where()} received an {what} that is not upstream's block-causal mask (0 up to the "
-                         "query's frame, the lowest value after it); refusing rather than treating it as causal")
+    blocked = low <= torch.finfo(mask.dtype).min
+    if torch.equal(low, high) and bool((blocked | (low == 0)).all()):
+        for window in windows:
+            if torch.equal(~blocked, window.visibility(S, mask.device)):
+                return window
+    raise ValueError(f"avggt: {where()} received an {what} that is not upstream's block-causal mask (0 up to the "
+                     "query's frame, the lowest value after it)" + (" nor one of its windows" if len(windows) > 1 else "")
+                     + "; refusing rather than treating it as causal")
 
 
-def _stream_args(module: nn.Module, call: _Call, kind: str, label: str, args: tuple, kwargs: dict) -> tuple[dict, Callable[[], str]]:
+def _stream_args(module: nn.Module, call: _Call, kind: str, label: str, args: tuple,
+                 kwargs: dict) -> tuple[dict, Callable[[], str], bool, FrameWindow | None]:
+    """The call's arguments by name, its layer's name for messages, whether it is a cached
+    step, and the window of its mask (``None``: the offline method, no mask where the family
+    takes that for every frame seeing every frame; a cached step's window is its cache's)."""
     where = lambda: f"{_where(module)}, patched as {label},"  # noqa: E731
+    calls = causal_calls(call.state.adapter)
     bound = call.state.adapter.bound(where, kind, args, kwargs)
-    if bound.get("use_cache"):
-        if bound.get("attn_mask") is not None:
-            raise ValueError(f"avggt: {where()} received an attn_mask with use_cache=True; a cached step takes none")
-    else:
-        if bound.get("past_key_values") is not None:
-            raise ValueError(f"avggt: {where()} received past_key_values without use_cache=True; refusing rather than ignoring it")
-        check_block_causal(bound.get("attn_mask"), call.layout, where)
-    return bound, where
+    if calls.cached(bound):
+        if bound.get(calls.mask) is not None:
+            raise ValueError(f"avggt: {where()} received an {calls.mask} with a cache; a cached step takes none")
+        return bound, where, True, None
+    if bound.get(calls.cache) is not None:
+        raise ValueError(f"avggt: {where()} received {calls.cache} without {calls.flag}=True; refusing rather than ignoring it")
+    if bound.get(calls.mask) is None and calls.full_without_mask:
+        return bound, where, False, None
+    return bound, where, False, check_block_causal(bound.get(calls.mask), call.layout, where, calls.windows)
 
 
-def _past(module: nn.Module, call: _Call, bound: dict, where: Callable[[], str]) -> LayerCache | None:
-    """This layer's cache entry of a cached step, checked; ``None`` for a stream's first frame."""
-    entry = bound.get("past_key_values")
-    if entry is None:
+def _past(module: nn.Module, call: _Call, bound: dict, where: Callable[[], str]) -> tuple[KeySet | FrameKeys | None, FrameWindow]:
+    """This layer's cache of a cached step, checked, and the window it keeps; no keys on a stream's first frame."""
+    entry = bound.get(causal_calls(call.state.adapter).cache)
+    if entry is None or isinstance(entry, StreamStart):
         if call.layout.frame_offset:
             raise ValueError(f"avggt: {where()} received no cache on frame {call.layout.frame_offset} of a stream")
-        return None
+        return None, FrameWindow() if entry is None else entry.window
     if not isinstance(entry, LayerCache) or entry.owner.mismatch(StreamOwner.of(call)) or entry.frames != call.layout.frame_offset:
         raise ValueError(f"avggt: {where()} received a cache that is not this stream's, at frame {call.layout.frame_offset}")
-    return entry
+    return entry.keys, entry.window
 
 
 class CausalFrameBlock(FrameBlock):
@@ -243,45 +366,67 @@ class CausalFrameBlock(FrameBlock):
 
     def forward(self, x, *args, **kwargs):
         call = _current_call(self)
-        bound, where = _stream_args(self, call, "block", "frame attention (G2F)", args, kwargs)
+        bound, where, cached, _ = _stream_args(self, call, "block", "frame attention (G2F)", args, kwargs)
         out = super().forward(x, **{call.state.adapter.pos_name: bound.get(call.state.adapter.pos_name)})
-        if not bound.get("use_cache"):
+        if not cached:
             return out
-        _past(self, call, bound, where)
+        _, window = _past(self, call, bound, where)
         attn = self.attn
-        return out, LayerCache(StreamOwner.of(call), call.layout.frame_offset + call.layout.frames, None, attn.num_heads, attn.head_dim)
+        return out, LayerCache(StreamOwner.of(call), call.layout.frame_offset + call.layout.frames, None, attn.num_heads, attn.head_dim, window)
+
+
+def _attend_window(q, k, v, kept, dropped, seen: KeySet | None, options: dict) -> tuple[torch.Tensor, KeySet]:
+    """One frame's queries over the key set ``seen`` of the earlier frames they see and this
+    frame's own; returns the output and this frame's own key set (its own tensors, for a cache)."""
+    own: list[KeySet] = []
+
+    def with_seen(new: KeySet) -> KeySet:
+        own.append(join_keys(None, new))
+        return new if seen is None else join_sets([seen, new])
+
+    out = subsampled_attention(q, k, v, kept, dropped, combine=with_seen, **options)
+    return out, own[0]
 
 
 class CausalSubsampledAttention(SubsampledAttention):
-    """SGA of a causal model: frame ``t``'s queries attend to the kept keys of frames
-    ``0..t``, their own key where dropped, and the mean of every dropped key so far."""
+    """SGA of a causal model: frame ``t``'s queries attend to the kept keys of the frames it
+    sees (``0..t``, or its window's and its own), their own key where dropped, and the mean of
+    the dropped keys of those frames."""
 
     _avggt_label = "causal subsampled global attention (SGA)"
 
     def forward(self, x, *args, **kwargs):
         call, pos = self._avggt_begin(x, args, kwargs)
-        bound, where = _stream_args(self, call, "attention", self._avggt_label, args, kwargs)
-        if not bound.get("use_cache") and call.selection.num_dropped == 0:  # nothing dropped: upstream's masked attention, which the rule equals
-            mask = bound.get("attn_mask")
+        bound, where, cached, window = _stream_args(self, call, "attention", self._avggt_label, args, kwargs)
+        if not cached and window is None:  # no mask, where the family means every frame: the offline method
+            return super().forward(x, *args, **kwargs)
+        if not cached and call.selection.num_dropped == 0:  # nothing dropped: upstream's masked attention, which the rule equals
+            mask = bound.get(causal_calls(call.state.adapter).mask)
             mask = mask.dense(x.dtype, x.device) if isinstance(mask, BlockCausal) else mask
             return self._avggt_parent.forward(self, x, pos=pos, attn_mask=mask)
-        entry = _past(self, call, bound, where) if bound.get("use_cache") else None
-        past = None if entry is None else entry.keys
+        past, window = _past(self, call, bound, where) if cached else (None, window)
         cfg, layout = call.state.config, call.layout
         q, k, v = attention_qkv(call.state, self, x, pos, dtype=self._avggt_dtype(x))
         P = layout.tokens_per_frame
         options = dict(diagonal=cfg.diagonal, mean=cfg.mean, mean_weight=cfg.mean_weight, scale=self.scale, backend=cfg.backend)
         kept = call.selection.kept_in_chunks(P)  # each frame's kept tokens, counted from its first: constants of the layout
         outs = []
+        sets = past if window.bounded and past is not None else FrameKeys()
         for f in range(layout.frames):
             rows = slice(f * P, (f + 1) * P)
-            out, past = causal_subsampled_attention(q[:, :, rows], k[:, :, rows], v[:, :, rows], kept[f], call.selection.dropped[rows],
-                                                    past, **options)
+            frame = (q[:, :, rows], k[:, :, rows], v[:, :, rows], kept[f], call.selection.dropped[rows])
+            if not window.bounded:  # every earlier frame: one key set, carried over
+                out, past = causal_subsampled_attention(*frame, past, **options)
+            else:  # the window's frames, each its own key set; a frame that leaves the window is let go
+                t = layout.frame_offset + f
+                out, sets[t] = _attend_window(*frame, sets.joined(window.seen(t)), options)
+                sets = FrameKeys({u: sets[u] for u in window.seen(t + 1)})
             outs.append(out)
         out = self._avggt_project(outs[0] if len(outs) == 1 else torch.cat(outs, dim=2))
-        if not bound.get("use_cache"):
+        if not cached:
             return out
-        return out, LayerCache(StreamOwner.of(call), layout.frame_offset + layout.frames, past, self.num_heads, self.head_dim)
+        keys = sets if window.bounded else past
+        return out, LayerCache(StreamOwner.of(call), layout.frame_offset + layout.frames, keys, self.num_heads, self.head_dim, window)
 
 
 def _causal_refusal(config: AVGGTConfig) -> str | None:
@@ -297,5 +442,5 @@ def _causal_refusal(config: AVGGTConfig) -> str | None:
 # G2M stays listed but never runs: the refusal above turns early="mean" away first.
 CAUSAL_LAYERS = GlobalLayers(CausalFrameBlock, CausalSubsampledAttention, MeanAttention, refusal=_causal_refusal)
 
-__all__ = ["CAUSAL_LAYERS", "BlockCausal", "CacheSide", "LayerCache", "StreamOwner", "block_causal_mask", "cache_bytes", "check_block_causal",
-           "stream_frames"]
+__all__ = ["CAUSAL_LAYERS", "BlockCausal", "CacheSide", "CausalCalls", "FrameKeys", "FrameWindow", "LayerCache", "StreamOwner", "StreamStart",
+           "block_causal_mask", "cache_bytes", "causal_calls", "check_block_causal", "join_sets", "stream_frames"]

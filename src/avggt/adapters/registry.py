@@ -15,15 +15,16 @@ from .da3 import FAMILY as DA3
 from .family import Family
 from .mapanything import FAMILY as MAPANYTHING
 from .pi3 import PI3, PI3X
+from .stream3r import FAMILY as STREAM3R
 from .streamvggt import FAMILY as STREAMVGGT
 from .vggt import FAMILY as VGGT
 from .vggt_omega import FAMILY as VGGT_OMEGA
 
-FAMILIES: dict[str, Family] = {f.name: f for f in (VGGT, PI3, PI3X, VGGT_OMEGA, DA3, MAPANYTHING, STREAMVGGT)}
-# StreamVGGT's aggregator is VGGT's with causal layers: asked first, so VGGT's adapter sees only the rest
-ADAPTERS: tuple[type[FamilyAdapter], ...] = (STREAMVGGT.adapter,) + tuple(f.adapter for f in FAMILIES.values() if f is not STREAMVGGT)
+FAMILIES: dict[str, Family] = {f.name: f for f in (VGGT, PI3, PI3X, VGGT_OMEGA, DA3, MAPANYTHING, STREAMVGGT, STREAM3R)}
+# A causal family's aggregator is VGGT's with causal layers: the causal ones are asked first, so VGGT's adapter sees only the rest
+ADAPTERS: tuple[type[FamilyAdapter], ...] = tuple(f.adapter for f in sorted(FAMILIES.values(), key=lambda f: f.stream_step is None))
 DEFAULT_FAMILY = VGGT.name  # what the command line and the planner run when no family is named
-SUPPORTED = "a VGGT (or its Aggregator), StreamVGGT, VGGT-Omega, Pi3, Pi3X, Depth Anything 3 or MapAnything model"
+SUPPORTED = "a VGGT (or its Aggregator), StreamVGGT, STream3R, VGGT-Omega, Pi3, Pi3X, Depth Anything 3 or MapAnything model"
 # Families without a calibrated t_early convert VGGT's share of its global layers (9 of 24),
 # rounded half up: a starting point; `avggt analyze` calibrates it on real weights.
 T_EARLY_SHARE = 9 / 24

@@ -1,5 +1,5 @@
 """Small random-weight stand-ins for every family (VGGT, pi3, Pi3X, VGGT-Omega, Depth
-Anything 3, MapAnything, StreamVGGT), for tests, benchmarks, the demo and the planner.
+Anything 3, MapAnything, StreamVGGT, STream3R), for tests, benchmarks, the demo and the planner.
 
 They mirror the upstream module trees and forward semantics (so ``patch_model`` treats
 them as it treats the real classes) and are written here; no upstream code is used.
@@ -10,16 +10,17 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from . import da3, mapanything, streamvggt, vggt_omega
+from . import da3, mapanything, stream3r, streamvggt, vggt_omega
 from .da3 import DepthAnything3Net
 from .mapanything import MapAnything
 from .pi3 import Pi3, Pi3X
+from .stream3r import STream3R
 from .streamvggt import StreamVGGT
 from .vggt import VGGT, Aggregator
 from .vggt_omega import VGGTOmega
 
 __all__ = [
-    "Aggregator", "DepthAnything3Net", "MapAnything", "Pi3", "Pi3X", "StreamVGGT", "VGGT", "VGGTOmega", "build", "make_sensitive", "random_images",
+    "Aggregator", "DepthAnything3Net", "MapAnything", "Pi3", "Pi3X", "STream3R", "StreamVGGT", "VGGT", "VGGTOmega", "build", "make_sensitive", "random_images",
 ]
 
 CLASSES = {
@@ -28,6 +29,7 @@ CLASSES = {
     "da3": DepthAnything3Net, "da3_backbone": da3.DinoVisionTransformer,
     "mapanything": MapAnything, "mapanything_trunk": mapanything.MultiViewAlternatingAttentionTransformerIFR,
     "streamvggt": StreamVGGT, "streamvggt_aggregator": streamvggt.Aggregator,
+    "stream3r": STream3R, "stream3r_aggregator": stream3r.STreamAggregator,
 }
 
 
