@@ -46,15 +46,17 @@ def dense_sga(q, k, v, keep, *, diagonal=True, mean=True, count=False):
     return torch.softmax(logits, dim=-1) @ values
 
 
-def dense_causal_sga(q, k, v, keep, tokens_per_frame, *, diagonal=True, mean=True, count=False):
+def dense_causal_sga(q, k, v, keep, tokens_per_frame, *, diagonal=True, mean=True, count=False, sees=None):
     """One causal SGA layer (DESIGN.md section 8) from a dense ``T x T`` logit matrix: query
     ``i`` of frame ``f(i)`` sees the kept keys of frames up to ``f(i)``, its own key when it is
     dropped, and one column for the mean key / value of the dropped tokens of frames up to
-    ``f(i)`` (none while there are none), ``+ log`` of their number under ``count``."""
+    ``f(i)`` (none while there are none), ``+ log`` of their number under ``count``. With
+    ``sees`` (bool ``[frames, frames]``, query frame by key frame: a windowed model, section
+    9) the frames each query sees are those instead of ``0..f(i)``."""
     T, D = q.shape[-2], q.shape[-1]
     scale = D**-0.5
     frame = torch.arange(T) // tokens_per_frame
-    seen = frame[None, :] <= frame[:, None]  # [query, key]
+    seen = frame[None, :] <= frame[:, None] if sees is None else sees[frame][:, frame]  # [query, key]
     dropped = ~keep
     allowed = keep[None, :] & seen
     if diagonal:
@@ -109,11 +111,12 @@ def global_blocks_of(model):
 
 
 @contextmanager
-def reference_model(model, modes, frames, grid, specials, keep=None, diagonal=True, mean=True, count=False, causal=False):
+def reference_model(model, modes, frames, grid, specials, keep=None, diagonal=True, mean=True, count=False, causal=False, sees=None):
     """While active, global block ``g`` of the (unpatched) ``model`` runs as ``modes[g]``:
     ``"global"`` (untouched), ``"frame"`` (per-frame layout; tokens after the frames pass
     by), ``"mean"`` (G2M: every query gets the mean value) or ``"sga"`` (the dense masked
-    formula with the kept mask ``keep``; its causal form with ``causal``)."""
+    formula with the kept mask ``keep``; its causal form with ``causal``, over the frames
+    ``sees`` says where given)."""
     P = specials + grid[0] * grid[1]
 
     def hook_for(mode):
@@ -130,7 +133,8 @@ def reference_model(model, modes, frames, grid, specials, keep=None, diagonal=Tr
                 out = block_by_hand(block, x[:, :n].reshape(B * frames, P, -1), frame_pos, F.scaled_dot_product_attention)
                 return torch.cat([out.reshape(B, n, -1), x[:, n:]], dim=1)
             if causal:
-                return block_by_hand(block, x, pos, lambda q, k, v: dense_causal_sga(q, k, v, keep, P, diagonal=diagonal, mean=mean, count=count))
+                return block_by_hand(block, x, pos, lambda q, k, v: dense_causal_sga(q, k, v, keep, P, diagonal=diagonal, mean=mean,
+                                                                                     count=count, sees=sees))
             return block_by_hand(
                 block, x, pos, lambda q, k, v: dense_sga(q, k, v, keep, diagonal=diagonal, mean=mean, count=count)
             )

@@ -1,5 +1,5 @@
-"""``avggt.stream``: a causal model (StreamVGGT) run one frame a step with AVGGT's small
-cache, its heads run on each frame as it comes, so memory stays the cache and one frame.
+"""``avggt.stream``: a causal model (StreamVGGT, STream3R) run one frame a step with AVGGT's
+small cache, its heads run on each frame as it comes, so memory stays the cache and one frame.
 
 >>> session = avggt.stream(model, sigma=9)             # doctest: +SKIP
 >>> for image in frames:                                # [3, H, W] in [0, 1]
@@ -31,8 +31,9 @@ class StreamSession:
     session goes on with the next good frame; an error inside a step (out of memory) says
     that the cache was left part-updated, and :meth:`reset` starts again."""
 
-    def __init__(self, model: nn.Module, family: str, dtype: str = "fp32") -> None:
+    def __init__(self, model: nn.Module, family: str, dtype: str = "fp32", mode: str | None = None) -> None:
         self.model, self.family, self.dtype = model, registry.family(family), dtype
+        self.options = {} if mode is None else {"mode": mode}  # a family with stream modes (STream3R's "causal", "window")
         self.reset()
 
     def reset(self) -> None:
@@ -56,7 +57,7 @@ class StreamSession:
         images = image.to(device)[:, None]  # [B=1, S=1, 3, H, W]
         try:
             with torch.no_grad(), amp:  # the caches are updated in place, a layer at a time, so only one layer's is ever held twice
-                raw, self._trunk, self._camera = self.family.stream_step(self.model, images, self._trunk, self._camera)
+                raw, self._trunk, self._camera = self.family.stream_step(self.model, images, self._trunk, self._camera, **self.options)
         except Exception as err:
             if any(getattr(entry, "frames", self.frames) != self.frames for entry in self._trunk):
                 err.add_note("avggt: the step failed part way and left the stream's cache part-updated; call session.reset()")
@@ -76,12 +77,14 @@ class StreamSession:
 
 def stream(
     model: nn.Module, sigma: Sigma | None = None, *, config: AVGGTConfig | str | Path | None = None, dtype: str = "fp32",
-    **settings: Any,
+    mode: str | None = None, **settings: Any,
 ) -> StreamSession:
-    """A :class:`StreamSession` of ``model`` (a causal model with heads: StreamVGGT), patched
-    with ``sigma``, ``config`` and the other :func:`avggt.patch_model` keywords; a model
-    already patched is used as it is when none is given (``sigma=1, t_early=0`` streams
-    upstream's own numbers). ``dtype``: ``"fp32"``, or ``"bf16"`` / ``"fp16"`` autocast."""
+    """A :class:`StreamSession` of ``model`` (a causal model with heads: StreamVGGT, STream3R),
+    patched with ``sigma``, ``config`` and the other :func:`avggt.patch_model` keywords; a
+    model already patched is used as it is when none is given (``sigma=1, t_early=0`` streams
+    upstream's own numbers). ``dtype``: ``"fp32"``, or ``"bf16"`` / ``"fp16"`` autocast.
+    ``mode``: one of the family's stream modes (STream3R: ``"causal"``, the default, or
+    ``"window"``); a family without them takes none."""
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {sorted(DTYPES)}; got {dtype!r}")
     adapter = patched_adapter(model) or registry.detect(model)  # refused before anything is patched
@@ -92,6 +95,9 @@ def stream(
     if adapter.model is not model or not hasattr(model, "camera_head"):
         raise ValueError(f"avggt.stream needs the whole {fam.upstream.cls} (its aggregator and heads), patched as a "
                          f"whole; got {getattr(type(model), '_avggt_parent', type(model)).__name__}")
+    if mode is not None and mode not in fam.stream_modes:
+        raise ValueError(f"mode must be one of {list(fam.stream_modes)} for a {fam.name} stream; got {mode!r}"
+                         if fam.stream_modes else f"a {fam.name} stream takes no mode; got mode={mode!r}")
     if sigma is not None or config is not None or settings or not is_patched(model):
         patch_model(model, sigma, config=config, **settings)
-    return StreamSession(model, fam.name, dtype)
+    return StreamSession(model, fam.name, dtype, mode if mode is not None else next(iter(fam.stream_modes), None))

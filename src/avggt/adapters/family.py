@@ -43,7 +43,8 @@ class Family:
     ``stream_step(model, images [B, 1, 3, H, W], trunk_cache, camera_cache) -> (predictions,
     trunk_cache, camera_cache)``: one frame of a causal family's stream (:func:`avggt.stream`);
     ``stream_modes``: the modes its stream runs in, passed to ``stream_step`` as ``mode``
-    (the first by default; none: it takes no mode);
+    (the first by default; none: it takes no mode), each with the most earlier frames its
+    cache keeps (``None``: every one), which the stream planner steps past;
     ``frame_chunk``: the most frames a part of upstream's forward runs at once where it runs
     them a chunk at a time (VGGT's DPT heads: 8; 0: no part does), so that the planner
     traces frame counts of whole chunks (:func:`avggt.planning.fit.sample_counts`)."""
@@ -66,7 +67,7 @@ class Family:
     from_folder: bool = False
     image_tensor: bool = True
     stream_step: Callable[..., tuple[Any, list, list]] | None = None
-    stream_modes: tuple[str, ...] = ()
+    stream_modes: dict[str, int | None] = field(default_factory=dict)
     frame_chunk: int = 0
 
     @property

@@ -56,5 +56,5 @@ FAMILY = Family(
     stand_in_sizes=dict(embed_dim=1024, num_heads=16, encoder_depth=24, head_features=256,
                         head_channels=(256, 512, 1024, 1024), head_hidden=32, camera_depth=4, camera_heads=16),
     stand_in_parts="a DINOv2-L-sized encoder, DPT heads and a camera head with its own cache, of upstream's structure and size",
-    from_folder=True, stream_step=stream_step, stream_modes=("causal", "window"), frame_chunk=8,  # DPT heads: frames_chunk_size 8
+    from_folder=True, stream_step=stream_step, stream_modes={"causal": None, "window": CACHE_WINDOW.anchors + CACHE_WINDOW.recent}, frame_chunk=8,  # DPT heads: frames_chunk_size 8
 )
