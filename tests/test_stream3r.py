@@ -17,6 +17,7 @@ from avggt.selection import Layout, select_tokens
 from avggt.testing import build, make_sensitive, random_images
 from avggt.testing.stream3r import StreamSession, attention_mask
 from oracle import kept_mask_loop, reference_model, rel, schedule
+from test_streaming import SETTINGS as STREAMVGGT_SETTINGS
 
 FRAMES, GRID = 8, (2, 3)  # 8 frames: both windows leave frames behind; a 2 x 3 grid not divisible by every stride
 DEPTH, T_EARLY = 8, 3  # a shallow aggregator for speed: 3 converted layers, 5 subsampled
@@ -68,17 +69,7 @@ def _oracle(agg, images, mode, rule, resolved, **changes):
         return torch.stack(agg(images, mode=mode)[0])
 
 
-SETTINGS = [
-    dict(sigma=4),
-    dict(sigma=9),
-    dict(sigma=(3, 2)),
-    dict(sigma=4, diagonal=False),
-    dict(sigma=4, mean=False),
-    dict(sigma=4, mean_weight="count"),
-    dict(sigma=4, keep_first_frame=False),
-    dict(sigma=4, t_early=2, t_end=5),
-    dict(sigma=4, backend="reference"),
-]
+SETTINGS = [{**s, "t_end": 5} if "t_end" in s else s for s in STREAMVGGT_SETTINGS]  # the causal rule's settings, on 8 layers
 
 
 @pytest.mark.parametrize("mode", ["causal", "window"])

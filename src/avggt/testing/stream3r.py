@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import streamvggt
 from .layers import RopeAttention, RopeBlock, special_positions
 from .vggt import VGGT
 from .vggt import Aggregator as VGGTAggregator
@@ -115,22 +116,15 @@ class STreamAggregator(VGGTAggregator):
         return outputs, self.patch_start_idx, kv_cache_list
 
 
-class CameraHead(nn.Module):
+class CameraHead(streamvggt.CameraHead):
     """Pose encoding (9 numbers a frame) from the camera tokens of the last layer, refined
     ``num_iterations`` times through a trunk across frames under the mode's mask, or with its
-    own cache (upstream's structure: adaptive-norm modulation, ``trunk_depth`` blocks)."""
+    own cache (upstream's structure, as StreamVGGT's: adaptive-norm modulation, ``trunk_depth``
+    blocks, here without q / k norm as upstream's)."""
 
     def __init__(self, dim_in: int, num_heads: int = 2, trunk_depth: int = 1) -> None:
-        super().__init__()
-        self.trunk_depth = trunk_depth
+        super().__init__(dim_in, num_heads, trunk_depth)
         self.trunk = nn.Sequential(*[Block(dim_in, num_heads, qk_norm=False) for _ in range(trunk_depth)])
-        self.token_norm = nn.LayerNorm(dim_in)
-        self.trunk_norm = nn.LayerNorm(dim_in)
-        self.empty_pose_tokens = nn.Parameter(torch.zeros(1, 1, 9))
-        self.embed_pose = nn.Linear(9, dim_in)
-        self.poseLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim_in, 3 * dim_in))
-        self.adaln_norm = nn.LayerNorm(dim_in, elementwise_affine=False, eps=1e-6)
-        self.pose_branch = nn.Linear(dim_in, 9)
 
     def forward(self, tokens_list: list[torch.Tensor], num_iterations: int = 4, mode: str = "causal", kv_cache_list=None):
         tokens = self.token_norm(tokens_list[-1][:, :, 0])

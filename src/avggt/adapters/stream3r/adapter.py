@@ -4,21 +4,16 @@ frame a call with a key/value cache (``kv_cache`` entries, appended inside the a
 
 from __future__ import annotations
 
-import inspect
 from typing import Any, Callable
 
 import torch
-from torch import nn
 
-from ...causal import CAUSAL_LAYERS, BlockCausal, CausalCalls, FrameWindow, LayerCache, StreamOwner, StreamStart, stream_frames
+from ...causal import CAUSAL_LAYERS, BlockCausal, CausalCalls, FrameWindow, LayerCache, StreamStart
 from ...config import AVGGTConfig
-from ...kernels import attention_dtype
-from ...layers import _STATE
-from ...memory.devices import model_device
 from ...selection import Layout
 from ...trunk import trunk_inputs
 from ..parts import Swap
-from ..parts.alternating import AlternatingAggregator
+from ..parts.causal import CausalAggregator
 from ..parts.first_frame import FirstFrameTrunkStart
 from ..parts.rope import VGGT_ROPE, LayoutSizedRope
 
@@ -36,43 +31,18 @@ def is_empty(entry: Any) -> bool:
     return entry is None or (isinstance(entry, list) and len(entry) == 2 and entry[0] is None and entry[1] is None)
 
 
-class STream3RAdapter(AlternatingAggregator):
+class STream3RAdapter(CausalAggregator):
     family = "stream3r"
     pos_name = "pos"
     block_params = CALL_PARAMS
     attention_params = CALL_PARAMS
+    call_params = CALL_PARAMS
     patched_layers = CAUSAL_LAYERS
     causal_calls = CALLS
     parts = (
         Swap(FirstFrameTrunkStart, lambda a: [a.first_block()]),  # a cached step's frame is frame 0 only while the cache is empty
         LayoutSizedRope(VGGT_ROPE, lambda a: getattr(a.entry(), "rope", None)),
     )
-
-    @classmethod
-    def matches(cls, model: nn.Module) -> bool:
-        """An alternating aggregator whose global blocks and attentions take upstream's mask and ``kv_cache``."""
-        if not super().matches(model):
-            return False
-        agg = model if cls.is_aggregator(model) else model.aggregator
-        blocks = list(agg.global_blocks)
-
-        def takes(module: nn.Module) -> bool:  # upstream's forward, also under a patch's swapped class
-            own = getattr(type(module), "_avggt_parent", type(module))
-            return list(inspect.signature(own.forward).parameters)[2:] == list(CALL_PARAMS)
-
-        return bool(blocks) and takes(blocks[0]) and takes(blocks[0].attn)
-
-    def refusal(self) -> str | None:
-        """Also refused: a block loop other than upstream's released one, which avggt's cached loop runs."""
-        agg = self.entry()
-        if getattr(agg, "aa_block_size", 1) != 1 or list(getattr(agg, "aa_order", ["frame", "global"])) != ["frame", "global"]:
-            return (f"its aggregator runs aa_order={list(agg.aa_order)} with aa_block_size={agg.aa_block_size}; avggt's "
-                    "cached block loop runs STream3R's released order (aa_order ['frame', 'global'], aa_block_size 1)")
-        return super().refusal()
-
-    def frame_parallel_refusal(self) -> str:
-        return ("its global layers are causal or windowed: a frame attends to frames before it, which a frame-parallel "
-                "split would have to pass on shard by shard; avggt implements that for no causal model")
 
     def _entry_args(self, args: tuple, kwargs: dict[str, Any]) -> tuple[torch.Tensor, str, list | None]:
         bound = dict(zip(ENTRY_PARAMS, args), **kwargs)
@@ -95,16 +65,9 @@ class STream3RAdapter(AlternatingAggregator):
         if mode == "full":
             raise ValueError("mode='full' lets every frame see every other, which a cache of the frames so far cannot "
                              "give; a cached step runs mode 'causal' or 'window' (as upstream's StreamSession)")
-        if layout.frames != 1:
-            raise ValueError(f"kv_cache_list takes one frame a call (images [B, 1, 3, H, W]); got {layout.frames} frames")
-        entry = self.entry()
-        owner = StreamOwner.make(entry, getattr(entry, _STATE).config, layout.batch, layout.grid)
-        on = model_device(entry, device)
-        dtype = attention_dtype(on) or self.global_blocks()[0].attn.qkv.weight.dtype  # what the kernel computes in
-        depth = len(self.global_blocks())
         entries = [None if is_empty(e) else e for e in past] if isinstance(past, list) else past
-        frames = stream_frames(entries, owner, depth, on, dtype, self.cache_window(mode), "kv_cache_list", f"[[None, None]] * {depth}")
-        return Layout(layout.batch, 1, layout.grid, layout.specials, frame_offset=frames), device
+        start = f"[[None, None]] * {len(self.global_blocks())}"
+        return self.stream_layout(layout, device, entries, self.cache_window(mode), "kv_cache_list", start), device
 
     @staticmethod
     def cache_window(mode: str) -> FrameWindow:

@@ -1,0 +1,64 @@
+"""The aggregator of a causal family (StreamVGGT, STream3R): VGGT's alternating aggregator
+whose global blocks and attentions take upstream's mask and cache (``call_params``), its
+block loop run by avggt on a cached step in upstream's released order, and a cached step's
+layout: one frame, numbered after the frames its cache holds, checked before any work."""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any
+
+import torch
+from torch import nn
+
+from ...causal import FrameWindow, StreamOwner, stream_frames
+from ...kernels import attention_dtype
+from ...layers import _STATE
+from ...memory.devices import model_device
+from ...selection import Layout
+from .alternating import AlternatingAggregator
+
+
+class CausalAggregator(AlternatingAggregator):
+    """An alternating aggregator whose global blocks' and attentions' ``forward`` take ``call_params``."""
+
+    call_params: tuple[str, ...]
+
+    @classmethod
+    def matches(cls, model: nn.Module) -> bool:
+        if not super().matches(model):
+            return False
+        agg = model if cls.is_aggregator(model) else model.aggregator
+        blocks = list(agg.global_blocks)
+
+        def takes(module: nn.Module) -> bool:  # upstream's forward, also under a patch's swapped class
+            own = getattr(type(module), "_avggt_parent", type(module))
+            return all(p in inspect.signature(own.forward).parameters for p in cls.call_params)
+
+        return bool(blocks) and takes(blocks[0]) and takes(blocks[0].attn)
+
+    def refusal(self) -> str | None:
+        """Also refused: a block loop other than the released one (one frame block, then one
+        global block, each pair in turn), which avggt's cached loop runs."""
+        agg = self.entry()
+        if getattr(agg, "aa_block_size", 1) != 1 or list(getattr(agg, "aa_order", ["frame", "global"])) != ["frame", "global"]:
+            return (f"its aggregator runs aa_order={list(agg.aa_order)} with aa_block_size={agg.aa_block_size}; avggt's "
+                    "causal block loop runs the released order (aa_order ['frame', 'global'], aa_block_size 1)")
+        return super().refusal()
+
+    def frame_parallel_refusal(self) -> str:
+        return ("its global layers are causal: a frame attends to the frames before it, which a frame-parallel split "
+                "would have to pass on shard by shard; avggt implements that for no causal model")
+
+    def stream_layout(self, layout: Layout, device: torch.device, past: Any, window: FrameWindow = FrameWindow(),
+                      name: str = "past_key_values", start: str = "") -> Layout:
+        """The layout of a cached step on ``layout``'s images: one frame, numbered after the
+        frames the cache ``past`` (the argument ``name``) holds, as :func:`avggt.causal.stream_frames` checks it."""
+        if layout.frames != 1:
+            raise ValueError(f"a cached step takes one frame a call (images [B, 1, 3, H, W]); got {layout.frames} frames")
+        entry = self.entry()
+        owner = StreamOwner.make(entry, getattr(entry, _STATE).config, layout.batch, layout.grid)
+        on = model_device(entry, device)
+        dtype = attention_dtype(on) or self.global_blocks()[0].attn.qkv.weight.dtype  # what the kernel computes in
+        frames = stream_frames(past, owner, len(self.global_blocks()), on, dtype, window, name, start)
+        return Layout(layout.batch, 1, layout.grid, layout.specials, frame_offset=frames)
