@@ -345,3 +345,29 @@ def test_real_stream3r_computes_each_modes_rule_in_both_paths():
         assert rel(got[mode], _oracle(agg, images, mode, rule, resolved)) < 1e-10
         assert rel(streamed[mode], _oracle(agg, images, mode, stream_rule, resolved)) < 1e-10
     assert rel(got["window"], want["window"]) > 1e-4
+
+
+def test_run_on_the_command_line_streams_as_it_runs_whole(tmp_path):
+    """``avggt run --model stream3r`` (the registry's record, no code of its own in the command
+    line): the whole sequence in upstream's default "causal" mode, and ``--stream`` a frame a
+    step, give the same depth and points."""
+    import numpy as np
+    from PIL import Image
+    from safetensors.torch import save_file
+
+    from avggt.cli import main
+
+    torch.manual_seed(0)
+    save_file(make_sensitive(build("stream3r")).state_dict(), str(tmp_path / "w.safetensors"))
+    folder = tmp_path / "images"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        Image.fromarray((rng.random((60, 100, 3)) * 255).astype("uint8")).save(folder / f"{i}.png")
+    common = ["run", "--model", "stream3r", "--weights", str(tmp_path / "w.safetensors"), "--model-class",
+              "avggt.testing.stream3r:STream3R", "--images", str(folder), "--width", "70", "--quiet"]
+    assert main([*common, "--out", str(tmp_path / "w.npz")]) == 0
+    assert main([*common, "--stream", "--out", str(tmp_path / "s.npz")]) == 0
+    whole, streamed = np.load(tmp_path / "w.npz"), np.load(tmp_path / "s.npz")
+    for name in ("depth", "points"):
+        np.testing.assert_allclose(streamed[name], whole[name], rtol=1e-4, atol=1e-5)
