@@ -7,6 +7,8 @@ of frames, the stream, the planner, every refusal; and the real class where its 
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 
@@ -299,13 +301,13 @@ def test_plan_on_the_command_line_has_a_row_a_mode_and_sigma(capsys, monkeypatch
     assert len(rows) == 4 and sum("any" in r for r in rows) == 2, out
 
 
-def real_stream3r_aggregator(seed=0):
+def real_stream3r_aggregator(seed=0, depth=DEPTH):
     """STream3R's ``STreamAggregator`` (NIRVANALAN/STream3R has no package on the index: this runs
     where the repository is on ``PYTHONPATH``), narrow, with a conv patch embedding, random weights."""
     module = pytest.importorskip("stream3r.models.components.aggregator.streamaggregator",
                                  reason="STream3R's repository is not on PYTHONPATH (no package on the index)")
     torch.manual_seed(seed)
-    return make_sensitive(module.STreamAggregator(embed_dim=64, num_heads=4, patch_embed="conv", depth=DEPTH)).eval().requires_grad_(False).double()
+    return make_sensitive(module.STreamAggregator(embed_dim=64, num_heads=4, patch_embed="conv", depth=depth)).eval().requires_grad_(False).double()
 
 
 def _upstream_stream(agg, images, mode):
@@ -371,3 +373,43 @@ def test_run_on_the_command_line_streams_as_it_runs_whole(tmp_path):
     whole, streamed = np.load(tmp_path / "w.npz"), np.load(tmp_path / "s.npz")
     for name in ("depth", "points"):
         np.testing.assert_allclose(streamed[name], whole[name], rtol=1e-4, atol=1e-5)
+
+
+def test_avggt_stream_equals_upstreams_session_on_the_real_class():
+    """Upstream's ``STream3R`` (narrow, its parts built here: the released class builds only at
+    1024 wide) run by its own ``StreamSession`` in each stream mode, against ``avggt.stream`` of
+    the model patched with ``sigma=1, t_early=0``: every frame's outputs equal, bit for bit
+    (the camera head's cache trimmed as upstream's session trims it)."""
+    real_stream3r_aggregator()  # skips without the source
+    from torch import nn
+
+    from stream3r.models.components.heads.camera_head import CameraHead
+    from stream3r.models.components.heads.dpt_head import DPTHead
+    from stream3r.models.stream3r import STream3R
+    from stream3r.stream_session import StreamSession as UpstreamSession
+
+    model = STream3R.__new__(STream3R)
+    nn.Module.__init__(model)
+    model.aggregator = real_stream3r_aggregator(depth=24).float()  # its DPT heads read layers 4, 11, 17, 23
+    model.camera_head = CameraHead(dim_in=128, num_heads=4)
+    dense = dict(features=16, out_channels=[8, 16, 16, 16])
+    model.point_head = DPTHead(dim_in=128, output_dim=4, activation="inv_log", conf_activation="expp1", **dense)
+    model.depth_head = DPTHead(dim_in=128, output_dim=2, activation="exp", conf_activation="expp1", **dense)
+    model = make_sensitive(model).eval().requires_grad_(False).double()
+    images = random_images(1, FRAMES, 28, 42, dtype=torch.float64)
+    want = {}
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*autocast", category=UserWarning)  # its heads ask CPU autocast for float32
+        for mode in ("causal", "window"):
+            session = UpstreamSession(model, mode)
+            for t in range(FRAMES):
+                want[mode] = session.forward_stream(images[:, t : t + 1])
+    avggt.patch_model(model, sigma=1, t_early=0)
+    for mode in want:
+        session = avggt.stream(model, mode=mode)
+        for t in range(FRAMES):
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message=".*autocast", category=UserWarning)
+                out = session.step(images[0, t])
+            ref = FAMILY.outputs({name: value[:, t : t + 1] for name, value in want[mode].items()}, 28, 42)
+            assert all(torch.equal(out[name], ref[name][0]) for name in ref), (mode, t)
