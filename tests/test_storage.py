@@ -1,9 +1,8 @@
 """Where the memory modes keep what the heads read: the offload store's side-stream copies and
-the waits of their readers, run on CPU with fake CUDA streams (CI has no GPU)."""
+the waits of their readers, run on CPU with fake CUDA streams whose copies are deferred
+until waited for (CI has no GPU; :mod:`fake_cuda`)."""
 
 from __future__ import annotations
-
-import contextlib
 
 import pytest
 import torch
@@ -11,54 +10,8 @@ import torch
 import avggt
 from avggt.memory.storage import HostStore, default_store, using_store
 from avggt.testing import build, make_sensitive, random_images
-
-
-class FakeStreams:
-    """Records what a :class:`HostStore` asks of CUDA's streams, in order."""
-
-    def __init__(self) -> None:
-        self.log: list[str] = []
-        self.events: list[FakeEvent] = []
-
-    def new(self, device):
-        return FakeStream(self, "side")
-
-    def current(self, device):
-        return FakeStream(self, "current")
-
-    @contextlib.contextmanager
-    def on(self, stream):
-        self.log.append(f"on {stream.name}")
-        yield
-        self.log.append("off")
-
-    def event(self):
-        self.events.append(FakeEvent(self))
-        return self.events[-1]
-
-    def keep_alive(self, t, stream):
-        self.log.append("keep alive")
-
-
-class FakeStream:
-    def __init__(self, streams: FakeStreams, name: str) -> None:
-        self.streams, self.name = streams, name
-
-    def wait_stream(self, other: FakeStream) -> None:
-        self.streams.log.append(f"{self.name} waits for {other.name}")
-
-
-class FakeEvent:
-    def __init__(self, streams: FakeStreams) -> None:
-        self.streams, self.recorded, self.synced = streams, False, False
-
-    def record(self, stream: FakeStream) -> None:
-        self.recorded = True
-        self.streams.log.append(f"record on {stream.name}")
-
-    def synchronize(self) -> None:
-        self.synced = True
-        self.streams.log.append("host waits")
+from avggt.trunk import TrunkRun
+from fake_cuda import FakeStreams
 
 
 def offloading(model, streams: FakeStreams):
@@ -118,3 +71,55 @@ def test_a_host_store_keeps_no_copy_waiting_past_the_call():
         first = len(streams.events)
         model(images)
     assert len(streams.events) == 2 * first and all(e.synced for e in streams.events)
+
+
+def offload_run(model, streams, *images):
+    """``model``'s trunk outputs on each of ``images`` under "offload" over ``streams``, and
+    under "all"; the first call's outputs cloned right after it (the second may reuse memory)."""
+    avggt.patch_model(model, sigma=4, t_early=1, memory="all")
+    with torch.no_grad():
+        want = [trunk_outputs(model(x)) for x in images]
+    avggt.patch_model(model, sigma=4, t_early=1, memory="offload", chunk_tokens=80, chunk_frames=2)
+    got, held = [], []
+    with torch.no_grad(), offloading(model, streams):
+        for x in images:
+            got.append(trunk_outputs(model(x)))
+            held.append({k: v.clone() for k, v in got[-1].items()})
+    return want, got, held
+
+
+def close(out, ref):
+    """Whether ``out`` (a bare aggregator keeps only what the heads read) equals ``ref`` there, float64."""
+    return bool(out) and all(torch.allclose(out[k], ref[k], rtol=0, atol=1e-12 * ref[k].abs().max().item()) for k in out)
+
+
+def test_offload_copies_into_contiguous_buffers_it_reuses_across_calls():
+    """Every device-to-host copy on the side stream targets a contiguous buffer (a strided
+    target, such as one half of a kept output's channels, cannot be copied asynchronously:
+    CUDA stages it through a pageable temporary and blocks the host), and the second call
+    copies into the first call's buffers, a pool of at most two, not into new ones; the
+    first call's outputs, still held by the caller, are unchanged by the second call, and
+    both calls equal "all"'s (float64)."""
+    model, streams = model_of("vggt_aggregator"), FakeStreams()
+    first, second = (random_images(1, 3, 42, 70, seed=s, dtype=torch.float64) for s in (1, 2))
+    want, got, held = offload_run(model, streams, first, second)
+    targets = streams.targets
+    copies = len(targets) // 2
+    assert copies > 2 and len(targets) == 2 * copies
+    strided = [(tuple(t.shape), t.stride()) for t in targets if not t.is_contiguous()]
+    assert not strided, f"side-stream copies into strided targets: {strided[:2]}"
+    buffers = lambda ts: {t.untyped_storage().data_ptr() for t in ts}  # noqa: E731
+    assert buffers(targets[copies:]) <= buffers(targets[:copies]), "the second call copied into new buffers"
+    assert len(buffers(targets)) <= 2, f"{len(buffers(targets))} buffers for {copies} copies a call"
+    assert close(got[0], want[0]) and close(got[1], want[1])
+    assert all(torch.equal(got[0][k], held[0][k]) for k in held[0]), "the second call overwrote the first call's outputs"
+
+
+def test_the_fake_streams_catch_a_missing_wait(monkeypatch):
+    """The fake streams defer their copies, so the waits are tested: without the wait of a
+    trunk block for the host copy of its input (in ``TrunkRun._own_input``) the block
+    writes over that input before the deferred copy has read it, and the kept outputs
+    come out wrong."""
+    monkeypatch.setattr(TrunkRun, "_own_input", lambda self, tokens: None if self.grad or not self.own else tokens)
+    want, got, _ = offload_run(model_of("vggt_aggregator"), FakeStreams(), random_images(1, 3, 42, 70, seed=1, dtype=torch.float64))
+    assert not close(got[0], want[0])

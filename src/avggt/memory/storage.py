@@ -2,8 +2,8 @@
 implementation per place (in the manner of ``torch.autograd.graph.save_on_cpu``):
 
 - :class:`DeviceStore` (``"all"``, ``"heads"``, ``"chunked"``): on the device, as made;
-- :class:`HostStore` (``"offload"``): in pinned host memory, copied there on a side stream
-  on CUDA, with an event that readers wait on;
+- :class:`HostStore` (``"offload"``): in host memory, copied there on a side stream on
+  CUDA through a pool of contiguous pinned buffers, with an event that readers wait on;
 - :class:`Bf16Store` (``"bf16"``): on the device in bfloat16, widened back when read.
 
 Every piece that keeps, reads or moves such a tensor asks :func:`store_for` for the store
@@ -99,22 +99,32 @@ class CudaStreams:
 
 
 class HostStore(Store):
-    """``"offload"``: kept in host memory, pinned where the trunk runs on CUDA (host memory
-    unpinned for fake tensors; the device itself on CPU and meta, where nothing moves).
-    A device-to-host copy runs on a side stream, so the next layers compute while it
-    moves, and records an event: device readers make their stream wait for the side
-    stream, host readers wait on the events (:meth:`host_ready`)."""
+    """``"offload"``: kept in host memory where the trunk runs on CUDA (the device itself on
+    CPU and meta, where nothing moves). A device-to-host copy runs on a side stream, so the
+    next layers compute while it moves, and records an event: device readers make their
+    stream wait for the side stream, host readers wait on the events (:meth:`host_ready`).
 
-    def __init__(self, streams: Any = None, accelerated: Callable[[torch.Tensor], bool] = is_real_accelerator) -> None:
+    A kept output is one tensor with both halves of its channels side by side, so each
+    half is a strided part of it, and CUDA copies into a strided host target through a
+    pageable temporary, blocking the host. So each copy lands first in a contiguous pinned
+    buffer, then, once its event has passed, on the host into its place (:meth:`_land`).
+    The pinned buffers are a pool of at most ``depth`` of the shape in use, kept across
+    calls (the copy of a kept output waits for the oldest of them once all are in flight);
+    the kept outputs themselves are ordinary host memory, freed with the call's outputs."""
+
+    def __init__(self, streams: Any = None, accelerated: Callable[[torch.Tensor], bool] = is_real_accelerator, depth: int = 2) -> None:
         self.streams = CudaStreams() if streams is None else streams
         self.accelerated = accelerated
+        self.depth = depth
         self.side: dict[torch.device, Any] = {}
-        self.pending: list[Any] = []  # events of copies the host has not waited for
+        self.pending: list[tuple[Any, torch.Tensor, torch.Tensor]] = []  # (event, pinned buffer, its place), not landed
+        self.free: dict[tuple[tuple[int, ...], torch.dtype], list[torch.Tensor]] = {}  # pinned buffers not in use
+        self.buffers = 0  # pinned buffers this store has made
 
     def empty(self, t: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
         if t.device.type in ("cpu", "meta"):
             return t.new_empty(shape)
-        return torch.empty(shape, dtype=t.dtype, device="cpu", pin_memory=self.accelerated(t))
+        return torch.empty(shape, dtype=t.dtype, device="cpu")
 
     def put(self, target: torch.Tensor, source: torch.Tensor) -> None:
         if target.device.type != "cpu" or not self.accelerated(source):
@@ -123,13 +133,36 @@ class HostStore(Store):
         if source.device not in self.side:
             self.side[source.device] = self.streams.new(source.device)
         stream = self.side[source.device]
+        staging = self._buffer(source)
         stream.wait_stream(self.streams.current(source.device))
         with self.streams.on(stream):
-            target.copy_(source, non_blocking=True)
+            staging.copy_(source, non_blocking=True)
             event = self.streams.event()
             event.record(stream)
         self.streams.keep_alive(source, stream)
-        self.pending.append(event)
+        self.pending.append((event, staging, target))
+
+    def _buffer(self, source: torch.Tensor) -> torch.Tensor:
+        """A contiguous pinned buffer of ``source``'s shape and dtype: a free one of the pool,
+        a new one while fewer than ``depth`` are in flight, else the oldest once landed."""
+        key = (tuple(source.shape), source.dtype)
+        if key not in self.free:
+            self.free = {key: []}  # a new shape: the pool's buffers of the last one go
+        if not self.free[key]:
+            in_flight = [p for p in self.pending if (tuple(p[1].shape), p[1].dtype) == key]
+            if len(in_flight) < self.depth:
+                self.buffers += 1
+                return torch.empty(source.shape, dtype=source.dtype, device="cpu", pin_memory=is_real_accelerator(source))
+            self._land(in_flight[0])
+        return self.free[key].pop()
+
+    def _land(self, pending: tuple[Any, torch.Tensor, torch.Tensor]) -> None:
+        """Wait for one copy, put its pinned buffer's contents in place and free the buffer."""
+        event, staging, target = pending
+        event.synchronize()
+        target.copy_(staging)
+        self.pending.remove(pending)
+        self.free.setdefault((tuple(staging.shape), staging.dtype), []).append(staging)
 
     def restore(self, t: torch.Tensor | None, like: nn.Module) -> torch.Tensor | None:
         param = None if t is None else next(like.parameters(), None)
@@ -140,9 +173,8 @@ class HostStore(Store):
             self.streams.current(device).wait_stream(self.side[device])
 
     def host_ready(self) -> None:
-        for event in self.pending:
-            event.synchronize()
-        self.pending.clear()
+        while self.pending:
+            self._land(self.pending[0])
 
 
 _DEFAULTS: dict[str, Callable[[], Store]] = {"offload": HostStore, "bf16": Bf16Store}
