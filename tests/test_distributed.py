@@ -21,7 +21,12 @@ from avggt import select_tokens, sigma_to_strides, subsampled_attention
 from avggt.distributed import join_keys, shard_sizes
 from avggt.kernels.terms import local_keys
 from avggt.selection import Layout
+from avggt.memory.storage import HostStore, default_store, using_store
+from avggt.modes import MEMORY_MODES
+from avggt.patch import takes_host_images
 from avggt.testing import build, make_sensitive, random_images
+from avggt.testing.collectives import MirrorWorld
+from fake_cuda import FakeStreams, host, in_host_memory
 
 ROOT = Path(__file__).resolve().parents[1]
 DEADLINE = 240  # seconds for one multi-process test, start-up included
@@ -385,3 +390,57 @@ def test_cli_under_torchrun_writes_what_one_process_writes(tmp_path):
             assert np.array_equal(b[name], a[name]), name
         else:
             np.testing.assert_allclose(b[name], a[name], rtol=1e-4, atol=1e-5, err_msg=name)
+
+
+# ---- what NCCL would refuse, in one process --------------------------------------------
+
+class HostMemoryStore(HostStore):
+    """The offload store as on CUDA: what it keeps is in host memory, its copies go through
+    (fake) side streams."""
+
+    def __init__(self) -> None:
+        super().__init__(FakeStreams(), accelerated=lambda t: True)
+
+    def empty(self, t, shape):
+        return host(super().empty(t, shape))
+
+
+UNSTORED = {"pi3x", "da3"}  # their heads read the kept outputs of every frame at once: no "offload", no "bf16"
+DEVICE_CASES = [(f, m) for f in FAMILIES for m in MEMORY_MODES if not (f in UNSTORED and m in ("offload", "bf16"))]
+SMALL = {"vggt_omega": (32, 48)}  # two by three patches
+
+
+@pytest.mark.parametrize("family,memory", DEVICE_CASES)
+def test_every_tensor_handed_to_a_collective_is_on_the_compute_device(family, memory):
+    """Under every memory mode, each tensor a frame-parallel run hands to a collective is on
+    the model's device, as NCCL requires: none of the images left in host memory (the
+    chunked modes read them a chunk at a time, and VGGT returns them), none of the offload
+    store's host-resident outputs (VGGT's camera head gathers special tokens of the last
+    trunk output). The collectives are :class:`avggt.testing.collectives.MirrorWorld`'s (two
+    ranks with the same frames, each collective checking its tensors first); host memory
+    is a CPU tensor marked so (:class:`fake_cuda.HostMemory`), the offload store's included,
+    the images given as :func:`avggt.inference.predict` gives them (left in host memory
+    where the model moves them itself); outputs gathered to rank 0 and to every rank have
+    both ranks' frames, and an output in host memory comes back there, equal to the
+    frames given."""
+    model = chunked_model(family, memory)
+    device = next(model.parameters()).device
+    images = host(random_images(1, 3, *SMALL.get(family, (28, 42))))
+    store = HostMemoryStore()
+    with torch.no_grad(), MirrorWorld(device, in_host_memory=in_host_memory).installed(), using_store(model, lambda m: store if m == "offload" else default_store(m)):
+        given = images if takes_host_images(model) else images.to(device)
+        for gather in ("rank0", "all") if family == "vggt" else ("rank0",):
+            out = avggt.distributed.run(model, given, sharded=True, gather=gather, **KEPT.get(family, CALL.get(family, {})))
+            for name, t in flat_tensors(out).items():
+                assert t.shape[1] == 2 * given.shape[1], (name, tuple(t.shape))
+                if in_host_memory(t):
+                    assert name == "images" and torch.equal(t, torch.cat([given, given], 1)), name
+
+
+def flat_tensors(outputs, prefix=""):
+    """The tensors of ``outputs`` (dicts, lists) by dotted name, as they are."""
+    if isinstance(outputs, dict):
+        return {n: t for k, v in outputs.items() for n, t in flat_tensors(v, f"{prefix}{k}.").items()}
+    if isinstance(outputs, (list, tuple)):
+        return {n: t for i, v in enumerate(outputs) for n, t in flat_tensors(v, f"{prefix}{i}.").items()}
+    return {prefix.rstrip("."): outputs} if torch.is_tensor(outputs) else {}

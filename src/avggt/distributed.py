@@ -28,7 +28,7 @@ from .context import STATE
 from .kernels import KeySet
 from .kernels.terms import accumulation_dtype
 from .memory.devices import model_device
-from .patch import is_patched, patch_lock, patch_model, patched_model, unpatch_model
+from .patch import is_patched, patch_config, patch_lock, patch_model, patched_model, takes_host_images, unpatch_model
 from .selection import Layout
 
 GATHER = ("rank0", "all", "none")
@@ -68,11 +68,12 @@ class Shard:
     whose entry module is ``entry`` (no other patched model on the thread runs sharded)."""
 
     def __init__(self, group: Any, sizes: list[int], device: torch.device, stats: CommStats | None = None,
-                 entry: torch.nn.Module | None = None) -> None:
+                 entry: torch.nn.Module | None = None, piece_frames: int | None = None) -> None:
         self.group = group
         self.entry = entry
         self.device = device
         self.sizes = sizes
+        self.piece_frames = max(sizes) if piece_frames is None else piece_frames  # frames of an output a collective carries
         self.rank = dist.get_rank(group)
         self.world = len(sizes)
         self.offset = sum(sizes[: self.rank])
@@ -94,8 +95,9 @@ class Shard:
         """Every process's ``t``, whose size along ``dim`` is ``lengths[rank]``: one
         ``all_gather`` where the sizes agree, else one ``broadcast`` from each process (gloo
         and NCCL gather only equal sizes, and padding to the longest would send more at
-        every SGA layer)."""
-        t = t.contiguous()
+        every SGA layer). ``t`` goes to this process's device first: NCCL takes no tensor in
+        host memory (the offload store's kept outputs are there)."""
+        t = t.to(self.device).contiguous()
         if len(set(lengths)) == 1:
             out = [torch.empty_like(t) for _ in range(self.world)]
             dist.all_gather(out, t, group=self.group)
@@ -140,20 +142,36 @@ class Shard:
         return joined if to == "all" or self.rank == 0 else None
 
     def _gather_to(self, to: str, dim: int):
+        """Gather one output of this shard: ``piece_frames`` frames of it at a time, each piece
+        on this process's device for the collective (NCCL takes no tensor in host memory;
+        the chunked modes leave the images there, and VGGT returns them) and padded to equal
+        sizes (``gather`` and ``all_gather`` take no others; the outputs travel once a run).
+        The result is where the output was, so an output in host memory never takes device
+        memory whole."""
+        offsets = [sum(self.sizes[:r]) for r in range(self.world)]
+
         def gather(t: torch.Tensor) -> torch.Tensor | None:
-            if to == "all":
-                return self.gather_frames(t, dim)
-            # dist.gather takes equal sizes only; the outputs travel once a run, so pad them.
-            longest = max(self.sizes)
-            pad = list(t.shape)
-            pad[dim] = longest - t.shape[dim]
-            padded = torch.cat([t, t.new_zeros(pad)], dim=dim).contiguous() if pad[dim] else t.contiguous()
-            out = [torch.empty_like(padded) for _ in range(self.world)] if self.rank == 0 else None
-            dist.gather(padded, out, dst=self._global(0), group=self.group)
-            if self.rank != 0:
-                return None
-            self.stats.received.append(("outputs", padded.numel() * padded.element_size() * (self.world - 1)))
-            return torch.cat([o.narrow(dim, 0, n) for o, n in zip(out, self.sizes)], dim=dim)
+            receives = to == "all" or self.rank == 0
+            whole = list(t.shape)
+            whole[dim] = sum(self.sizes)
+            out = t.new_empty(whole) if receives else None
+            step = self.piece_frames
+            for start in range(0, max(self.sizes), step):
+                counts = [min(step, max(0, n - start)) for n in self.sizes]
+                mine = t.narrow(dim, min(start, self.frames), counts[self.rank]).to(self.device)
+                pad = list(mine.shape)
+                pad[dim] = step - counts[self.rank]
+                piece = torch.cat([mine, mine.new_zeros(pad)], dim=dim) if pad[dim] else mine.contiguous()
+                parts = [torch.empty_like(piece) for _ in range(self.world)] if receives else None
+                if to == "all":
+                    dist.all_gather(parts, piece, group=self.group)
+                else:
+                    dist.gather(piece, parts, dst=self._global(0), group=self.group)
+                if receives:
+                    self.stats.received.append(("outputs", piece.numel() * piece.element_size() * (self.world - 1)))
+                    for part, n, offset in zip(parts, counts, offsets):
+                        out.narrow(dim, offset + start, n).copy_(part.narrow(dim, 0, n))
+            return out
 
         return gather
 
@@ -276,7 +294,9 @@ def run(
     device = model_device(model, images.device)  # the images may be in host memory (avggt.patch.takes_host_images)
     sizes = _agree_on_sizes(images, group, world, rank, sharded, device)
     local = images if sharded else images[:, sum(sizes[:rank]) : sum(sizes[: rank + 1])]
-    shard = Shard(group, sizes, device, stats, entry=adapter.entry())
+    config = patch_config(model)
+    pieces = config.chunk_frames if config is not None and takes_host_images(model) else None  # outputs may be in host memory
+    shard = Shard(group, sizes, device, stats, entry=adapter.entry(), piece_frames=pieces)
     with patch_lock(model):
         patched = is_patched(model)
         if not patched:  # the patched layers are what gathers over the shards: the original maths, patched for this call
