@@ -382,3 +382,25 @@ def test_one_model_runs_one_memory_mode_call_at_a_time():
         for key, value in want[mode].items():
             assert torch.equal(got[mode][key], value), (mode, key)
     assert not avggt.is_patched(model)
+
+
+@pytest.mark.parametrize("family,where", [("vggt", "aggregator"), ("pi3", None), ("da3", "backbone")])
+def test_a_rope_position_past_the_table_is_a_clear_error_before_the_lookup(family, where):
+    """A patched RoPE sizes its table from the call's layout; a position past it (here the
+    model's positions doubled, as a model whose position grid is not its patch grid gives)
+    was an IndexError on CPU and a CUDA device-side assert (which poisons the CUDA
+    context). Now it is a ValueError naming the patch grid and the table's rows, raised
+    before any RoPE table is read (no attention with RoPE has returned)."""
+    model = make(family)
+    owner = model if where is None else next(m for m in model.modules() if getattr(m, "position_getter", None) is not None)
+    getter = owner.position_getter
+    owner.position_getter = lambda *args: getter(*args) * 2
+    avggt.patch_model(model, sigma=4, t_early=1)
+    returned = []
+    for m in model.modules():
+        if hasattr(m, "qkv") and getattr(m, "rope", None) is not None:
+            m.register_forward_hook(lambda *_: returned.append(True))
+    images = random_images(1, 2, 28, 42)  # a 2 x 3 patch grid: a table of 4 rows
+    with torch.no_grad(), pytest.raises(ValueError, match=r"grid of 2 x 3 patches .* table to 4 rows"):
+        model(images, **({"ref_view_strategy": "first"} if family == "da3" else {}))
+    assert not returned

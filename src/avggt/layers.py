@@ -56,6 +56,7 @@ class _Call:
     layout: Layout
     selection: Selection
     shard: Any = None
+    checked: set[str] = field(default_factory=set, compare=False)  # the checks made once a call (RoPE positions)
 
 
 def _where(module: nn.Module) -> str:

@@ -7,8 +7,9 @@ forward the call's layout bounds every position: patches sit at their grid index
 special tokens take position 0), so ``max(n_h, n_w) + 1`` table rows cover them. The
 table's rows do not depend on its length (row ``p`` is ``cos/sin(p * inv_freq)`` whatever
 the length), so the module's own table, called with that length, gives the same numbers as
-its forward; a position past the bound fails the table lookup rather than being rotated
-wrongly. Outside its model's forward the module runs as upstream's.
+its forward; a position past the bound is a clear error before the first lookup
+(:func:`check_positions`) rather than a wrong rotation or a CUDA device-side assert.
+Outside its model's forward the module runs as upstream's.
 
 The rotation is the one these modules apply, each half of a head (rows, then columns) as
 ``x * cos + rotate_half(x) * sin`` at its 1D position (:func:`rotate_2d`), in five
@@ -64,12 +65,32 @@ def layout_sized(parts: RopeTable) -> type:
         call = STATE.call
         if call is None or call.state is not self._avggt_state:
             return super(mixin, self).forward(tokens, positions)
-        cos, sin = parts.lookup(self, tokens.size(-1) // 2, max(call.layout.grid) + 1, tokens.device, tokens.dtype)
+        length = max(call.layout.grid) + 1
+        if not torch.compiler.is_compiling() and "rope" not in call.checked:  # compiled, a read would break the graph
+            check_positions(positions, length, call.layout)
+            call.checked.add("rope")
+        cos, sin = parts.lookup(self, tokens.size(-1) // 2, length, tokens.device, tokens.dtype)
         return rotate_2d(tokens, positions, cos, sin)
 
     doc = "RoPE with its cos/sin table sized from the patched call's layout, not from int(positions.max())."
     mixin = type("LayoutSizedRope", (), {"forward": forward, "__doc__": doc})
     return mixin
+
+
+def check_positions(positions: torch.Tensor, length: int, layout: Any) -> None:
+    """Raise a clear error if a position lies outside a table of ``length`` rows, before the
+    lookup reads it: on CUDA an index past an embedding table is a device-side assert, which
+    poisons the process's CUDA context. Checked once a call, on its first RoPE (one read of
+    the device; not under ``torch.compile``, which would break the graph there)."""
+    low, high = (int(v) for v in torch.aminmax(positions.detach()))
+    if low < 0 or high >= length:
+        n_h, n_w = layout.grid
+        raise ValueError(
+            f"avggt: the model's RoPE positions run from {low} to {high}, but the call's images are a grid of "
+            f"{n_h} x {n_w} patches ({layout.describe()}), which sizes the RoPE table to {length} rows "
+            f"(positions 0 to {length - 1}); the positions the model built do not match the image size it was "
+            "called on (its patch size, or a position offset avggt does not know)"
+        )
 
 
 def rotate_2d(tokens: torch.Tensor, positions: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
