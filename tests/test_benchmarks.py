@@ -69,8 +69,11 @@ def test_scaling_benchmark(tmp_path):
 @pytest.mark.slow
 def test_gpu_check_smoke_on_cpu():
     out = run("gpu_check.py", "--smoke")
-    final_table = out.split("kernel check PASS")[1]
-    assert final_table.count("| pi3 |") == 6 and final_table.count("| vggt |") == 6  # 2 frame counts x 3 methods
+    assert "kernel check PASS; half precision check PASS; placement check PASS" in out
+    assert out.count("placement ") == 5 and "skipped past the budget" not in out  # every memory mode
+    final_tables = out.split("placement check PASS")[1]
+    assert final_tables.count("| offload, side stream |") == 1 and final_tables.count("| offload, one stream |") == 1
+    assert final_tables.count("| pi3 |") == 6 and final_tables.count("| vggt |") == 6  # 2 frame counts x 3 methods
 
 
 @pytest.mark.slow
