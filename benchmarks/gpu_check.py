@@ -3,7 +3,7 @@ budget, and what would start past it is skipped and said so):
 
 1. the kernel on CUDA in bf16, fp16 and fp32 against the float64 reference on the same device;
 2. half precision at scale: fp16 and bf16, cast and under autocast, at 100k tokens with
-   keys and values of channel mean 1.5 and 8 (std 0.3), every backend, against float64
+   keys and values of channel means up to 1.5 and up to 8 (std 0.3), every backend, against float64
    (finite, within 4e-3 / 2e-2 of the largest output);
 3. device placement without NCCL: a VGGT stand-in run frame-parallel on one GPU under every
    memory mode, the images in host memory where the model moves them itself, through
@@ -87,8 +87,8 @@ def kernel_check(device: str, frames: int, grid: tuple[int, int]) -> bool:
 
 
 def half_precision_check(device: str, frames: int, grid: tuple[int, int], section: Section) -> bool:
-    """fp16 / bf16 on keys and values of channel mean 1.5 and 8 (std 0.3; queries of mean
-    zero) at ``frames`` frames of ``grid`` (100k tokens at 96 frames of 28 x 37), every
+    """fp16 / bf16 on keys and values whose channel means are drawn up to 1.5 and up to 8
+    (std 0.3; queries of mean zero), 1 key in 16 kept, at ``frames`` frames of ``grid`` (100k tokens at 96 frames of 28 x 37), every
     backend, cast and under autocast, against the float64 reference on the same rounded
     inputs: finite, and within the dtype's tolerance of the largest output."""
     layout = avggt.Layout(batch=1, frames=frames, grid=grid, specials=5)
@@ -116,7 +116,7 @@ def half_precision_check(device: str, frames: int, grid: tuple[int, int], sectio
                     err = (got.double() - want).abs().max().item() / scale if finite else float("inf")
                     passed = finite and err <= TOLERANCE[dtype]
                     ok &= passed
-                    print(f"{layout.num_tokens} tokens, mean {mean:3.1f}, {dtype} {how:8s} {backend:10s} "
+                    print(f"{layout.num_tokens} tokens, channel means <= {mean:3.1f}, {dtype} {how:8s} {backend:10s} "
                           f"max |err| / max |out| {err:.2e}  {'PASS' if passed else 'FAIL'}", flush=True)
             del want
     return ok

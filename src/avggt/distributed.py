@@ -7,7 +7,10 @@ kept keys / values of the other shards and the sums and counts of their dropped 
 process gathers those, joins them into one :class:`~avggt.kernels.KeySet` and runs the
 ordinary kernel on its own queries. A dense global layer (``sigma=1``, which is how an
 unpatched model runs here) gathers all keys and values, so even the original model runs
-exactly. Every process makes the same collectives in the same order.
+exactly. Every process makes the same collectives in the same order, each on tensors on
+the process's device (NCCL takes no others): what is in host memory (the offload store's
+kept outputs, the images the chunked modes leave there) goes to the device first, an
+output a chunk of frames at a time.
 
     torch.distributed.init_process_group()            # torchrun's environment
     avggt.patch_model(model, sigma=4)
