@@ -11,7 +11,7 @@ CUDA, where host memory is the CPU) run frame-parallel under this instead.
 from __future__ import annotations
 
 import contextlib
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 import torch
 import torch.distributed as dist
@@ -42,20 +42,21 @@ class MirrorWorld:
                 raise RuntimeError(f"{what} was handed a tensor of shape {tuple(t.shape)} in host memory ({t.device}), "
                                    f"not on the rank's device {self.device}: NCCL would refuse it")
 
-    def all_gather(self, out, t, group=None, async_op=False):
+    def all_gather(self, out: list[torch.Tensor], t: torch.Tensor, group: Any = None, async_op: bool = False) -> None:
         self.check("all_gather", t, *out)
         for o in out:
             o.copy_(t)
 
-    def broadcast(self, t, src, group=None, async_op=False):
+    def broadcast(self, t: torch.Tensor, src: int, group: Any = None, async_op: bool = False) -> None:
         self.check("broadcast", t)
 
-    def gather(self, t, gather_list=None, dst=0, group=None, async_op=False):
+    def gather(self, t: torch.Tensor, gather_list: list[torch.Tensor] | None = None, dst: int = 0, group: Any = None,
+               async_op: bool = False) -> None:
         self.check("gather", t, *(gather_list or []))
         for o in gather_list or []:
             o.copy_(t)
 
-    def all_reduce(self, t, op=dist.ReduceOp.SUM, group=None, async_op=False):
+    def all_reduce(self, t: torch.Tensor, op: Any = dist.ReduceOp.SUM, group: Any = None, async_op: bool = False) -> None:
         self.check("all_reduce", t)
         if op == dist.ReduceOp.SUM:
             t.mul_(self.world)
