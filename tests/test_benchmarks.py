@@ -1,6 +1,7 @@
 """The benchmark scripts run end to end at tiny sizes, so they cannot rot unnoticed."""
 
 import csv
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -70,7 +71,8 @@ def test_scaling_benchmark(tmp_path):
 def test_gpu_check_smoke_on_cpu():
     out = run("gpu_check.py", "--smoke")
     assert "kernel check PASS; half precision check PASS; placement check PASS" in out
-    assert out.count("placement ") == 5 and "skipped past the budget" not in out  # every memory mode
+    assert len(re.findall(r"^placement +\w+ +\d+ collectives  PASS", out, re.M)) == 5  # every memory mode
+    assert "skipped past the budget" not in out
     final_tables = out.split("placement check PASS")[1]
     assert final_tables.count("| offload, side stream |") == 1 and final_tables.count("| offload, one stream |") == 1
     assert final_tables.count("| pi3 |") == 6 and final_tables.count("| vggt |") == 6  # 2 frame counts x 3 methods
