@@ -232,3 +232,72 @@ def test_the_merged_output_is_laid_out_as_the_projection_reads_it(flags):
     q.requires_grad_(True)
     with_grad = subsampled_attention(q, k, v, sel.kept, sel.dropped, backend="sdpa", **flags)
     assert with_grad.requires_grad and torch.equal(with_grad.detach(), out)
+
+
+# ---- the fused CUDA kernel the card supports (issue 38), on a faked card -----------------------
+
+CUDA = torch.device("cuda")
+
+
+@pytest.fixture()
+def card(monkeypatch):
+    """``card(major, minor)``: a CUDA card of that compute capability, as the kernel choice sees it."""
+    def fake(major, minor):
+        monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (major, minor))
+    return fake
+
+
+@pytest.mark.parametrize("capability,dtype,head_dim,kernel", [
+    ((7, 5), torch.float16, 64, "memory-efficient"),  # T4, VGGT's demo in fp16: flash needs sm80
+    ((7, 0), torch.float16, 64, "memory-efficient"),  # V100
+    ((8, 0), torch.float16, 512, "memory-efficient"),  # past flash's head dims
+    ((9, 0), torch.bfloat16, 64, "flash"),
+    ((8, 6), torch.float16, 256, "flash"),
+    ((9, 0), torch.float32, 64, "memory-efficient"),
+    ((7, 5), torch.float32, 30, "memory-efficient"),  # float32 before sm80: no alignment
+    ((7, 5), torch.bfloat16, 64, None),  # no bf16 kernel before Ampere
+    ((9, 0), torch.float16, 60, None),  # half precision needs a multiple of 8
+])
+def test_the_cuda_kernel_is_what_the_card_supports(card, capability, dtype, head_dim, kernel):
+    from avggt.kernels.lse import sdpa_cuda_kernel
+
+    card(*capability)
+    choice, why = sdpa_cuda_kernel(CUDA, dtype, head_dim)
+    assert choice == kernel
+    assert (choice == "flash") == (why == "") and (choice is None) == ("memory-efficient:" in why)
+
+
+def test_a_disabled_flash_kernel_is_not_picked(card, monkeypatch):
+    from avggt.kernels.lse import sdpa_cuda_kernel
+
+    card(9, 0)
+    monkeypatch.setattr(torch.backends.cuda, "flash_sdp_enabled", lambda: False)
+    assert sdpa_cuda_kernel(CUDA, torch.bfloat16, 64) == ("memory-efficient", "flash: disabled (torch.backends.cuda.enable_flash_sdp)")
+    monkeypatch.setattr(torch.backends.cuda, "mem_efficient_sdp_enabled", lambda: False)
+    assert sdpa_cuda_kernel(CUDA, torch.bfloat16, 64)[0] is None
+
+
+def test_auto_falls_back_to_reference_where_no_cuda_kernel_fits(card):
+    """Before issue 38 'sdpa' said CUDA always works: bf16 on a T4 then failed inside the op."""
+    from avggt.kernels import resolve_backend
+
+    card(7, 5)
+    with pytest.warns(UserWarning, match="bfloat16 on sm75.*slower reference backend"):
+        assert resolve_backend("auto", "cuda", torch.bfloat16) == "reference"
+    with pytest.raises(BackendUnavailable, match="backend 'sdpa' cannot run on cuda torch.bfloat16: flash: needs"):
+        resolve_backend("sdpa", "cuda", torch.bfloat16)
+    assert resolve_backend("auto", "cuda", torch.float16) == "sdpa"
+    card(9, 0)
+    with pytest.warns(UserWarning, match="a multiple of 8, got 60"):
+        assert resolve_backend("auto", "cuda", torch.float16, head_dim=60) == "reference"
+
+
+def test_flash_attn_package_needs_ampere_and_its_head_dims(card, monkeypatch):
+    from avggt.kernels import lse
+
+    monkeypatch.setattr(lse, "_HAS_FLASH_ATTN", True)
+    card(7, 5)
+    assert "sm80" in lse.flash_attn_support(CUDA, torch.float16)
+    card(9, 0)
+    assert lse.flash_attn_support(CUDA, torch.bfloat16, 64) is None
+    assert "at most 256" in lse.flash_attn_support(CUDA, torch.bfloat16, 512)

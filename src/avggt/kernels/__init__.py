@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from .lse import BackendUnavailable, flash_attn_support, flash_attn_with_lse, sdpa_support, sdpa_with_lse
 from .merged import merged_attention
 from .reference import reference_attention
-from .terms import KeySet, KeyStream, join_keys, local_keys, own_key_dots, rowwise_dot
+from .terms import KeySet, KeyStream, join_keys, local_keys, no_autocast, own_key_dots, rowwise_dot
 
 __all__ = [
     "BACKENDS", "MEAN_WEIGHTS", "BackendUnavailable", "KeySet", "KeyStream", "attention_dtype", "available_backends",
@@ -30,33 +30,34 @@ _SUPPORT = {"sdpa": sdpa_support, "flash_attn": flash_attn_support}
 _ATTEND = {"sdpa": sdpa_with_lse, "flash_attn": flash_attn_with_lse}
 
 
-def available_backends(device: torch.device | str, dtype: torch.dtype) -> list[str]:
-    """Backends that can run on tensors of this device and dtype, fastest first."""
+def available_backends(device: torch.device | str, dtype: torch.dtype, head_dim: int | None = None) -> list[str]:
+    """Backends that can run on tensors of this device and dtype (and head dim, where given:
+    the fused CUDA kernels take only some), fastest first."""
     device = torch.device(device)
-    fused = [name for name in ("flash_attn", "sdpa") if _SUPPORT[name](device, dtype) is None]
+    fused = [name for name in ("flash_attn", "sdpa") if _SUPPORT[name](device, dtype, head_dim) is None]
     return fused + ["reference"]
 
 
-def resolve_backend(backend: str, device: torch.device | str, dtype: torch.dtype) -> str:
+def resolve_backend(backend: str, device: torch.device | str, dtype: torch.dtype, head_dim: int | None = None) -> str:
     """The concrete backend that ``backend`` stands for; raises if it cannot run here."""
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(map(repr, BACKENDS))}; got {backend!r}")
     device = torch.device(device)
     if backend == "auto":
-        choice = available_backends(device, dtype)[0]
+        choice = available_backends(device, dtype, head_dim)[0]
         if choice == "reference" and dtype != torch.float64:
             warnings.warn(
                 f"avggt: no fused attention with log-sum-exp for {device.type} {dtype} "
-                f"({sdpa_support(device, dtype)}); using the slower reference backend",
+                f"({sdpa_support(device, dtype, head_dim)}); using the slower reference backend",
                 stacklevel=3,
             )
         return choice
     if backend != "reference":
-        reason = _SUPPORT[backend](device, dtype)
+        reason = _SUPPORT[backend](device, dtype, head_dim)
         if reason is not None:
             raise BackendUnavailable(
                 f"backend {backend!r} cannot run on {device.type} {dtype}: {reason}; "
-                f"available here: {available_backends(device, dtype)}"
+                f"available here: {available_backends(device, dtype, head_dim)}"
             )
     return backend
 
@@ -110,23 +111,25 @@ def _prepared(q, k, v, kept, dropped, diagonal, mean, mean_weight, scale, backen
         raise ValueError("k is a KeyStream built without the own-key dots or dropped sums that diagonal / mean need")
     if mean_weight not in MEAN_WEIGHTS:
         raise ValueError(f"mean_weight must be one of {', '.join(map(repr, MEAN_WEIGHTS))}; got {mean_weight!r}")
-    name = resolve_backend(backend, q.device, q.dtype)
+    name = resolve_backend(backend, q.device, q.dtype, head_dim=q.shape[-1])
     scale = q.shape[-1] ** -0.5 if scale is None else scale
-    keys = k.key_set() if streamed else local_keys(k, v, kept, dropped, sums=mean)
-    if combine is not None:
-        keys = combine(keys)
+    with no_autocast(q.device):  # cast already: the float32 sums and merges stay float32
+        keys = k.key_set() if streamed else local_keys(k, v, kept, dropped, sums=mean)
+        if combine is not None:
+            keys = combine(keys)
     options = dict(diagonal=diagonal, mean=mean, count=mean_weight == "count", scale=scale)
 
     def attend(rows: slice) -> torch.Tensor:
         q_r, v_r, dropped_r = q[:, :, rows], v[:, :, rows], dropped[rows]
-        if keys.num_dropped == 0 and name != "reference":
-            return F.scaled_dot_product_attention(q_r, keys.keys, keys.values, scale=scale)
-        own = None
-        if diagonal and keys.num_dropped > 0:  # the oracle's products exact; the fused path's in the input dtype
-            own = k.own_dots[:, :, rows] if streamed else (own_key_dots if name == "reference" else rowwise_dot)(q_r, k[:, :, rows])
-        if name == "reference":
-            return reference_attention(q_r, v_r, own, dropped_r, keys, **options)
-        return merged_attention(q_r, v_r, own, dropped_r, keys, attend=_ATTEND[name], **options)
+        with no_autocast(q.device):
+            if keys.num_dropped == 0 and name != "reference":
+                return F.scaled_dot_product_attention(q_r, keys.keys, keys.values, scale=scale)
+            own = None
+            if diagonal and keys.num_dropped > 0:  # the oracle's products exact; the fused path's in the input dtype
+                own = k.own_dots[:, :, rows] if streamed else (own_key_dots if name == "reference" else rowwise_dot)(q_r, k[:, :, rows])
+            if name == "reference":
+                return reference_attention(q_r, v_r, own, dropped_r, keys, **options)
+            return merged_attention(q_r, v_r, own, dropped_r, keys, attend=_ATTEND[name], **options)
 
     return attend
 

@@ -3,15 +3,46 @@ shared by every backend."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
 import torch
 
+WIDEN_ELEMENTS = 1 << 22  # half-precision elements widened to float32 at a time (16 MiB)
+
 
 def accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
     """float64 stays float64; everything narrower is merged in float32."""
     return torch.promote_types(dtype, torch.float32)
+
+
+def no_autocast(device: torch.device) -> contextlib.AbstractContextManager:
+    """Autocast off for the kernels' own work: their inputs are already in the compute dtype,
+    and autocast would run their float32 sums and logits (matmuls) in half precision."""
+    return torch.autocast(device.type, enabled=False) if torch.amp.is_autocast_available(device.type) else contextlib.nullcontext()
+
+
+def _token_chunks(x: torch.Tensor) -> range:
+    """Starts of the chunks of ``x``'s tokens (dim -2) of at most :data:`WIDEN_ELEMENTS` elements."""
+    step = max(1, WIDEN_ELEMENTS // max(1, x.numel() // max(1, x.shape[-2])))
+    return range(0, x.shape[-2], step)
+
+
+def dropped_sum(dropped: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``[B, H, D]`` the sum of ``x [B, H, T, D]`` over the tokens where ``dropped [T]``, in
+    :func:`accumulation_dtype`. A half-precision product's result would overflow (fp16 ends at
+    65,504: 8,200 tokens of mean 8), so half inputs are widened a chunk of tokens at a time:
+    no float32 copy of the whole ``x``."""
+    acc = accumulation_dtype(x.dtype)
+    if x.dtype == acc:
+        return torch.matmul(dropped.to(acc), x)
+    starts = _token_chunks(x)
+    total = x.new_zeros((*x.shape[:-2], x.shape[-1]), dtype=acc)
+    for start in starts:
+        rows = slice(start, start + starts.step)
+        total += torch.matmul(dropped[rows].to(acc), x[..., rows, :].to(acc))
+    return total
 
 
 @dataclass
@@ -41,8 +72,7 @@ def local_keys(k: torch.Tensor, v: torch.Tensor, kept: torch.Tensor, dropped: to
         if num_dropped == 0:
             keys.k_sum = keys.v_sum = k.new_zeros((*k.shape[:2], k.shape[-1]), dtype=acc)
         else:
-            weights = dropped.to(k.dtype)
-            keys.k_sum, keys.v_sum = torch.matmul(weights, k).to(acc), torch.matmul(weights, v).to(acc)
+            keys.k_sum, keys.v_sum = dropped_sum(dropped, k), dropped_sum(dropped, v)
     return keys
 
 
@@ -101,12 +131,12 @@ class KeyStream:
         here = slice(self.filled, self.filled + kept.numel())
         self.keys.keys[:, :, here], self.keys.values[:, :, here] = k.index_select(2, kept), v.index_select(2, kept)
         self.filled, self.covered = here.stop, stop
-        if self.sums and self.keys.num_dropped:
-            weights = self.dropped[rows].to(k.dtype)
-            self.keys.k_sum += torch.matmul(weights, k)
-            self.keys.v_sum += torch.matmul(weights, v)
-        if self.own:
-            self.own_dots[:, :, rows] = own_key_dots(q, k)
+        with no_autocast(k.device):
+            if self.sums and self.keys.num_dropped:
+                self.keys.k_sum += dropped_sum(self.dropped[rows], k)
+                self.keys.v_sum += dropped_sum(self.dropped[rows], v)
+            if self.own:
+                self.own_dots[:, :, rows] = own_key_dots(q, k)
 
     def key_set(self) -> KeySet:
         """The key set, once every token has been taken in."""
@@ -144,6 +174,15 @@ def diagonal_logits(own_dots: torch.Tensor, dropped: torch.Tensor, scale: float)
 
 
 def mean_logits(q: torch.Tensor, k_mean: torch.Tensor, scale: float, num_dropped: int, count: bool) -> torch.Tensor:
-    """``[B, H, T]`` logit of each query for the mean key, plus ``log|D|`` under count weighting."""
-    logits = torch.matmul(q, k_mean.to(q.dtype).unsqueeze(-1)).squeeze(-1).to(accumulation_dtype(q.dtype)) * scale
+    """``[B, H, T]`` logit of each query for the mean key ``k_mean`` (in
+    :func:`accumulation_dtype`), plus ``log|D|`` under count weighting; computed in that dtype
+    (half-precision queries widened a chunk at a time: a logit of 300 rounded to fp16 would be
+    off by 0.1)."""
+    acc = accumulation_dtype(q.dtype)
+    if q.dtype == acc:
+        dots = torch.matmul(q, k_mean.to(acc).unsqueeze(-1)).squeeze(-1)
+    else:
+        starts = _token_chunks(q)
+        dots = torch.cat([torch.matmul(q[..., start : start + starts.step, :].to(acc), k_mean.unsqueeze(-1)).squeeze(-1) for start in starts], dim=-1)
+    logits = dots * scale
     return logits + math.log(num_dropped) if count else logits
