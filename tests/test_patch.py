@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import avggt
-import avggt.layers
+import avggt.patch_state
 from avggt import BackendUnavailable
 from avggt.testing import build, make_sensitive, random_images
 from oracle import assert_same_in_two_threads, kept_mask_loop, reference_model, rel, schedule, trunk_outputs
@@ -223,8 +223,8 @@ def test_selection_is_built_once_per_forward(monkeypatch):
     import avggt.patch
 
     calls = []
-    real = avggt.layers.select_tokens
-    monkeypatch.setattr(avggt.layers, "select_tokens", lambda *a: calls.append(a) or real(*a))
+    real = avggt.patch_state.select_tokens
+    monkeypatch.setattr(avggt.patch_state, "select_tokens", lambda *a: calls.append(a) or real(*a))
     model = make("vggt")
     avggt.patch_model(model, t_early=2)
     model(random_images(1, 3, *SIZE))

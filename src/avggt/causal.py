@@ -25,7 +25,9 @@ from torch import nn
 
 from .config import AVGGTConfig
 from .kernels import KeySet, causal_subsampled_attention
-from .layers import FrameBlock, GlobalLayers, MeanAttention, SubsampledAttention, _Call, _current_call, _where, attention_qkv
+from .layers import FrameBlock, GlobalLayers, MeanAttention, SubsampledAttention
+from .patch_state import Call, current_call, layer_name
+from .qkv import attention_qkv
 from .selection import Layout, is_data_rule
 
 
@@ -44,7 +46,7 @@ class StreamOwner:
         return cls(weakref.ref(entry), config, batch, grid)
 
     @classmethod
-    def of(cls, call: _Call) -> "StreamOwner":
+    def of(cls, call: Call) -> "StreamOwner":
         return cls.make(call.state.adapter.entry(), call.state.config, call.layout.batch, call.layout.grid)
 
     def mismatch(self, other: "StreamOwner") -> str | None:
@@ -79,26 +81,26 @@ class CacheSide:
 
 class LayerCache(tuple):
     """One global layer's cache after ``frames`` frames of a stream, made by a patched causal
-    model: ``keys`` (a :class:`~avggt.kernels.KeySet`: the kept keys and values of every
+    model: ``key_set`` (a :class:`~avggt.kernels.KeySet`: the kept keys and values of every
     frame so far, the sums and count of the dropped ones) for a subsampled layer, ``None``
     for a converted one. It unpacks into two :class:`CacheSide` as upstream's ``(k, v)`` does."""
 
     owner: StreamOwner
     frames: int
-    keys: KeySet | None
+    key_set: KeySet | None
 
-    def __new__(cls, owner: StreamOwner, frames: int, keys: KeySet | None, heads: int, head_dim: int) -> "LayerCache":
-        tokens = 0 if keys is None else keys.keys.shape[2]
+    def __new__(cls, owner: StreamOwner, frames: int, key_set: KeySet | None, heads: int, head_dim: int) -> "LayerCache":
+        tokens = 0 if key_set is None else key_set.keys.shape[2]
         side = CacheSide((owner.batch, heads, frames, tokens, head_dim))
         self = super().__new__(cls, (side, side))
-        self.owner, self.frames, self.keys = owner, frames, keys
+        self.owner, self.frames, self.key_set = owner, frames, key_set
         return self
 
     def tensors(self) -> list[torch.Tensor]:
         """The tensors this entry holds."""
-        if self.keys is None:
+        if self.key_set is None:
             return []
-        k = self.keys
+        k = self.key_set
         return [t for t in (k.keys, k.values, k.k_sum, k.v_sum) if t is not None]
 
     def nbytes(self) -> int:
@@ -212,8 +214,8 @@ def check_block_causal(mask: Any, layout: Layout, where: Callable[[], str]) -> N
                          "query's frame, the lowest value after it); refusing rather than treating it as causal")
 
 
-def _stream_args(module: nn.Module, call: _Call, kind: str, label: str, args: tuple, kwargs: dict) -> tuple[dict, Callable[[], str]]:
-    where = lambda: f"{_where(module)}, patched as {label},"  # noqa: E731
+def _stream_args(module: nn.Module, call: Call, kind: str, label: str, args: tuple, kwargs: dict) -> tuple[dict, Callable[[], str]]:
+    where = lambda: f"{layer_name(module)}, patched as {label},"  # noqa: E731
     bound = call.state.adapter.bound(where, kind, args, kwargs)
     if bound.get("use_cache"):
         if bound.get("attn_mask") is not None:
@@ -225,7 +227,7 @@ def _stream_args(module: nn.Module, call: _Call, kind: str, label: str, args: tu
     return bound, where
 
 
-def _past(module: nn.Module, call: _Call, bound: dict, where: Callable[[], str]) -> LayerCache | None:
+def _past(module: nn.Module, call: Call, bound: dict, where: Callable[[], str]) -> LayerCache | None:
     """This layer's cache entry of a cached step, checked; ``None`` for a stream's first frame."""
     entry = bound.get("past_key_values")
     if entry is None:
@@ -242,7 +244,7 @@ class CausalFrameBlock(FrameBlock):
     its cache holds only the frame count."""
 
     def forward(self, x, *args, **kwargs):
-        call = _current_call(self)
+        call = current_call(self)
         bound, where = _stream_args(self, call, "block", "frame attention (G2F)", args, kwargs)
         out = super().forward(x, **{call.state.adapter.pos_name: bound.get(call.state.adapter.pos_name)})
         if not bound.get("use_cache"):
@@ -266,7 +268,7 @@ class CausalSubsampledAttention(SubsampledAttention):
             mask = mask.dense(x.dtype, x.device) if isinstance(mask, BlockCausal) else mask
             return self._avggt_parent.forward(self, x, pos=pos, attn_mask=mask)
         entry = _past(self, call, bound, where) if bound.get("use_cache") else None
-        past = None if entry is None else entry.keys
+        past = None if entry is None else entry.key_set
         cfg, layout = call.state.config, call.layout
         q, k, v = attention_qkv(call.state, self, x, pos, dtype=self._avggt_dtype(x))
         P = layout.tokens_per_frame

@@ -30,9 +30,9 @@ from torch import nn
 
 from .adapters.registry import detect, family, get_preset, memory_plan, resolve_config
 from .config import AVGGTConfig, Sigma
-from .layers import _INDEX, _NAME, _STATE, PatchState, entry_mixin
 from .memory.fallback import effective_memory
 from .modes import CHUNKED_MODES, check_memory
+from .patch_state import INDEX_ATTR, NAME_ATTR, STATE_ATTR, PatchState, entry_mixin, state_of
 
 _CLASSES: dict[tuple[type, type], type] = {}
 _ENTRY_MIXINS: dict[str, type] = {}
@@ -46,10 +46,10 @@ def _swap(module: nn.Module, mixin: type, state: PatchState, index: int | None =
         _CLASSES[key] = type(f"AVGGT{mixin.__name__.lstrip('_')}_{parent.__name__}", (mixin, parent), {"_avggt_parent": parent})
     state.swapped.append((module, parent))
     module.__class__ = _CLASSES[key]
-    setattr(module, _STATE, state)
+    setattr(module, STATE_ATTR, state)
     if index is not None:
-        setattr(module, _INDEX, index)
-        setattr(module, _NAME, name)
+        setattr(module, INDEX_ATTR, index)
+        setattr(module, NAME_ATTR, name)
 
 
 def _base_config(config: AVGGTConfig | str | Path | None, family: str) -> AVGGTConfig:
@@ -145,25 +145,25 @@ def patch_model(
 
 def unpatch_model(model: nn.Module) -> nn.Module:
     """Undo :func:`patch_model` on ``model`` (a no-op if it is not patched) and return it."""
-    states = {id(s): s for m in model.modules() if (s := getattr(m, _STATE, None)) is not None}
+    states = {id(s): s for m in model.modules() if (s := state_of(m)) is not None}
     for state in states.values():
         for module, parent in reversed(state.swapped):
             module.__class__ = parent
-            for attr in (_STATE, _INDEX, _NAME):
+            for attr in (STATE_ATTR, INDEX_ATTR, NAME_ATTR):
                 module.__dict__.pop(attr, None)
     return model
 
 
 def is_patched(model: nn.Module) -> bool:
     """Whether ``model`` or any of its submodules carries an avggt patch."""
-    return any(getattr(m, _STATE, None) is not None for m in model.modules())
+    return any(state_of(m) is not None for m in model.modules())
 
 
 def patched_model(model: nn.Module) -> nn.Module | None:
     """The module ``patch_model`` was given for the patch on ``model`` (``model`` itself, or
     a part of it such as VGGT's aggregator); ``None`` if it is not patched."""
     for m in model.modules():
-        if (state := getattr(m, _STATE, None)) is not None:
+        if (state := state_of(m)) is not None:
             return state.adapter.model
     return None
 
@@ -171,7 +171,7 @@ def patched_model(model: nn.Module) -> nn.Module | None:
 def patched_adapter(model: nn.Module):
     """The family adapter of the patch on ``model`` (:mod:`avggt.adapters`), or ``None`` if it is not patched."""
     for m in model.modules():
-        if (state := getattr(m, _STATE, None)) is not None:
+        if (state := state_of(m)) is not None:
             return state.adapter
     return None
 
@@ -179,7 +179,7 @@ def patched_adapter(model: nn.Module):
 def patch_config(model: nn.Module) -> AVGGTConfig | None:
     """The resolved config of the patch on ``model``, or ``None`` if it is not patched."""
     for m in model.modules():
-        if (state := getattr(m, _STATE, None)) is not None:
+        if (state := state_of(m)) is not None:
             return state.config
     return None
 
@@ -189,7 +189,7 @@ def takes_host_images(model: nn.Module) -> bool:
     moves each chunk to its device itself, so that a caller may leave them in host memory:
     in the chunked modes (as :func:`avggt.memory.fallback.effective_memory` runs them now),
     where the family's memory plan reads them so and the patch covers the whole model."""
-    state = next((s for m in model.modules() if (s := getattr(m, _STATE, None)) is not None), None)
+    state = next((s for m in model.modules() if (s := state_of(m)) is not None), None)
     if state is None or state.adapter.model is not model:
         return False
     memory = effective_memory(model, state.config.memory)

@@ -12,8 +12,8 @@ from torch import nn
 from ...causal import CAUSAL_LAYERS, BlockCausal, StreamOwner, stream_frames
 from ...config import AVGGTConfig
 from ...kernels import attention_dtype
-from ...layers import _STATE
 from ...memory.devices import model_device
+from ...patch_state import state_of
 from ...selection import Layout
 from ...trunk import trunk_inputs
 from ..parts import Swap
@@ -85,7 +85,7 @@ class StreamVGGTAdapter(AlternatingAggregator):
         if layout.frames != 1:
             raise ValueError(f"use_cache=True takes one frame a call (images [B, 1, 3, H, W]); got {layout.frames} frames")
         entry = self.entry()
-        owner = StreamOwner.make(entry, getattr(entry, _STATE).config, layout.batch, layout.grid)
+        owner = StreamOwner.make(entry, state_of(entry).config, layout.batch, layout.grid)
         on = model_device(entry, device)
         dtype = attention_dtype(on) or self.global_blocks()[0].attn.qkv.weight.dtype  # what the kernel computes in
         frames = stream_frames(past, owner, len(self.global_blocks()), on, dtype)
