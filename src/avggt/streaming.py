@@ -37,8 +37,7 @@ class StreamSession:
 
     def reset(self) -> None:
         """Forget every frame: the next step is frame 0 of a new stream."""
-        self._trunk: list[Any] = [None] * len(patched_adapter(self.model).global_blocks())
-        self._camera: list[Any] = [None] * self.model.camera_head.trunk_depth
+        self._trunk, self._camera = self.family.stream_caches(self.model)
         self.frames = 0
 
     def step(self, image: torch.Tensor) -> dict[str, torch.Tensor]:

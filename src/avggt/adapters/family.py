@@ -41,7 +41,9 @@ class Family:
     installed; ``from_folder``: a hub id or folder is loaded with ``from_pretrained``;
     ``image_tensor``: the forward takes one image tensor (not a list of views);
     ``stream_step(model, images [B, 1, 3, H, W], trunk_cache, camera_cache) -> (predictions,
-    trunk_cache, camera_cache)``: one frame of a causal family's stream (:func:`avggt.stream`);
+    trunk_cache, camera_cache)``: one frame of a causal family's stream (:func:`avggt.stream`),
+    from the empty caches ``stream_caches(model) -> (trunk_cache, camera_cache)`` (the layout
+    upstream starts a stream with: one ``None`` a cached layer);
     ``frame_chunk``: the most frames a part of upstream's forward runs at once where it runs
     them a chunk at a time (VGGT's DPT heads: 8; 0: no part does), so that the planner
     traces frame counts of whole chunks (:func:`avggt.planning.fit.sample_counts`)."""
@@ -64,6 +66,7 @@ class Family:
     from_folder: bool = False
     image_tensor: bool = True
     stream_step: Callable[..., tuple[Any, list, list]] | None = None
+    stream_caches: Callable[[nn.Module], tuple[list, list]] | None = None
     frame_chunk: int = 0
 
     @property

@@ -58,8 +58,7 @@ def stream_cost(model: nn.Module, fake: FakeTensorMode, width: int, height: int,
     step's outputs are dropped (a stream moves them to host memory)."""
     adapter = registry.detect(model)
     fam = registry.family(adapter.family_of())
-    trunk: list[Any] = [None] * len(adapter.global_blocks())
-    camera: list[Any] = [None] * model.camera_head.trunk_depth
+    trunk, camera = fam.stream_caches(model)
     sizes, peaks = [], []
     with fake, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*CUDA is not available.*")

@@ -46,6 +46,13 @@ def stream_step(model: nn.Module, images: torch.Tensor, trunk: list, camera: lis
     return raw, trunk, camera
 
 
+
+def stream_caches(model: nn.Module) -> tuple[list, list]:
+    """The caches a stream of ``model`` starts from, as upstream's ``StreamVGGT.inference``
+    makes them: one entry a global layer of the aggregator, one a block of the camera head's trunk."""
+    return [None] * len(model.aggregator.global_blocks), [None] * model.camera_head.trunk_depth
+
+
 FAMILY = Family(
     name="streamvggt", adapter=StreamVGGTAdapter, memory=StreamVGGTMemory,
     upstream=Upstream("streamvggt.models.streamvggt", "StreamVGGT",
@@ -54,5 +61,5 @@ FAMILY = Family(
     stand_in_sizes=dict(embed_dim=1024, num_heads=16, encoder_depth=24, head_features=256,
                         head_channels=(256, 512, 1024, 1024), head_hidden=32, camera_depth=4, camera_heads=16),
     stand_in_parts="a DINOv2-L-sized encoder, DPT heads and a causal camera head of upstream's structure and size",
-    image_tensor=False, stream_step=stream_step, frame_chunk=8,  # its DPT heads run frames_chunk_size 8 at once
+    image_tensor=False, stream_step=stream_step, stream_caches=stream_caches, frame_chunk=8,  # its DPT heads run frames_chunk_size 8 at once
 )
