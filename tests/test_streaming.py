@@ -336,6 +336,13 @@ def test_a_session_steps_as_upstreams_loop_and_survives_a_bad_frame():
     assert torch.equal(session.step(images[0, 0])["depth"], want[0]["depth"][0, ..., 0].float())
 
 
+def test_every_causal_family_names_the_caches_its_stream_starts_from():
+    """The empty caches are the family's fact (avggt.stream and the stream planner both start
+    from them): a family with a stream step names them, one without names none."""
+    for fam in avggt.adapters.FAMILIES.values():
+        assert (fam.stream_step is None) == (fam.stream_caches is None), fam.name
+
+
 def test_stream_takes_only_a_whole_causal_model():
     with pytest.raises(ValueError, match="sees every frame at once"):
         avggt.stream(build("vggt"), sigma=4)
@@ -529,7 +536,7 @@ def test_a_session_step_holds_the_cache_once():
     frames = random_images(1, 6, 56, 84, dtype=torch.float64)
     for t in range(5):
         session.step(frames[0, t])
-    earlier = [weakref.ref(e.keys.keys) for e in session._trunk if e.keys is not None]
+    earlier = [weakref.ref(e.key_set.keys) for e in session._trunk if e.key_set is not None]
     alive = []
     model.camera_head.register_forward_pre_hook(lambda *_: alive.append(sum(r() is not None for r in earlier)))
     session.step(frames[0, 5])

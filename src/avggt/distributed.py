@@ -39,7 +39,7 @@ def shard_sizes(frames: int, world: int) -> list[int]:
     return [frames // world + (r < frames % world) for r in range(world)]
 
 
-def join_keys(parts: list[KeySet]) -> KeySet:
+def join_shard_keys(parts: list[KeySet]) -> KeySet:
     """The key set of a whole sequence from those of its shards, in frame order: kept keys
     and values side by side, dropped sums and counts added. With the dropped sums of no
     shard given (no mean column), none is."""
@@ -184,7 +184,7 @@ class ShardCall:
         for m, pair in zip(metas, kv):
             sums = (s.reshape(B, H, D).to(acc) for s in m[2:].split(B * H * D)) if with_sums else ()
             parts.append(KeySet(pair[0], pair[1], int(m[1]), *sums))
-        return join_keys(parts)
+        return join_shard_keys(parts)
 
     def sequence_mean(self, v: torch.Tensor) -> torch.Tensor:
         """The mean of ``v [B, H, N, D]`` over the tokens of the whole sequence (G2M)."""

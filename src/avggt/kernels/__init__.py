@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from .lse import BackendUnavailable, flash_attn_support, flash_attn_with_lse, sdpa_support, sdpa_with_lse
 from .merged import merged_attention
 from .reference import reference_attention
-from .terms import KeySet, KeyStream, join_keys, local_keys, own_key_dots, rowwise_dot
+from .terms import KeySet, KeyStream, append_frame_keys, local_keys, own_key_dots, rowwise_dot
 
 __all__ = [
     "BACKENDS", "MEAN_WEIGHTS", "BackendUnavailable", "KeySet", "KeyStream", "attention_dtype", "available_backends",
@@ -214,7 +214,7 @@ def causal_subsampled_attention(
     joined: list[KeySet] = []
 
     def after_past(new: KeySet) -> KeySet:
-        joined.append(join_keys(past, new))
+        joined.append(append_frame_keys(past, new))
         return joined[0]
 
     out = subsampled_attention(q, k, v, kept, dropped, diagonal=diagonal, mean=mean, mean_weight=mean_weight,

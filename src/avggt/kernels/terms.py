@@ -46,7 +46,7 @@ def local_keys(k: torch.Tensor, v: torch.Tensor, kept: torch.Tensor, dropped: to
     return keys
 
 
-def join_keys(past: KeySet | None, new: KeySet) -> KeySet:
+def append_frame_keys(past: KeySet | None, new: KeySet) -> KeySet:
     """The key set of earlier tokens ``past`` followed by ``new`` (a causal model's frames
     so far, then the next): kept keys and values concatenated, dropped sums and counts added.
     The result's tensors are its own (never views of the step's q / k / v), so a cache that
