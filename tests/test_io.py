@@ -204,3 +204,56 @@ def test_random_vggt_omega_gets_upstreams_init_for_what_its_init_leaves_empty(tm
     assert what == "vggt_omega.models.vggt_omega.VGGTOmega with random weights"
     assert all(torch.isfinite(p).all() for p in model.parameters())
     assert model.aggregator.frame_blocks[0].ls1.gamma.eq(1e-5).all()
+
+
+@pytest.fixture()
+def da3_package(tmp_path, monkeypatch):
+    """An installed Depth Anything 3 whose model module imports ``addict``, as upstream's does:
+    a package on ``sys.path`` found in place of any real one (which comes back afterwards)."""
+    model = tmp_path / "site" / "depth_anything_3" / "model"
+    model.mkdir(parents=True)
+    (model.parent / "__init__.py").write_text("")
+    (model / "__init__.py").write_text("")
+    (model / "da3.py").write_text("from addict import Dict\n\n\nclass DepthAnything3Net:\n    pass\n")
+    for name in [m for m in sys.modules if m.split(".")[0] == "depth_anything_3"]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.syspath_prepend(str(tmp_path / "site"))
+    yield monkeypatch
+    for name in [m for m in sys.modules if m.split(".")[0] == "depth_anything_3"]:
+        del sys.modules[name]  # the real package's modules, if any, are put back by monkeypatch
+
+
+def test_random_weights_of_an_installed_package_missing_a_dependency_are_an_error_naming_it(da3_package, tmp_path, capsys):
+    """``--weights random`` with upstream's code installed but ``addict`` missing: the error
+    names ``addict`` (the cause), never the small stand-in built in its place; the planner
+    follows the same rule. With ``addict`` there, the upstream class is what is built."""
+    from avggt.cli import main
+    from avggt.planning import planned_model
+    from avggt.weights import build_model, model_class, random_stand_in_reason
+
+    da3_package.setitem(sys.modules, "addict", None)  # import addict: ModuleNotFoundError, name 'addict'
+    lacks = r"cannot import depth_anything_3.model.da3 for model 'da3': it imports 'addict', which is not installed"
+    for attempt in (lambda: build_model("da3", "random"), lambda: random_stand_in_reason("da3"),
+                    lambda: planned_model("da3", None)):
+        with pytest.raises(ImportError, match=lacks):
+            attempt()
+    for i in range(2):
+        Image.new("RGB", (56, 42), (90 * i, 0, 0)).save(tmp_path / f"{i}.png")
+    rc = main(["run", "--model", "da3", "--weights", "random", "--images", str(tmp_path), "--width", "56",
+               "--out", str(tmp_path / "r.npz"), "--quiet"])
+    assert rc == 2 and not (tmp_path / "r.npz").exists()
+    assert "it imports 'addict', which is not installed" in capsys.readouterr().err
+    addict = type(sys)("addict")
+    addict.Dict = dict
+    da3_package.setitem(sys.modules, "addict", addict)
+    assert random_stand_in_reason("da3") is None and model_class("da3").__module__ == "depth_anything_3.model.da3"
+
+
+def test_random_weights_build_the_stand_in_only_where_upstream_is_not_installed_and_say_so(monkeypatch):
+    from avggt.weights import build_model, random_stand_in_reason
+
+    monkeypatch.setitem(sys.modules, "depth_anything_3", None)  # as if no such package were installed
+    why = random_stand_in_reason("da3")
+    assert why.startswith("cannot import depth_anything_3.model.da3: depth_anything_3 is not installed (pip install")
+    model, what = build_model("da3", "random")
+    assert type(model).__module__.startswith("avggt.testing") and what.endswith(why)

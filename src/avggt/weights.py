@@ -4,6 +4,7 @@ Face hub (through ``huggingface_hub``; read without unpickling code), or random 
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import os
 import zipfile
 from pathlib import Path
@@ -31,7 +32,10 @@ def model_class(family_name: str, override: str | None = None) -> type[nn.Module
     try:
         module = importlib.import_module(module_name)
     except ImportError as err:
-        raise ImportError(f"cannot import {module_name} for model {family_name!r} ({err}); {install}") from None
+        missing = err.name if isinstance(err, ModuleNotFoundError) else None
+        lacks = "" if not missing or module_name == missing or module_name.startswith(missing + ".") else (
+            f": it imports {missing!r}, which is not installed")  # a dependency of upstream's code, not upstream itself
+        raise ImportError(f"cannot import {module_name} for model {family_name!r}{lacks} ({err}); {install}") from None
     if not hasattr(module, class_name):
         raise ImportError(f"{module_name} has no class {class_name}")
     return getattr(module, class_name)
@@ -187,25 +191,38 @@ def construct(family_name: str, cls: type[nn.Module], state: dict[str, torch.Ten
     return fam.construct(cls, state) if fam.is_upstream(cls) else cls()
 
 
+def random_stand_in_reason(family_name: str, model_class_name: str | None = None) -> str | None:
+    """Why ``"random"`` weights build avggt's small stand-in for ``family_name`` instead of its
+    upstream class: the family's own reason, or its upstream package not installed at all;
+    ``None`` where the upstream class (or ``model_class_name``) is built. A package that is
+    installed but fails to import (a dependency of it missing) raises the ImportError naming
+    what it lacks: a user who has upstream's code gets its class or that error, never a
+    silent substitute."""
+    fam = registry.family(family_name)
+    if model_class_name is not None:
+        return None
+    if fam.random_stand_in:
+        return fam.random_stand_in
+    package = fam.upstream.module.split(".")[0]
+    if importlib.util.find_spec(package) is None:
+        return f"cannot import {fam.upstream.module}: {package} is not installed ({fam.upstream.install})"
+    model_class(fam.name)  # installed: it imports, or the error says why not
+    return None
+
+
 def build_model(family_name: str, weights: str | Path, model_class_name: str | None = None) -> tuple[nn.Module, str]:
     """The model ``avggt run`` / ``eval`` / ``analyze`` use, in eval mode without gradients,
     and a sentence saying what it is. ``weights`` is a checkpoint file, a Hugging Face id or
     ``"random"``: the upstream class with random weights where it is installed, else
-    avggt's small stand-in (:mod:`avggt.testing`). A checkpoint is checked for its family by
-    its keys before the model is built."""
+    avggt's small stand-in (:mod:`avggt.testing`; when, :func:`random_stand_in_reason`). A
+    checkpoint is checked for its family by its keys before the model is built."""
     fam = registry.family(family_name)
     if str(weights) == RANDOM:
-        why = fam.random_stand_in if model_class_name is None else ""
-        if not why:
-            try:
-                cls = model_class(fam.name, model_class_name)
-            except ImportError as err:
-                if model_class_name is not None:
-                    raise
-                why = str(err).split(" (")[0]
-            else:
-                model = construct(fam.name, cls, None)
-                return model.eval().requires_grad_(False), f"{cls.__module__}.{cls.__name__} with random weights"
+        why = random_stand_in_reason(fam.name, model_class_name)
+        if why is None:
+            cls = model_class(fam.name, model_class_name)
+            model = construct(fam.name, cls, None)
+            return model.eval().requires_grad_(False), f"{cls.__module__}.{cls.__name__} with random weights"
         model = testing.build(fam.stand_in)
         return model.eval().requires_grad_(False), (f"avggt's small stand-in {fam.name} ({type(model).__module__}."
                                                     f"{type(model).__name__}) with random weights: {why}")

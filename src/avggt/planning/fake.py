@@ -14,7 +14,7 @@ from torch.utils._device import _device_constructors
 
 from .. import testing
 from ..adapters import registry
-from ..weights import construct, model_class
+from ..weights import construct, model_class, random_stand_in_reason
 
 
 class _SmallReal(TorchFunctionMode):
@@ -61,16 +61,14 @@ def build_fake(make: Callable[[], nn.Module], fake: FakeTensorMode) -> nn.Module
 
 def planned_model(family: str, fake: FakeTensorMode) -> tuple[nn.Module, str]:
     """The installed upstream class of ``family`` built on fake tensors, else its stand-in at
-    the released model's size (:attr:`avggt.adapters.Family.stand_in_sizes`); and a sentence saying which."""
+    the released model's size (:attr:`avggt.adapters.Family.stand_in_sizes`), by the rule
+    random weights follow (:func:`avggt.weights.random_stand_in_reason`: an upstream
+    package that is installed but fails to import is an error); and a sentence saying which."""
     fam = registry.family(family)
-    why = fam.random_stand_in
-    if not why:
-        try:
-            cls = model_class(family)
-        except ImportError as err:
-            why = str(err).split(";")[0]
-        else:
-            return build_fake(lambda: construct(family, cls, None), fake), f"upstream {cls.__module__}.{cls.__name__}, built on fake tensors"
+    why = random_stand_in_reason(family)
+    if why is None:
+        cls = model_class(family)
+        return build_fake(lambda: construct(family, cls, None), fake), f"upstream {cls.__module__}.{cls.__name__}, built on fake tensors"
     model = build_fake(lambda: testing.build(fam.stand_in, **fam.stand_in_sizes), fake)
     return model, (f"avggt's stand-in {family} at the released model's size ({why}): the trunk as upstream's, "
                    f"{fam.stand_in_parts}")
