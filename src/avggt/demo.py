@@ -76,17 +76,39 @@ def run_demo(
     return rows
 
 
+def _pace(speedup: float) -> str:
+    return f"{speedup:.2f}x as fast" if speedup >= 1 else f"{speedup:.2f}x (slower)"
+
+
+def _trend(rows: list[dict], methods: list[str]) -> str:
+    """Whether each method's speedup grew from frame count to frame count, as these rows show it."""
+    grows = []
+    for method in methods:
+        speedups = [r["speedup"] for r in sorted((r for r in rows if r["method"] == method), key=lambda r: r["frames"])]
+        grows.append(all(b > a for a, b in zip(speedups, speedups[1:])))
+    if all(grows):
+        return "The speedup grows with the frame count."
+    if not any(grows):
+        return "The speedup does not grow with the frame count in this run."
+    up = ", ".join(m for m, g in zip(methods, grows) if g)
+    flat = ", ".join(m for m, g in zip(methods, grows) if not g)
+    return f"The speedup grows with the frame count for {up}, not for {flat}, in this run."
+
+
 def demo_summary(rows: list[dict]) -> str:
-    """Two sentences: how much faster AVGGT ran at the largest frame count (and the smallest),
-    and how far its outputs moved."""
-    most, least = max(r["frames"] for r in rows), min(r["frames"] for r in rows)
+    """What the table ``rows`` (:func:`run_demo`'s) shows, from its numbers alone: each
+    method's speedup at each frame count, the largest first and its best method with the
+    FLOPs' prediction; whether the speedup grows with the frame count (said only where it
+    does); how far AVGGT's outputs moved."""
     avggt = [r for r in rows if r["method"] != "original"]
+    counts = sorted({r["frames"] for r in avggt}, reverse=True)
     at = lambda S: sorted((r for r in avggt if r["frames"] == S), key=lambda r: -r["speedup"])  # noqa: E731
-    best = at(most)[0]
-    others = "; ".join(f"{r['method']} {r['speedup']:.2f}x" for r in at(most)[1:])
-    small = f", and at {least} frames {at(least)[0]['speedup']:.2f}x" if least != most else ""
+    best, *others = at(counts[0])
+    said = (f"At {counts[0]} frames {best['method']} ran {best['speedup']:.2f}x as fast as the original" if best["speedup"] >= 1
+            else f"At {counts[0]} frames {best['method']} ran slower than the original ({best['speedup']:.2f}x)")
+    parts = [said + f" (its FLOPs predict {best['FLOP-predicted']:.2f}x)" + "".join(f", {r['method']} {_pace(r['speedup'])}" for r in others)]
+    parts += [f"at {S} frames " + ", ".join(f"{r['method']} {_pace(r['speedup'])}" for r in at(S)) for S in counts[1:]]
+    trend = f" {_trend(avggt, [r['method'] for r in at(counts[0])])}" if len(counts) > 1 else ""
     moved = max(avggt, key=lambda r: r["max deviation"])
-    return (f"At {most} frames {best['method']} ran {best['speedup']:.2f}x as fast as the original (its FLOPs predict "
-            f"{best['FLOP-predicted']:.2f}x){'; ' + others if others else ''}{small}: the saving grows with the frame count. "
-            f"The final trunk tokens moved by at most {moved['max deviation']:.1e} of their scale (largest relative "
-            f"deviation, {moved['method']} at {moved['frames']} frames).")
+    return (f"{'; '.join(parts)}.{trend} The final trunk tokens moved by at most {moved['max deviation']:.1e} of their "
+            f"scale (largest relative deviation, {moved['method']} at {moved['frames']} frames).")
