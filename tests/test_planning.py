@@ -448,6 +448,40 @@ def test_plan_command_prints_the_tables(capsys):
     assert "size must be WIDTHxHEIGHT" in capsys.readouterr().err
 
 
+def test_the_pi3_stand_ins_heads_run_in_upstreams_dtypes_under_cuda_autocast():
+    """What pi3's ``"heads"`` plan holds is set by its heads' dtypes, so the stand-in keeps
+    upstream's: its head decoders have no layer scale (a float32 gain would turn their
+    residual stream float32 under bf16 autocast) and no q / k norms; every decoder runs before
+    any head, and the heads run with CUDA autocast off (float32)."""
+    model = build("pi3", embed_dim=64, num_heads=4, dec_depth=4, head_depth=2).requires_grad_(False)
+    seen, order = {}, []
+
+    def record(name: str):
+        def hook(module, args, out) -> None:
+            seen[name] = out.dtype
+            order.append(name)
+        return hook
+
+    for name in ("point_decoder.blocks.1", "camera_decoder.blocks.1", "point_decoder", "camera_decoder", "point_head.proj",
+                 "conf_head.proj", "camera_head.fc"):
+        model.get_submodule(name).register_forward_hook(record(name))
+    with torch.no_grad(), CudaAutocast(torch.bfloat16):
+        model(random_images(1, 2, 28, 42))
+    assert not any(isinstance(m, avggt.testing.layers.LayerScale) for m in model.point_decoder.modules())
+    assert seen["point_decoder.blocks.1"] == seen["camera_decoder.blocks.1"] == seen["point_decoder"] == torch.bfloat16, seen
+    assert seen["point_head.proj"] == seen["conf_head.proj"] == seen["camera_head.fc"] == torch.float32, seen
+    assert order.index("camera_decoder") < order.index("point_head.proj"), order
+
+
+@pytest.mark.slow
+def test_the_stand_in_pi3_plans_upstreams_memory_a_frame_in_heads():
+    """docs/memory.md's table, planned on upstream's class (yyfz/Pi3 on PYTHONPATH): pi3
+    ``"heads"``, original, 43.3 MB a frame and 1,737 frames on 80 GB. The stand-in at the
+    released size plans the same, within 0.5%."""
+    fits, per_frame, source = frames_that_fit("pi3", (80.0,), None, "heads")
+    assert per_frame == pytest.approx(43.3, rel=0.005) and fits[80.0] == pytest.approx(1737, rel=0.005), (fits, per_frame, source)
+
+
 def test_pi3s_chunked_modes_hold_the_residual_stream_once_and_its_heads_a_chunk_at_a_time():
     """What pi3 holds a frame while each part runs (bf16 under CUDA rules, fake tensors at
     the released width): a middle global block the residual stream (written over, not

@@ -23,8 +23,17 @@ class FlashAttentionRope(RopeAttention):
 
 
 class BlockRope(RopeBlock):
-    def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0, init_values: float = 0.01, rope=None) -> None:
-        super().__init__(dim, num_heads, FlashAttentionRope(dim, num_heads, rope), mlp_ratio, init_values)
+    """pi3's block; ``init_values=None`` and ``qk_norm=False`` as upstream's head decoders
+    build it: no layer scale (so its residual stream stays in the dtype its layers give it
+    under autocast) and no q / k norms."""
+
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0, init_values: float | None = 0.01, rope=None,
+                 qk_norm: bool = True) -> None:
+        super().__init__(dim, num_heads, FlashAttentionRope(dim, num_heads, rope), mlp_ratio, 1.0 if init_values is None else init_values)
+        if init_values is None:
+            self.ls1, self.ls2 = nn.Identity(), nn.Identity()
+        if not qk_norm:
+            self.attn.q_norm, self.attn.k_norm = nn.Identity(), nn.Identity()
 
     def forward(self, x: torch.Tensor, xpos: torch.Tensor | None = None) -> torch.Tensor:
         return self._run(x, xpos=xpos)
@@ -36,7 +45,7 @@ class TransformerDecoder(nn.Module):
     def __init__(self, in_dim: int, dim: int, num_heads: int, depth: int, out_dim: int, rope: Pi3RoPE2D) -> None:
         super().__init__()
         self.projects = nn.Linear(in_dim, dim)
-        self.blocks = nn.ModuleList([BlockRope(dim, num_heads, init_values=1.0, rope=rope) for _ in range(depth)])
+        self.blocks = nn.ModuleList([BlockRope(dim, num_heads, init_values=None, rope=rope, qk_norm=False) for _ in range(depth)])
         self.linear_out = nn.Linear(dim, out_dim)
 
     def forward(self, hidden: torch.Tensor, xpos: torch.Tensor | None = None) -> torch.Tensor:
@@ -100,7 +109,8 @@ class Pi3(nn.Module):
     ``enc_depth`` encoder blocks; ``head_depth > 0`` adds upstream's point / confidence /
     camera decoders of that many blocks (5 in the released model; the camera decoder's
     output half as wide, 512 there) and its camera head, all run before the linear point
-    and confidence heads, their outputs held in float32 as upstream's forward holds them."""
+    and confidence heads; the heads run with CUDA autocast off, each decoder's output
+    widened to float32 as its head comes, as upstream's forward holds them."""
 
     def __init__(
         self, embed_dim: int = 32, num_heads: int = 2, dec_depth: int = 36, init_values: float = 0.01,
@@ -148,22 +158,29 @@ class Pi3(nn.Module):
 
     def _heads(self, hidden: torch.Tensor, pos: torch.Tensor, B: int, N: int, H: int, W: int) -> dict[str, torch.Tensor]:
         h, w = H // self.patch_size, W // self.patch_size
-        # as upstream: every decoder runs before any head, and each output is held widened to float32
+        # as upstream: every decoder runs before any head; then, with CUDA autocast off, each
+        # output is widened to float32 (the half-precision one let go) as its head comes, and held
         decoded = {}
         for name in ("point", "conf", "camera"):
             decoder = getattr(self, f"{name}_decoder", None)
-            decoded[name] = _widened(hidden if decoder is None else decoder(hidden, xpos=pos))[:, self.patch_start_idx :]
-        xy, z = self.point_head([decoded["point"]], (H, W)).reshape(B, N, H, W, 3).split([2, 1], dim=-1)
-        z = z.exp()
-        local_points = torch.cat([xy * z, z], dim=-1)
-        conf = self.conf_head([decoded["conf"]], (H, W)).reshape(B, N, H, W, 1)
-        if isinstance(self.camera_head, CameraHead):
-            camera_poses = self.camera_head(decoded["camera"], h, w)
-        else:
-            camera_poses = _pose_from_vector(self.camera_head(decoded["camera"].mean(1)))
-        camera_poses = camera_poses.reshape(B, N, 4, 4)
-        homogeneous = torch.cat([local_points, torch.ones_like(z)], dim=-1)
-        points = torch.einsum("bnij,bnhwj->bnhwi", camera_poses, homogeneous)[..., :3]
+            decoded[name] = hidden if decoder is None else decoder(hidden, xpos=pos)
+
+        def widened(name: str) -> torch.Tensor:
+            decoded[name] = _widened(decoded[name])
+            return decoded[name][:, self.patch_start_idx :]
+
+        with torch.amp.autocast("cuda", enabled=False):
+            xy, z = self.point_head([widened("point")], (H, W)).reshape(B, N, H, W, 3).split([2, 1], dim=-1)
+            z = z.exp()
+            local_points = torch.cat([xy * z, z], dim=-1)
+            conf = self.conf_head([widened("conf")], (H, W)).reshape(B, N, H, W, 1)
+            if isinstance(self.camera_head, CameraHead):
+                camera_poses = self.camera_head(widened("camera"), h, w)
+            else:
+                camera_poses = _pose_from_vector(self.camera_head(widened("camera").mean(1)))
+            camera_poses = camera_poses.reshape(B, N, 4, 4)
+            homogeneous = torch.cat([local_points, torch.ones_like(z)], dim=-1)
+            points = torch.einsum("bnij,bnhwj->bnhwi", camera_poses, homogeneous)[..., :3]
         return dict(points=points, local_points=local_points, conf=conf, camera_poses=camera_poses)
 
     def forward(self, imgs: torch.Tensor) -> dict[str, torch.Tensor]:
