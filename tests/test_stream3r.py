@@ -182,9 +182,9 @@ def test_the_window_cache_lets_go_of_the_frames_that_leave_it():
                 sizes[mode].append(cache_bytes(past))
                 held = [0, *range(max(1, t - 4), t + 1)] if t else [0]
                 if mode == "window":
-                    assert all(list(past[g].keys) == held and isinstance(past[g].keys, FrameKeys) for g in range(T_EARLY, DEPTH))
+                    assert all(list(past[g].key_set) == held and isinstance(past[g].key_set, FrameKeys) for g in range(T_EARLY, DEPTH))
                     assert sizes[mode][-1] == sga * (_kept_bytes(layout, held) + (2 * len(held) - 1) * 32 * 8)  # frame 0's zero sums: one tensor
-            assert all(past[g].keys is None and past[g].frames == 10 for g in range(T_EARLY))
+            assert all(past[g].key_set is None and past[g].frames == 10 for g in range(T_EARLY))
     window, grows = sizes["window"], sizes["causal"]
     assert window[5] == window[9] > window[4] and grows[9] - grows[8] == grows[6] - grows[5] == sga * _kept_bytes(layout, [1])
 

@@ -30,8 +30,10 @@ import torch
 from torch import nn
 
 from .config import AVGGTConfig
-from .kernels import KeySet, causal_subsampled_attention, join_keys, subsampled_attention
-from .layers import FrameBlock, GlobalLayers, MeanAttention, SubsampledAttention, _Call, _current_call, _where, attention_qkv
+from .kernels import KeySet, append_frame_keys, causal_subsampled_attention, subsampled_attention
+from .layers import FrameBlock, GlobalLayers, MeanAttention, SubsampledAttention
+from .patch_state import Call, current_call, layer_name
+from .qkv import attention_qkv
 from .selection import Layout, is_data_rule
 
 
@@ -138,7 +140,7 @@ class StreamOwner:
         return cls(weakref.ref(entry), config, batch, grid)
 
     @classmethod
-    def of(cls, call: _Call) -> "StreamOwner":
+    def of(cls, call: Call) -> "StreamOwner":
         return cls.make(call.state.adapter.entry(), call.state.config, call.layout.batch, call.layout.grid)
 
     def mismatch(self, other: "StreamOwner") -> str | None:
@@ -178,30 +180,31 @@ class CacheSide:
 
 class LayerCache(tuple):
     """One global layer's cache after ``frames`` frames of a stream, made by a patched causal
-    model: ``keys`` (a :class:`~avggt.kernels.KeySet`: the kept keys and values of every
+    model: ``key_set`` (a :class:`~avggt.kernels.KeySet`: the kept keys and values of every
     frame so far, the sums and count of the dropped ones) for a subsampled layer, ``None``
     for a converted one. It unpacks into two :class:`CacheSide` as upstream's ``(k, v)`` does."""
 
     owner: StreamOwner
     frames: int
-    keys: KeySet | FrameKeys | None
+    key_set: KeySet | FrameKeys | None
     window: FrameWindow
 
-    def __new__(cls, owner: StreamOwner, frames: int, keys: KeySet | FrameKeys | None, heads: int, head_dim: int,
+    def __new__(cls, owner: StreamOwner, frames: int, key_set: KeySet | FrameKeys | None, heads: int, head_dim: int,
                 window: FrameWindow = FrameWindow()) -> "LayerCache":
-        tokens = 0 if keys is None else keys.num_kept() if isinstance(keys, FrameKeys) else keys.keys.shape[2]
+        tokens = (0 if key_set is None else key_set.num_kept() if isinstance(key_set, FrameKeys)
+                  else key_set.keys.shape[2])
         side = CacheSide((owner.batch, heads, frames, tokens, head_dim))
         self = super().__new__(cls, (side, side))
-        self.owner, self.frames, self.keys, self.window = owner, frames, keys, window
+        self.owner, self.frames, self.key_set, self.window = owner, frames, key_set, window
         return self
 
     def tensors(self) -> list[torch.Tensor]:
         """The tensors this entry holds."""
-        if self.keys is None:
+        if self.key_set is None:
             return []
-        if isinstance(self.keys, FrameKeys):
-            return self.keys.tensors()
-        k = self.keys
+        if isinstance(self.key_set, FrameKeys):
+            return self.key_set.tensors()
+        k = self.key_set
         return [t for t in (k.keys, k.values, k.k_sum, k.v_sum) if t is not None]
 
     def nbytes(self) -> int:
@@ -329,12 +332,12 @@ def check_block_causal(mask: Any, layout: Layout, where: Callable[[], str],
                      + "; refusing rather than treating it as causal")
 
 
-def _stream_args(module: nn.Module, call: _Call, kind: str, label: str, args: tuple,
+def _stream_args(module: nn.Module, call: Call, kind: str, label: str, args: tuple,
                  kwargs: dict) -> tuple[dict, Callable[[], str], bool, FrameWindow | None]:
     """The call's arguments by name, its layer's name for messages, whether it is a cached
     step, and the window of its mask (``None``: the offline method, no mask where the family
     takes that for every frame seeing every frame; a cached step's window is its cache's)."""
-    where = lambda: f"{_where(module)}, patched as {label},"  # noqa: E731
+    where = lambda: f"{layer_name(module)}, patched as {label},"  # noqa: E731
     calls = causal_calls(call.state.adapter)
     bound = call.state.adapter.bound(where, kind, args, kwargs)
     if calls.cached(bound):
@@ -348,7 +351,7 @@ def _stream_args(module: nn.Module, call: _Call, kind: str, label: str, args: tu
     return bound, where, False, check_block_causal(bound.get(calls.mask), call.layout, where, calls.windows)
 
 
-def _past(module: nn.Module, call: _Call, bound: dict, where: Callable[[], str]) -> tuple[KeySet | FrameKeys | None, FrameWindow]:
+def _past(module: nn.Module, call: Call, bound: dict, where: Callable[[], str]) -> tuple[KeySet | FrameKeys | None, FrameWindow]:
     """This layer's cache of a cached step, checked, and the window it keeps; no keys on a stream's first frame."""
     entry = bound.get(causal_calls(call.state.adapter).cache)
     if entry is None or isinstance(entry, StreamStart):
@@ -357,7 +360,7 @@ def _past(module: nn.Module, call: _Call, bound: dict, where: Callable[[], str])
         return None, FrameWindow() if entry is None else entry.window
     if not isinstance(entry, LayerCache) or entry.owner.mismatch(StreamOwner.of(call)) or entry.frames != call.layout.frame_offset:
         raise ValueError(f"avggt: {where()} received a cache that is not this stream's, at frame {call.layout.frame_offset}")
-    return entry.keys, entry.window
+    return entry.key_set, entry.window
 
 
 class CausalFrameBlock(FrameBlock):
@@ -365,7 +368,7 @@ class CausalFrameBlock(FrameBlock):
     its cache holds only the frame count."""
 
     def forward(self, x, *args, **kwargs):
-        call = _current_call(self)
+        call = current_call(self)
         bound, where, cached, _ = _stream_args(self, call, "block", "frame attention (G2F)", args, kwargs)
         out = super().forward(x, **{call.state.adapter.pos_name: bound.get(call.state.adapter.pos_name)})
         if not cached:
@@ -381,7 +384,7 @@ def _attend_window(q, k, v, kept, dropped, seen: KeySet | None, options: dict) -
     own: list[KeySet] = []
 
     def with_seen(new: KeySet) -> KeySet:
-        own.append(join_keys(None, new))
+        own.append(append_frame_keys(None, new))
         return new if seen is None else join_sets([seen, new])
 
     out = subsampled_attention(q, k, v, kept, dropped, combine=with_seen, **options)

@@ -41,7 +41,9 @@ class Family:
     installed; ``from_folder``: a hub id or folder is loaded with ``from_pretrained``;
     ``image_tensor``: the forward takes one image tensor (not a list of views);
     ``stream_step(model, images [B, 1, 3, H, W], trunk_cache, camera_cache) -> (predictions,
-    trunk_cache, camera_cache)``: one frame of a causal family's stream (:func:`avggt.stream`);
+    trunk_cache, camera_cache)``: one frame of a causal family's stream (:func:`avggt.stream`),
+    from the empty caches ``stream_caches(model) -> (trunk_cache, camera_cache)`` (the layout
+    upstream starts a stream with);
     ``stream_modes``: the modes its stream runs in, passed to ``stream_step`` as ``mode``
     (the first by default; none: it takes no mode), each with the most earlier frames its
     cache keeps (``None``: every one), which the stream planner steps past;
@@ -68,6 +70,7 @@ class Family:
     image_tensor: bool = True
     stream_step: Callable[..., tuple[Any, list, list]] | None = None
     stream_modes: dict[str, int | None] = field(default_factory=dict)
+    stream_caches: Callable[[nn.Module], tuple[list, list]] | None = None
     frame_chunk: int = 0
 
     @property

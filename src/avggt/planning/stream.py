@@ -70,8 +70,7 @@ def stream_cost(model: nn.Module, fake: FakeTensorMode, width: int, height: int,
     adapter = registry.detect(model)
     fam = registry.family(adapter.family_of())
     options, steps = ({}, STEPS) if mode is None else ({"mode": mode}, STEPS + (fam.stream_modes[mode] or 0))
-    trunk: list[Any] = [None] * len(adapter.global_blocks())
-    camera: list[Any] = [None] * model.camera_head.trunk_depth
+    trunk, camera = fam.stream_caches(model)
     sizes, peaks = [], []
     with fake, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*CUDA is not available.*")

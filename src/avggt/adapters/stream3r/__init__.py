@@ -30,13 +30,9 @@ def _trimmed(cached: torch.Tensor, tokens_per_frame: int) -> torch.Tensor:
 def stream_step(model: nn.Module, images: torch.Tensor, trunk: list, camera: list,
                 mode: str = "causal") -> tuple[dict[str, torch.Tensor], list, list]:
     """One frame ``images [B, 1, 3, H, W]`` as upstream's ``StreamSession(model, mode)`` runs it:
-    the model with the aggregator's cache ``trunk`` and the camera head's ``camera`` (all
-    ``None``: a new stream), then, in ``"window"`` mode, upstream's tensors trimmed to frame 0
+    the model with the aggregator's cache ``trunk`` and the camera head's ``camera`` (as
+    :func:`stream_caches` starts them), then, in ``"window"`` mode, upstream's tensors trimmed to frame 0
     and the last 5 frames (a patched trunk's cache lets go of them itself)."""
-    if all(entry is None for entry in trunk):
-        trunk = [[None, None] for _ in trunk]
-    if all(entry is None for entry in camera):
-        camera = [[[None, None] for _ in camera] for _ in range(ITERATIONS)]
     out = model(images, mode=mode, aggregator_kv_cache_list=trunk, camera_head_kv_cache_list=camera)
     trunk, camera = out["aggregator_kv_cache_list"], out["camera_head_kv_cache_list"]
     if mode == "window":
@@ -48,6 +44,13 @@ def stream_step(model: nn.Module, images: torch.Tensor, trunk: list, camera: lis
     return raw, trunk, camera
 
 
+def stream_caches(model: nn.Module) -> tuple[list, list]:
+    """The caches a stream of ``model`` starts from, as upstream's ``StreamSession`` makes them:
+    an empty ``[k, v]`` a global layer, and one a camera-head block for each refinement iteration."""
+    return ([[None, None] for _ in model.aggregator.global_blocks],
+            [[[None, None] for _ in range(model.camera_head.trunk_depth)] for _ in range(ITERATIONS)])
+
+
 FAMILY = Family(
     name="stream3r", adapter=STream3RAdapter, memory=STream3RMemory,
     upstream=Upstream("stream3r.models.stream3r", "STream3R",
@@ -56,5 +59,5 @@ FAMILY = Family(
     stand_in_sizes=dict(embed_dim=1024, num_heads=16, encoder_depth=24, head_features=256,
                         head_channels=(256, 512, 1024, 1024), head_hidden=32, camera_depth=4, camera_heads=16),
     stand_in_parts="a DINOv2-L-sized encoder, DPT heads and a camera head with its own cache, of upstream's structure and size",
-    from_folder=True, stream_step=stream_step, stream_modes={"causal": None, "window": CACHE_WINDOW.anchors + CACHE_WINDOW.recent}, frame_chunk=8,  # DPT heads: frames_chunk_size 8
+    from_folder=True, stream_step=stream_step, stream_caches=stream_caches, stream_modes={"causal": None, "window": CACHE_WINDOW.anchors + CACHE_WINDOW.recent}, frame_chunk=8,  # DPT heads: frames_chunk_size 8
 )
