@@ -346,7 +346,7 @@ def test_hub_unreachable_is_found_in_seconds(monkeypatch, tmp_path):
 
 
 def test_table_cells_read_as_the_readme():
-    from avggt.cli import table
+    from avggt.cli.formatting import table
 
     text = table([{"seconds": 69870.0, "fits": True, "frames": 2000, "max deviation": 5.1e-07, "rot_err": 0.25}])
     assert "69,870" in text and "| yes |" in text and "2,000" in text and "5.1e-07" in text
@@ -393,11 +393,10 @@ def test_analyze_random_says_how_many_images_and_adds_json(scene, capsys, monkey
 
 
 def test_view_random_result_has_what_the_viewer_needs():
-    from avggt.cli import _random_result, parser
     from avggt.results import REQUIRED
+    from avggt.viewer import random_result
 
-    args = parser().parse_args(["view", "--weights", "random", "--model", "vggt"])
-    arrays, what = _random_result(args)
+    arrays, what = random_result("vggt")
     assert all(k in arrays for k in REQUIRED) and "random weights" in what
 
 
@@ -531,7 +530,7 @@ def test_plan_shows_progress_only_once_it_takes_a_while(capsys, monkeypatch):
     monkeypatch.setattr(importlib.import_module("avggt.planning.plan"), "forward_cost", _gb_a_frame)
     assert run_cli("plan", "--model", "pi3", "--frames", 100, "--sigmas", 4) == 0
     assert "avggt plan:" not in capsys.readouterr().err  # a plan of no time says nothing
-    monkeypatch.setattr(avggt.cli, "PLAN_QUIET_S", -1.0)
+    monkeypatch.setattr(avggt.cli.plan, "PLAN_QUIET_S", -1.0)
     assert run_cli("plan", "--model", "pi3", "--frames", 100, "--sigmas", 4, "--quiet") == 0
     assert "avggt plan:" not in capsys.readouterr().err
     assert run_cli("plan", "--model", "pi3", "--frames", 100, "--sigmas", 4) == 0
@@ -562,12 +561,12 @@ def test_memory_help_has_one_line_a_mode():
 def test_the_status_line_goes_above_the_bar(scene, capsys, monkeypatch):
     """On a terminal the bar counts the global layers during a forward, and the status line
     is printed above it, not into it."""
-    import avggt.cli
+    import avggt.cli.progress
 
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
     posted = []
-    real = avggt.cli.Feedback._layer
-    monkeypatch.setattr(avggt.cli.Feedback, "_layer", lambda self, what, done, total: posted.append((what, done, total)) or real(self, what, done, total))
+    real = avggt.cli.progress.Feedback._layer
+    monkeypatch.setattr(avggt.cli.progress.Feedback, "_layer", lambda self, what, done, total: posted.append((what, done, total)) or real(self, what, done, total))
     assert run_cli("run", "--model", "vggt", "--weights", "random", "--images", scene / "images", "--width", 70,
                    "--out", scene / "r.npz") == 0
     err = capsys.readouterr().err
@@ -602,3 +601,166 @@ def test_a_preview_of_every_familys_random_run(scene, capsys):
                      "--out", scene / f"{family}.npz", "--preview", png, "--quiet")
         printed = capsys.readouterr()
         assert rc == 0 and png.stat().st_size > 10_000, (family, printed.err)
+
+
+# ---- the third pass (issue 39): what a new user still tripped over --------------------------
+
+
+def test_colmap_of_a_model_without_cameras_says_so(scene, capsys):
+    """MapAnything's stand-in predicts world points only: --colmap names what is missing (not
+    a bare KeyError: 'local_points'), and the npz is still written."""
+    rc = run_cli("run", "--model", "mapanything", "--weights", "random", "--images", scene / "images", "--width", 70,
+                 "--out", scene / "m.npz", "--colmap", scene / "colmap", "--quiet")
+    err = capsys.readouterr().err
+    assert rc == 1 and (scene / "m.npz").exists()
+    assert "a COLMAP model needs cameras, and this model's outputs have no 'extrinsic' nor 'intrinsic'" in err
+    assert "they hold conf, points" in err and "KeyError" not in err
+
+
+def test_random_weights_are_seeded_so_two_runs_agree(scene):
+    """Two identical ``--weights random`` runs write identical outputs (before: extrinsics
+    differing by up to 1.7); another ``--seed`` gives another model."""
+    common = ("run", "--model", "vggt", "--weights", "random", "--images", scene / "images", "--width", 70, "--quiet")
+    for name, seed in (("a", []), ("b", []), ("c", ["--seed", 1])):
+        assert run_cli(*common, "--out", scene / f"{name}.npz", *seed) == 0
+    a, b, c = (np.load(scene / f"{name}.npz") for name in "abc")
+    for key in ("extrinsic", "intrinsic", "depth", "points", "conf"):
+        np.testing.assert_array_equal(a[key], b[key])
+    assert not np.allclose(a["extrinsic"], c["extrinsic"])
+    assert json.loads(str(a["settings"]))["seed"] == 0 and json.loads(str(c["settings"]))["seed"] == 1
+
+
+def test_compare_gives_the_rounds_spread_and_caveats(scene, capsys, monkeypatch):
+    """--compare times the original and AVGGT in turns, each clock read after the device is
+    synchronized (issue 38), and says how far apart the rounds' speedups are, with the caveats
+    of a short run and random weights."""
+    import avggt.bench
+
+    synced = []
+    real = avggt.bench.synchronize
+    monkeypatch.setattr(avggt.bench, "synchronize", lambda device: synced.append(str(device)) or real(device))
+    rc = run_cli("run", "--model", "vggt", "--weights", "random", "--images", scene / "images", "--width", 70,
+                 "--out", scene / "r.npz", "--compare", "--repeats", 2, "--quiet")
+    printed = capsys.readouterr().out
+    assert rc == 0 and synced == ["cpu"] * 8  # before and after each of 2 rounds of 2 forwards
+    line = next(line for line in printed.splitlines() if line.startswith("original "))
+    assert "(medians of 2 rounds in turns), speedup" in line and "x (its rounds: " in line
+    assert "caveat: a forward under 0.5 s is mostly fixed costs" in printed
+    assert "with random weights the deviations show the patched maths ran" in printed
+
+
+def test_the_timing_in_turns_synchronizes_cuda_before_each_clock(monkeypatch):
+    """A fake device: ``torch.cuda.synchronize`` recorded, each forward between two syncs."""
+    import avggt.bench
+
+    events = []
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: events.append(("sync", str(device))))
+    found = avggt.bench.measure_in_turns({"a": lambda: events.append("setup a"), "b": lambda: events.append("setup b")},
+                                         lambda: events.append("call") or 7, repeats=2, device="cuda", count=False)
+    one = ["sync", "call", "sync"]
+    kinds = [e[0] if isinstance(e, tuple) else e for e in events]
+    assert kinds == (["setup a", *one, "setup b", *one]) * 2
+    assert {e[1] for e in events if isinstance(e, tuple)} == {"cuda"}
+    assert found["a"].output == 7 and len(found["b"].times) == 2 and found["a"].flops == 0
+
+
+def test_comparison_caveats_follow_the_numbers():
+    from avggt.bench import Measurement
+    from avggt.cli.run import comparison
+
+    steady = comparison(Measurement(2.0, [2.0, 2.1, 1.9], 0, None), Measurement(1.0, [1.0, 1.05, 0.95], 0, None), False)
+    assert "speedup 2.00x (its rounds: 2.00x to 2.00x)" in steady and "caveat" not in steady and "random" not in steady
+    busy = comparison(Measurement(2.0, [2.0, 8.0, 1.0], 0, None), Measurement(1.0, [1.0, 1.0, 1.0], 0, None), False)
+    assert "its rounds: 1.00x to 8.00x" in busy and "the machine's load changed" in busy
+    once = comparison(Measurement(2.0, [2.0], 0, None), Measurement(1.0, [1.0], 0, None), True)
+    assert "one round: no spread" in once and "random weights" in once
+
+
+def test_numbers_from_a_thousand_are_grouped_alike():
+    from avggt.cli.formatting import table
+
+    text = table([{"a": 5176.0, "b": 10352.0, "c": 5176, "d": 999.5, "e": 0.04}])
+    assert "| 5,176 | 10,352 | 5,176 | 999.5 | 0.04 |" in text
+
+
+def test_plan_progress_says_each_trace_starts_now(capsys, monkeypatch):
+    """Each line is printed as its trace starts and says so, with the one before's time."""
+    import importlib
+
+    monkeypatch.setattr(importlib.import_module("avggt.planning.plan"), "forward_cost", _gb_a_frame)
+    monkeypatch.setattr(avggt.cli.plan, "PLAN_QUIET_S", -1.0)
+    assert run_cli("plan", "--model", "pi3", "--frames", 100, "--sigmas", 4) == 0
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0].startswith("avggt plan: original: tracing 16 frames (starts now, ")
+    assert all("(starts now; the trace before took " in line for line in lines[1:]) and len(lines) == 6
+
+
+def test_streamvggt_chunked_without_stream_says_what_the_user_did(scene, capsys, monkeypatch):
+    monkeypatch.setattr(avggt.weights, "build_model", lambda *a, **k: pytest.fail("the model was loaded"))
+    for stream in ([], ["--stream"]):
+        rc = run_cli("run", "--model", "streamvggt", "--weights", "random", "--images", scene / "images", "--memory", "chunked", *stream)
+        err = capsys.readouterr().err
+        assert rc == 2 and "--memory chunked is not supported for streamvggt" in err
+        assert "whether it runs the whole sequence at once or a frame a step with --stream" in err and "it takes all, heads" in err
+
+
+def test_top_level_help_names_every_family():
+    from avggt.cli import parser
+
+    text = parser().format_help()
+    for name in ("VGGT", "StreamVGGT", "pi3", "VGGT-Omega", "Depth Anything 3", "MapAnything"):
+        assert name in text
+
+
+def test_a_mistyped_folder_says_it_does_not_exist(scene, capsys):
+    assert run_cli("run", "--model", "vggt", "--weights", "random", "--images", scene / "imagse") == 2
+    err = capsys.readouterr().err
+    assert "no images" in err and f"{scene / 'imagse'} does not exist" in err
+    (scene / "empty").mkdir()
+    assert run_cli("run", "--model", "vggt", "--weights", "random", "--images", scene / "empty") == 2
+    assert "does not exist" not in capsys.readouterr().err
+
+
+def test_a_video_without_pictures_says_so(tmp_path, capsys):
+    av = pytest.importorskip("av")
+    sound = tmp_path / "sound.mp4"
+    with av.open(str(sound), "w") as container:
+        stream = container.add_stream("aac", rate=8000)
+        stream.layout = "mono"
+        for i in range(4):
+            frame = av.AudioFrame.from_ndarray(np.zeros((1, 1024), np.float32), format="fltp", layout="mono")
+            frame.sample_rate, frame.pts = 8000, i * 1024
+            for packet in stream.encode(frame):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    assert run_cli("run", "--model", "vggt", "--weights", "random", "--images", sound, "--width", 70) == 2
+    err = capsys.readouterr().err
+    assert f"video {sound} has no video stream (its streams: audio)" in err and "tuple index" not in err
+
+
+@pytest.mark.parametrize("command", ["run", "plan", "eval"])
+def test_t_early_beyond_the_familys_global_layers_is_refused_before_building(scene, capsys, monkeypatch, command):
+    monkeypatch.setattr(avggt.weights, "build_model", lambda *a, **k: pytest.fail("the model was loaded"))
+    import importlib
+
+    monkeypatch.setattr(importlib.import_module("avggt.planning.plan"), "planned_model", lambda *a: pytest.fail("the model was built"))
+    flags = {"run": ["--images", scene / "images"], "eval": ["--dataset", scene / "images", "--format", "images"], "plan": []}[command]
+    weights = [] if command == "plan" else ["--weights", "random"]
+    assert run_cli(command, "--model", "pi3", *weights, *flags, "--t-early", 99) == 2
+    assert "--t-early 99 is more than pi3 has global layers (at most 18): give 0..18" in capsys.readouterr().err
+
+
+def test_each_familys_global_layer_count_holds_its_released_model():
+    """:attr:`Family.global_layers` (what --t-early is checked against before a build) is at
+    least the global layers of the family's stand-in at the released size."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    from avggt.adapters import FAMILIES
+    from avggt.adapters.registry import detect
+    from avggt.planning.fake import build_fake
+
+    for fam in FAMILIES.values():
+        released = build_fake(lambda: build(fam.stand_in, **fam.stand_in_sizes), FakeTensorMode())
+        assert len(detect(released).global_blocks()) <= fam.global_layers, fam.name
+        assert len(detect(build(fam.stand_in)).global_blocks()) <= fam.global_layers, fam.name

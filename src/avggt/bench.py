@@ -148,28 +148,39 @@ def measure_in_turns(
     device: torch.device | str | None = None,
     on_step: Callable[[], Any] | None = None,
     calls: dict[str, Callable[[], Any]] | None = None,
+    count: bool = True,
 ) -> dict[str, Measurement]:
     """Compare settings of one model fairly: each setup (run before each of its calls) once
-    under the FLOP counter (untimed: the counter changes which kernels run), then ``repeats``
-    timed rounds in which the setups take turns, so that a drift of a shared machine's speed
-    hits them alike. ``calls`` may give a setup its own callable in place of ``call`` (a
-    compiled model, say). Median seconds per setup; ``on_step`` is called after every call."""
+    under the FLOP counter (untimed: the counter changes which kernels run; ``count=False``
+    skips it, the FLOPs then 0 and the output the last timed call's), then ``repeats`` timed
+    rounds in which the setups take turns, so that a drift of a shared machine's speed hits
+    them alike; CUDA work is synchronized before each clock is read. ``calls`` may give a
+    setup its own callable in place of ``call`` (a compiled model, say). Median seconds per
+    setup; ``on_step`` is called after every call."""
     flops, outputs, times = {}, {}, {name: [] for name in setups}
-    for round_ in range(1 + repeats):
+    for round_ in range(int(count) + repeats):
         for name, setup in setups.items():
             setup()
             run = (calls or {}).get(name, call)
-            if round_ == 0:
+            if count and round_ == 0:
                 flops[name], outputs[name] = count_flops(run)
             else:
                 synchronize(device)
                 start = time.perf_counter()
-                run()
+                out = run()
                 synchronize(device)
                 times[name].append(time.perf_counter() - start)
+                if not count:
+                    outputs[name] = out
             if on_step is not None:
                 on_step()
-    return {name: Measurement(statistics.median(t), t, flops[name], outputs[name]) for name, t in times.items()}
+    return {name: Measurement(statistics.median(t), t, flops.get(name, 0), outputs[name]) for name, t in times.items()}
+
+
+def round_speedups(base: Measurement, new: Measurement) -> list[float]:
+    """``base``'s time over ``new``'s in each round of :func:`measure_in_turns` (the rounds'
+    spread says how far a busy machine moved the median's speedup)."""
+    return [b / n for b, n in zip(base.times, new.times)]
 
 
 def max_deviation(output: torch.Tensor, reference: torch.Tensor) -> float:

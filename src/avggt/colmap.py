@@ -54,6 +54,7 @@ def write_colmap(
     pycolmap = require_pycolmap()
     from PIL import Image
 
+    results.require_cameras(result, "a COLMAP model")
     K = results.intrinsics(result)
     results.check_cameras(K)
     frames, height, width = np.asarray(result["conf"]).shape

@@ -40,7 +40,9 @@ def find_images(spec: str | Path | list[str | Path]) -> list[Path]:
         raise ValueError(f"give one video or images, not both / several videos; got {len(files)} inputs including {videos[0]}")
     if not files:
         shown = ", ".join(map(str, specs)) if len(specs) > 1 else repr(str(specs[0]))
-        raise FileNotFoundError(f"no images ({', '.join(IMAGE_SUFFIXES)}) or video ({', '.join(VIDEO_SUFFIXES)}) found at {shown}")
+        missing = [str(item) for item in specs if not glob.has_magic(str(item)) and not Path(item).exists()]
+        why = f": {', '.join(missing)} {'does' if len(missing) == 1 else 'do'} not exist" if missing else ""
+        raise FileNotFoundError(f"no images ({', '.join(IMAGE_SUFFIXES)}) or video ({', '.join(VIDEO_SUFFIXES)}) found at {shown}{why}")
     return files
 
 
@@ -57,17 +59,24 @@ def iter_video(path: str | Path, every: int = 1, max_frames: int | None = None) 
         import av
     except ImportError:
         raise ImportError("reading a video needs PyAV: pip install 'avggt[video]'") from None
-    given = 0
     try:
-        with av.open(str(path)) as container:
+        container = av.open(str(path))
+    except (av.error.FFmpegError, ValueError) as err:
+        raise ValueError(f"cannot read video {path}: {err}") from None
+    given = 0
+    with container:
+        if not container.streams.video:
+            kinds = ", ".join(sorted({stream.type for stream in container.streams})) or "none"
+            raise ValueError(f"video {path} has no video stream (its streams: {kinds}); give a video file with pictures")
+        try:
             for i, frame in enumerate(container.decode(video=0)):
                 if i % every == 0:
                     given += 1
                     yield frame.to_image()
                     if max_frames is not None and given >= max_frames:
                         break
-    except (av.error.FFmpegError, ValueError, IndexError) as err:
-        raise ValueError(f"cannot read video {path}: {err}") from None
+        except (av.error.FFmpegError, ValueError, IndexError) as err:
+            raise ValueError(f"cannot read video {path}: {err}") from None
     if not given:
         raise ValueError(f"video {path} has no frames")
 

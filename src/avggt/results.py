@@ -75,6 +75,18 @@ def intrinsics(result: Result) -> np.ndarray:
     return fitted.numpy()
 
 
+def require_cameras(result: Result, purpose: str) -> None:
+    """Refuse, naming what is missing, a ``result`` without the cameras ``purpose`` needs: the
+    poses (``extrinsic``) and intrinsics (``intrinsic``, or ``local_points`` to fit them from);
+    a model that predicts world points only (MapAnything's stand-in) has neither."""
+    missing = ["'extrinsic'"] if "extrinsic" not in result else []
+    if "intrinsic" not in result and "local_points" not in result:
+        missing.append("'intrinsic' (or 'local_points' to fit it from)")
+    if missing:
+        raise ValueError(f"{purpose} needs cameras, and this model's outputs have no {' nor '.join(missing)}: they hold "
+                         f"{', '.join(sorted(k for k in result if k not in ('images', 'names', 'settings')))}")
+
+
 def check_cameras(K: np.ndarray) -> None:
     """Refuse cameras no viewer or COLMAP tool can use: non-finite or non-positive focal lengths."""
     focal = np.stack([K[:, 0, 0], K[:, 1, 1]], -1)

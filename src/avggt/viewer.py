@@ -14,6 +14,25 @@ from . import results
 MAX_POINTS = 300_000  # what a browser draws smoothly; a seeded random subset of the pixels
 
 
+def random_result(family: str, seed: int = 0) -> tuple[dict[str, np.ndarray], str]:
+    """What ``avggt view --weights random`` shows: the random-weight model of ``family`` (seeded
+    with ``seed``) run on 4 random images, as ``avggt run`` would write it; and what the model is."""
+    import torch
+
+    from .adapters.registry import family as family_record
+    from .inference import predict
+    from .testing import random_images
+    from .weights import RANDOM, build_model
+
+    patch = family_record(family).patch
+    torch.manual_seed(seed)
+    model, what = build_model(family, RANDOM)
+    images = random_images(1, 4, 6 * patch, 8 * patch)[0]
+    arrays = results.to_numpy(predict(model, family, images))
+    arrays["images"] = images.numpy()
+    return arrays, what
+
+
 def _viser():
     try:
         import viser

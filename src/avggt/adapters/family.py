@@ -44,7 +44,9 @@ class Family:
     trunk_cache, camera_cache)``: one frame of a causal family's stream (:func:`avggt.stream`);
     ``frame_chunk``: the most frames a part of upstream's forward runs at once where it runs
     them a chunk at a time (VGGT's DPT heads: 8; 0: no part does), so that the planner
-    traces frame counts of whole chunks (:func:`avggt.planning.fit.sample_counts`)."""
+    traces frame counts of whole chunks (:func:`avggt.planning.fit.sample_counts`);
+    ``global_layers``: the most global layers a released model of the family has, so that a
+    ``t_early`` no model of it can take is refused before one is built."""
 
     name: str
     adapter: type
@@ -65,6 +67,7 @@ class Family:
     image_tensor: bool = True
     stream_step: Callable[..., tuple[Any, list, list]] | None = None
     frame_chunk: int = 0
+    global_layers: int = 0
 
     @property
     def config_group(self) -> str:

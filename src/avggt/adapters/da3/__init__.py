@@ -56,4 +56,5 @@ FAMILY = Family(
     stand_in_sizes=dict(embed_dim=1024, depth=24, num_heads=16, alt_start=8, out_layers=(11, 15, 19, 23)),
     stand_in_parts="its DINOv2-L backbone and a linear head in place of its DualDPT head", construct=construct,
     frame_chunk=8,  # its DualDPT head's chunk_size
+    global_layers=14,  # DA3-Giant's (40 blocks from alt_start 13); DA3-Large has 8
 )

@@ -49,4 +49,5 @@ FAMILY = Family(
     stand_in_sizes=dict(dim=1024, depth=16, num_heads=16, indices=(7, 11)),  # V1.1: a 16-layer trunk of 1024, heads read 7 and 11
     stand_in_parts="a conv patch encoder and a linear head in place of DINOv2 and its DPT head", construct=construct,
     random_stand_in="upstream MapAnything needs its hub configuration to be built", from_folder=True, image_tensor=False,
+    global_layers=12,  # V1's (V1.1 has 8)
 )

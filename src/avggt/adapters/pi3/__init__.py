@@ -33,11 +33,11 @@ def outputs(raw: Any, height: int, width: int) -> dict[str, torch.Tensor]:
 PI3 = Family(
     name="pi3", adapter=Pi3Adapter, memory=Pi3Memory, upstream=Upstream("pi3.models.pi3", "Pi3", INSTALL, "yyfz233/Pi3"),
     key_marks=("decoder.", "register_token"), inputs=one_scene, outputs=outputs, stand_in="pi3",
-    stand_in_sizes=SIZES, stand_in_parts=PARTS, group="pi3",
+    stand_in_sizes=SIZES, stand_in_parts=PARTS, group="pi3", global_layers=18,
 )
 PI3X = Family(
     name="pi3x", adapter=Pi3XAdapter, memory=Pi3XMemory, upstream=Upstream("pi3.models.pi3x", "Pi3X", INSTALL, "yyfz233/Pi3X"),
     key_marks=("decoder.", "register_token", "metric_token"), inputs=one_scene, outputs=outputs, stand_in="pi3x",
-    stand_in_sizes=SIZES, stand_in_parts=PARTS, group="pi3",
+    stand_in_sizes=SIZES, stand_in_parts=PARTS, group="pi3", global_layers=18,
     frame_chunk=64,  # its _chunked_conv_head's chunk_size
 )

@@ -55,4 +55,5 @@ FAMILY = Family(
                         head_channels=(256, 512, 1024, 1024), head_hidden=32, camera_depth=4, camera_heads=16),
     stand_in_parts="a DINOv2-L-sized encoder, DPT heads and a causal camera head of upstream's structure and size",
     image_tensor=False, stream_step=stream_step, frame_chunk=8,  # its DPT heads run frames_chunk_size 8 at once
+    global_layers=24,
 )

@@ -12,5 +12,5 @@ class StreamVGGTMemory(MemoryPlan):
     rule shrinks, so they are not implemented for it."""
 
     modes = ("all", "heads")
-    why_not = ("a stream runs one frame a step, whose pieces are small beside its cache (which AVGGT shrinks); "
-               "the chunked modes are not implemented for a causal model")
+    why_not = ("the chunked modes are not implemented for a causal model, whether it runs the whole sequence at once or "
+               "a frame a step with --stream (a step's pieces are small beside its cache, which AVGGT shrinks)")

@@ -27,4 +27,5 @@ FAMILY = Family(
                         head_channels=(256, 512, 1024, 1024), head_hidden=32, camera_depth=4, camera_heads=16),
     stand_in_parts="a DINOv2-L-sized encoder, DPT heads and a camera head of upstream's structure and size",
     frame_chunk=8,  # its DPT heads' frames_chunk_size
+    global_layers=24,
 )

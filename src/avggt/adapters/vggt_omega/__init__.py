@@ -40,4 +40,5 @@ FAMILY = Family(
     stand_in_sizes=dict(embed_dim=1024, num_heads=16),  # 24 + 24 blocks of 1024 (its encoder a conv patch embedding here)
     stand_in_parts="a conv patch embedding and linear heads", patch=16, width=512, construct=construct,
     frame_chunk=8,  # its dense heads' frames_chunk_size
+    global_layers=19,
 )

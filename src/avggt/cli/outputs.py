@@ -1,0 +1,118 @@
+"""What ``avggt run`` writes, offline and streaming alike: the npz (with the input names and
+the settings it was made with), then each output asked for (PLY, COLMAP, preview, glb), each
+written beside its target and renamed over it, so a crash never leaves half a file; one
+output failing does not cancel the others, and the failures are reported at the end."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import torch
+
+from .. import results
+from .progress import Feedback
+
+
+@contextlib.contextmanager
+def replaced(path: Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` (same suffix, so writers that read it still know the
+    format) that becomes ``path`` by a rename when the block succeeds, and is removed when it fails."""
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        yield temporary
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
+
+
+def settings_line(model: torch.nn.Module) -> str:
+    """The patched model's AVGGT settings in one line."""
+    from ..patch import patch_config
+
+    cfg = patch_config(model)
+    strides = "x".join(map(str, cfg.strides))
+    return (f"{cfg.family}, sigma {cfg.sigma} (strides {strides}), t_early {cfg.t_early}, t_end {cfg.t_end}, "
+            f"first frame kept whole: {'yes' if cfg.keep_first_frame else 'no'}, backend {cfg.backend}, "
+            f"memory {cfg.memory}")
+
+
+def run_settings(args: argparse.Namespace, model: torch.nn.Module) -> dict[str, Any]:
+    """What a result was made with, stored in its npz (``settings``, JSON)."""
+    from ..patch import patch_config
+
+    given = {k: getattr(args, k) for k in ("model", "weights", "model_class", "images", "every", "max_frames", "width", "dtype",
+                                            "device", "seed", "stream")}
+    return {**given, "avggt": patch_config(model).to_dict()}
+
+
+def write_all(args: argparse.Namespace, model: torch.nn.Module, arrays: dict[str, np.ndarray], outputs: dict[str, Path],
+              names: list[str], feedback: Feedback) -> list[str]:
+    """The npz of ``arrays`` (plus ``names`` and ``settings``), then every other output that
+    can be written; the feedback closed. Returns a line for each output that could not be."""
+    feedback.step("writing outputs")
+    arrays["names"] = np.array(names)  # the input files, or a video's frames as <video>_<index>.png
+    arrays["settings"] = np.array(json.dumps(run_settings(args, model)))
+    with replaced(outputs["out"]) as temporary:
+        np.savez_compressed(temporary, **arrays)
+    print(f"wrote {outputs['out']} ({', '.join(sorted(arrays))})")
+    failures = []
+    for name, write in _writers(arrays, outputs, names).items():
+        if name in outputs:
+            try:
+                print(write())
+            except Exception as err:  # noqa: BLE001 - one output failing must not cancel the others
+                failures.append(f"--{name} {outputs[name]} was not written: {err}")
+    feedback.close()
+    return failures
+
+
+def exit_code(failures: list[str]) -> int:
+    """Report ``failures`` on stderr, last; 1 where there are any."""
+    for line in failures:
+        print(f"avggt run: {line}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def _writers(arrays: dict[str, np.ndarray], outputs: dict[str, Path], names: list[str]) -> dict[str, Callable[[], str]]:
+    """Each output but the npz: a function that writes it and says what it wrote."""
+    def ply() -> str:
+        keep = results.confident(arrays)
+        with replaced(outputs["ply"]) as temporary:
+            results.write_ply(temporary, arrays["points"][keep], results.colors(arrays)[keep])
+        return f"wrote {outputs['ply']} ({results.kept_points(arrays, keep)})"
+
+    def colmap() -> str:
+        from ..colmap import write_colmap
+
+        counts = write_colmap(arrays, outputs["colmap"], image_names=names)
+        return (f"wrote a COLMAP model to {outputs['colmap']}: sparse/0 ({counts['cameras']} cameras, {counts['points']:,} points) "
+                "and images/ (the images as the model saw them)")
+
+    def preview() -> str:
+        from ..preview import save_preview
+
+        with replaced(outputs["preview"]) as temporary:
+            save_preview(arrays, temporary)
+        return f"wrote {outputs['preview']}"
+
+    return {"ply": ply, "colmap": colmap, "preview": preview, "glb": lambda: write_glb_file(arrays, outputs["glb"])}
+
+
+def write_glb_file(arrays: results.Result, path: Path) -> str:
+    """``arrays``' scene written to the glTF binary ``path`` (:func:`avggt.glb.write_glb`); what was written, in words."""
+    from ..glb import NOMINAL_FOV, write_glb
+
+    with replaced(path) as temporary:
+        counts = write_glb(temporary, arrays)
+    cameras = f"{counts['cameras']} camera frusta" if counts["cameras"] else "no camera frusta: the outputs hold no cameras"
+    if counts["nominal"]:
+        cameras += f", {counts['nominal']} at a nominal {math.degrees(NOMINAL_FOV):.0f}-degree field of view (unusable focal lengths)"
+    return f"wrote {path} ({results.kept_points(arrays, results.confident(arrays))}; {cameras})"
