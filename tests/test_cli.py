@@ -639,13 +639,14 @@ def test_compare_gives_the_rounds_spread_and_caveats(scene, capsys, monkeypatch)
     synced = []
     real = avggt.bench.synchronize
     monkeypatch.setattr(avggt.bench, "synchronize", lambda device: synced.append(str(device)) or real(device))
+    monkeypatch.setattr(avggt.cli.run, "SHORT_FORWARD_S", 1e9)  # every forward "short", however busy the machine
     rc = run_cli("run", "--model", "vggt", "--weights", "random", "--images", scene / "images", "--width", 70,
                  "--out", scene / "r.npz", "--compare", "--repeats", 2, "--quiet")
     printed = capsys.readouterr().out
     assert rc == 0 and synced == ["cpu"] * 8  # before and after each of 2 rounds of 2 forwards
     line = next(line for line in printed.splitlines() if line.startswith("original "))
     assert "(medians of 2 rounds in turns), speedup" in line and "x (its rounds: " in line
-    assert "caveat: a forward under 0.5 s is mostly fixed costs" in printed
+    assert "caveat: a forward under 1e+09 s is mostly fixed costs" in printed
     assert "with random weights the deviations show the patched maths ran" in printed
 
 
@@ -674,6 +675,8 @@ def test_comparison_caveats_follow_the_numbers():
     assert "its rounds: 1.00x to 8.00x" in busy and "the machine's load changed" in busy
     once = comparison(Measurement(2.0, [2.0], 0, None), Measurement(1.0, [1.0], 0, None), True)
     assert "one round: no spread" in once and "random weights" in once
+    short = comparison(Measurement(0.2, [0.2, 0.2], 0, None), Measurement(0.1, [0.1, 0.1], 0, None), False)
+    assert "caveat: a forward under 0.5 s is mostly fixed costs" in short and "load changed" not in short
 
 
 def test_numbers_from_a_thousand_are_grouped_alike():

@@ -158,11 +158,12 @@ def comparison(original: Measurement, patched: Measurement, random_weights: bool
     time, random weights' deviations)."""
     speedups = round_speedups(original, patched)
     rounds = len(speedups)
+    speedup = f"speedup {original.seconds / patched.seconds:.2f}x"
     text = f"original {original.seconds:.2f} s, AVGGT {patched.seconds:.2f} s"
     if rounds > 1:
-        text += f" (medians of {rounds} rounds in turns), speedup {original.seconds / patched.seconds:.2f}x (its rounds: {min(speedups):.2f}x to {max(speedups):.2f}x)"
+        text += f" (medians of {rounds} rounds in turns), {speedup} (its rounds: {min(speedups):.2f}x to {max(speedups):.2f}x)"
     else:
-        text += f", speedup {original.seconds / patched.seconds:.2f}x (one round: no spread to judge it by; --repeats 3 gives one)"
+        text += f", {speedup} (one round: no spread to judge it by; --repeats 3 gives one)"
     if rounds > 1 and max(speedups) > SPREAD_CAVEAT * min(speedups):
         text += (f"\ncaveat: the rounds' speedups differ by more than {SPREAD_CAVEAT:g}x: the machine's load changed while they "
                  "ran, so the figure says little of AVGGT; time it on an idle machine or with more --repeats")
