@@ -21,7 +21,8 @@ def add_to(sub: Any) -> None:
     p.add_argument("--dataset", required=True, help="the dataset folder (one scene / sequence, or a 7-Scenes scene)")
     p.add_argument("--format", required=True, choices=["7scenes", "tum", "colmap", "images"],
                    help="'images' has no ground truth: agreement with the unpatched model only")
-    p.add_argument("--configs", nargs="+", default=None, help="config names or files to compare with the original (None: the family preset)")
+    p.add_argument("--configs", nargs="+", default=None,
+                   help="config names or files to compare with the original (None: the family preset)")
     p.add_argument("--stride", type=int, default=1, help="take every stride-th frame (the paper: 3)")
     p.add_argument("--max-frames", type=int, default=None, help="at most this many frames per scene")
     p.add_argument("--repeats", type=int, default=1, help="timed runs per setting after the FLOP-counting one")
