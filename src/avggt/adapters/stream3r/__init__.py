@@ -60,4 +60,5 @@ FAMILY = Family(
                         head_channels=(256, 512, 1024, 1024), head_hidden=32, camera_depth=4, camera_heads=16),
     stand_in_parts="a DINOv2-L-sized encoder, DPT heads and a camera head with its own cache, of upstream's structure and size",
     from_folder=True, stream_step=stream_step, stream_caches=stream_caches, stream_modes={"causal": None, "window": CACHE_WINDOW.anchors + CACHE_WINDOW.recent}, frame_chunk=8,  # DPT heads: frames_chunk_size 8
+    global_layers=24,
 )
