@@ -21,6 +21,16 @@ def _pyplot():
     return plt
 
 
+def _save(fig, path: str | Path, dpi: int) -> Path:
+    """``fig`` written to ``path`` atomically (an earlier plot stays until this one is whole), then closed."""
+    try:
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp, dpi=dpi)
+    finally:
+        _pyplot().close(fig)
+    return Path(path)
+
+
 def plot_layer_curves(stats: list[LayerStats], path: str | Path, t_early: int | None = None, t_end: int | None = None) -> Path:
     """Shares, entropy, peak and distinct keys of each global layer across depth, with the
     suggested ``t_early`` / ``t_end`` marked."""
@@ -41,10 +51,7 @@ def plot_layer_curves(stats: list[LayerStats], path: str | Path, t_early: int | 
                 ax.text(mark, ax.get_ylim()[1], label, ha="center", va="bottom", fontsize=8)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    with atomic_output(path) as tmp:  # an earlier plot stays until this one is whole
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    return Path(path)
+    return _save(fig, path, dpi=100)
 
 
 def plot_layer_attention(stats: LayerStats, images: torch.Tensor, path: str | Path, patch: int = 14, zoom: int = 64) -> Path:
@@ -77,10 +84,7 @@ def plot_layer_attention(stats: LayerStats, images: torch.Tensor, path: str | Pa
         axes[0, 2].imshow(stats.matrix[:zoom, :zoom].numpy(), cmap="viridis")
         axes[0, 2].set(title=f"zoom: first {zoom} tokens")
     fig.tight_layout()
-    with atomic_output(path) as tmp:  # an earlier plot stays until this one is whole
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    return Path(path)
+    return _save(fig, path, dpi=100)
 
 
 def plot_sweep(rows: list[dict], param: str, path: str | Path) -> Path:
@@ -100,7 +104,4 @@ def plot_sweep(rows: list[dict], param: str, path: str | Path) -> Path:
     ax_speed.set(title="speedup", xlabel=param)
     ax_speed.legend(fontsize=8)
     fig.tight_layout()
-    with atomic_output(path) as tmp:  # an earlier plot stays until this one is whole
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    return Path(path)
+    return _save(fig, path, dpi=100)

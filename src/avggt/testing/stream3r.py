@@ -127,22 +127,16 @@ class CameraHead(streamvggt.CameraHead):
         self.trunk = nn.Sequential(*[Block(dim_in, num_heads, qk_norm=False) for _ in range(trunk_depth)])
 
     def forward(self, tokens_list: list[torch.Tensor], num_iterations: int = 4, mode: str = "causal", kv_cache_list=None):
-        tokens = self.token_norm(tokens_list[-1][:, :, 0])
-        B, S, _ = tokens.shape
-        mask = attention_mask(S, 1, mode, tokens.dtype, tokens.device) if kv_cache_list is None else None
-        pose, poses = None, []
-        for it in range(num_iterations):
-            embedded = self.embed_pose(self.empty_pose_tokens.expand(B, S, -1) if pose is None else pose.detach())
-            shift, scale, gate = self.poseLN_modulation(embedded).chunk(3, dim=-1)
-            x = gate * (self.adaln_norm(tokens) * (1 + scale) + shift) + tokens
+        def run_trunk(x: torch.Tensor, it: int, tokens: torch.Tensor) -> torch.Tensor:
+            mask = attention_mask(tokens.shape[1], 1, mode, tokens.dtype, tokens.device) if kv_cache_list is None else None
             for i, block in enumerate(self.trunk):
                 if kv_cache_list is None:
                     x = block(x, attn_mask=mask)
                 else:
                     x, kv_cache_list[it][i] = block(x, attn_mask=mask, kv_cache=kv_cache_list[it][i])
-            delta = self.pose_branch(self.trunk_norm(x))
-            pose = delta if pose is None else pose + delta
-            poses.append(pose)
+            return x
+
+        poses = self.refine(tokens_list, num_iterations, run_trunk)
         return poses if kv_cache_list is None else (poses, kv_cache_list)
 
 

@@ -18,7 +18,7 @@ upstream's (wzzheng/StreamVGGT) where avggt meets it.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import torch
 import torch.nn.functional as F
@@ -127,23 +127,33 @@ class CameraHead(nn.Module):
         self.adaln_norm = nn.LayerNorm(dim_in, elementwise_affine=False, eps=1e-6)
         self.pose_branch = nn.Linear(dim_in, 9)
 
-    def forward(self, tokens_list: list[torch.Tensor], num_iterations: int = 4, past_key_values_camera=None, use_cache: bool = False):
+    def refine(self, tokens_list: list[torch.Tensor], num_iterations: int,
+               run_trunk: Callable[[torch.Tensor, int, torch.Tensor], torch.Tensor]) -> list[torch.Tensor]:
+        """The pose encodings of ``num_iterations`` refinements; ``run_trunk(x, iteration,
+        camera_tokens)`` runs the trunk once (under its mask, or with its cache)."""
         tokens = self.token_norm(tokens_list[-1][:, :, 0])
         B, S, _ = tokens.shape
-        mask = None if use_cache else block_causal_mask(S, 1, tokens.dtype, tokens.device)
         pose, poses = None, []
-        for _ in range(num_iterations):
+        for it in range(num_iterations):
             embedded = self.embed_pose(self.empty_pose_tokens.expand(B, S, -1) if pose is None else pose.detach())
             shift, scale, gate = self.poseLN_modulation(embedded).chunk(3, dim=-1)
-            x = gate * (self.adaln_norm(tokens) * (1 + scale) + shift) + tokens
+            x = run_trunk(gate * (self.adaln_norm(tokens) * (1 + scale) + shift) + tokens, it, tokens)
+            delta = self.pose_branch(self.trunk_norm(x))
+            pose = delta if pose is None else pose + delta
+            poses.append(pose)
+        return poses
+
+    def forward(self, tokens_list: list[torch.Tensor], num_iterations: int = 4, past_key_values_camera=None, use_cache: bool = False):
+        def run_trunk(x: torch.Tensor, _: int, tokens: torch.Tensor) -> torch.Tensor:
+            mask = None if use_cache else block_causal_mask(tokens.shape[1], 1, tokens.dtype, tokens.device)
             for i, block in enumerate(self.trunk):
                 if use_cache:
                     x, past_key_values_camera[i] = block(x, past_key_values=past_key_values_camera[i], use_cache=True)
                 else:
                     x = block(x, attn_mask=mask)
-            delta = self.pose_branch(self.trunk_norm(x))
-            pose = delta if pose is None else pose + delta
-            poses.append(pose)
+            return x
+
+        poses = self.refine(tokens_list, num_iterations, run_trunk)
         return (poses, past_key_values_camera) if use_cache else poses
 
 

@@ -14,6 +14,11 @@ from ...memory.storage import store_for
 from ...trunk import trunk_inputs
 from ..base import FamilyAdapter
 
+# The stand-in keywords (avggt.testing.vggt's) of a model built as VGGT-1B: DINOv2-L-sized
+# encoder, 1024 wide and 16 heads, DPT heads of 256, a 4-block camera head; its released size.
+VGGT_1B_SIZES = dict(embed_dim=1024, num_heads=16, encoder_depth=24, head_features=256,
+                     head_channels=(256, 512, 1024, 1024), head_hidden=32, camera_depth=4, camera_heads=16)
+
 
 class AggregatorAdapter(FamilyAdapter):
     """An aggregator entry, found by ``aggregator_attributes`` on the model or its

@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from ..family import Family, Upstream
+from ..parts.aggregator import VGGT_1B_SIZES
 from ..parts.conventions import one_scene, vggt_pose_and_depth
 from .adapter import CACHE_WINDOW, STream3RAdapter, is_empty
 from .memory import STream3RMemory
@@ -55,10 +56,10 @@ FAMILY = Family(
     name="stream3r", adapter=STream3RAdapter, memory=STream3RMemory,
     upstream=Upstream("stream3r.models.stream3r", "STream3R",
                       "git clone https://github.com/NIRVANALAN/STream3R and put it on PYTHONPATH", "yslan/STream3R"),
-    key_marks=("aggregator.global_blocks.",), inputs=one_scene, outputs=outputs, stand_in="stream3r",
-    stand_in_sizes=dict(embed_dim=1024, num_heads=16, encoder_depth=24, head_features=256,
-                        head_channels=(256, 512, 1024, 1024), head_hidden=32, camera_depth=4, camera_heads=16),
+    key_marks=("aggregator.global_blocks.",), inputs=one_scene, outputs=outputs,
+    stand_in="stream3r", stand_in_sizes=VGGT_1B_SIZES,
     stand_in_parts="a DINOv2-L-sized encoder, DPT heads and a camera head with its own cache, of upstream's structure and size",
-    from_folder=True, stream_step=stream_step, stream_caches=stream_caches, stream_modes={"causal": None, "window": CACHE_WINDOW.anchors + CACHE_WINDOW.recent}, frame_chunk=8,  # DPT heads: frames_chunk_size 8
-    global_layers=24,
+    from_folder=True, global_layers=24, frame_chunk=8,  # DPT heads: frames_chunk_size 8
+    stream_step=stream_step, stream_caches=stream_caches,
+    stream_modes={"causal": None, "window": CACHE_WINDOW.anchors + CACHE_WINDOW.recent},  # the earlier frames each cache keeps at most
 )

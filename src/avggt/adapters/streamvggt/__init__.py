@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from ..family import Family, Upstream
+from ..parts.aggregator import VGGT_1B_SIZES
 from ..parts.conventions import vggt_pose_and_depth
 from .adapter import StreamVGGTAdapter
 from .memory import StreamVGGTMemory
@@ -58,8 +59,7 @@ FAMILY = Family(
     upstream=Upstream("streamvggt.models.streamvggt", "StreamVGGT",
                       "git clone https://github.com/wzzheng/StreamVGGT and put its src/ on PYTHONPATH", "lch01/StreamVGGT"),
     key_marks=("aggregator.global_blocks.",), inputs=inputs, outputs=outputs, stand_in="streamvggt",
-    stand_in_sizes=dict(embed_dim=1024, num_heads=16, encoder_depth=24, head_features=256,
-                        head_channels=(256, 512, 1024, 1024), head_hidden=32, camera_depth=4, camera_heads=16),
+    stand_in_sizes=VGGT_1B_SIZES,
     stand_in_parts="a DINOv2-L-sized encoder, DPT heads and a causal camera head of upstream's structure and size",
     image_tensor=False, stream_step=stream_step, stream_caches=stream_caches, frame_chunk=8,  # its DPT heads run frames_chunk_size 8 at once
     global_layers=24,

@@ -7,6 +7,7 @@ from typing import Any
 import torch
 
 from ..family import Family, Upstream
+from ..parts.aggregator import VGGT_1B_SIZES
 from ..parts.conventions import one_scene, vggt_pose_and_depth
 from .adapter import VGGTAdapter
 from .memory import VGGTMemory
@@ -23,8 +24,7 @@ FAMILY = Family(
     upstream=Upstream("vggt.models.vggt", "VGGT", "pip install git+https://github.com/facebookresearch/vggt", "facebook/VGGT-1B"),
     key_marks=("aggregator.global_blocks.",), inputs=one_scene, outputs=outputs, stand_in="vggt",
     # VGGT-1B: DINOv2 ViT-L encoder, 24 + 24 blocks of 1024 wide, 16 heads, DPT heads of 256 features, a 4-block camera trunk
-    stand_in_sizes=dict(embed_dim=1024, num_heads=16, encoder_depth=24, head_features=256,
-                        head_channels=(256, 512, 1024, 1024), head_hidden=32, camera_depth=4, camera_heads=16),
+    stand_in_sizes=VGGT_1B_SIZES,
     stand_in_parts="a DINOv2-L-sized encoder, DPT heads and a camera head of upstream's structure and size",
     frame_chunk=8,  # its DPT heads' frames_chunk_size
     global_layers=24,

@@ -7,6 +7,7 @@ from typing import Any
 import torch
 
 from ..family import Family, Upstream
+from ..parts.aggregator import VGGT_1B_SIZES
 from ..parts.conventions import cameras
 from .adapter import WorldMirrorAdapter
 from .memory import WorldMirrorMemory
@@ -36,8 +37,7 @@ FAMILY = Family(
                       "tencent/HY-World-2.0"),  # the checkpoint in its HY-WorldMirror-2.0 folder
     key_marks=("visual_geometry_transformer.global_blocks.",), inputs=inputs, outputs=outputs, stand_in="worldmirror",
     # the released ("large") model: DINOv2 ViT-L with registers, 24 + 24 blocks of 1024, 16 heads, DPT heads of 256, a 4-block camera head
-    stand_in_sizes=dict(embed_dim=1024, num_heads=16, encoder_depth=24, head_features=256,
-                        head_channels=(256, 512, 1024, 1024), head_hidden=32, camera_depth=4, camera_heads=16),
+    stand_in_sizes=VGGT_1B_SIZES,
     stand_in_parts="a DINOv2-L-sized encoder, the camera, depth, point and normal heads (no Gaussian head)",
     image_tensor=False, frame_chunk=8,  # its DPT heads' frames_chunk_size
     global_layers=24,
