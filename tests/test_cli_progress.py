@@ -17,6 +17,7 @@ from PIL import Image
 from avggt.cli import main
 from avggt.cli.progress import Feedback
 from avggt.testing import build, random_images
+from avggt.weights import random_stand_in_reason
 
 
 @pytest.fixture()
@@ -106,5 +107,8 @@ def test_run_on_a_terminal_of_zero_columns_prints_plain_progress(terminal, tmp_p
     assert main(["run", "--model", "vggt", "--weights", "random", "--images", str(folder), "--width", "70",
                  "--out", str(tmp_path / "r.npz")]) == 0
     lines = terminal.read().split("\r\n")
+    why = random_stand_in_reason("vggt")  # where upstream's vggt is not installed, said up front
+    if why:
+        assert lines.pop(1) == f"--weights random builds avggt's small stand-in: {why}"
     assert lines[:4] == ["2 frames -> 70x42 pixels", "... loading vggt weights (random)", "... the AVGGT model", "... writing outputs"]
     assert "\r" not in "".join(lines) and "|" not in "".join(lines)

@@ -69,8 +69,9 @@ def layout_sized(parts: RopeTable) -> type:
         if call is None or call.state is not self._avggt_state:
             return super(mixin, self).forward(tokens, positions)
         length = max(call.layout.grid) + 1
-        # compiled, a read would break the graph; a planner's fake tensors have no values to read
-        if not torch.compiler.is_compiling() and not is_fake(positions) and "rope" not in call.checked:
+        # compiled, a read would break the graph; a planner's fake tensors and meta tensors have no values to read
+        if (not torch.compiler.is_compiling() and not is_fake(positions) and positions.device.type != "meta"
+                and "rope" not in call.checked):
             check_positions(positions, length, call.layout)
             call.checked.add("rope")
         cos, sin = parts.lookup(self, tokens.size(-1) // 2, length, tokens.device, tokens.dtype)
