@@ -15,6 +15,7 @@ import torch
 import avggt
 from avggt.adapters import registry
 from avggt.causal import FrameKeys, cache_bytes
+from test_streaming import used_bytes
 from avggt.selection import Layout, select_tokens
 from avggt.testing import build, make_sensitive, random_images
 from avggt.testing.stream3r import StreamSession, attention_mask
@@ -179,7 +180,7 @@ def test_the_window_cache_lets_go_of_the_frames_that_leave_it():
             past = [[None, None] for _ in range(DEPTH)]
             for t in range(10):
                 _, _, past = agg(images[:, t : t + 1], mode=mode, kv_cache_list=past)
-                sizes[mode].append(cache_bytes(past))
+                sizes[mode].append(cache_bytes(past) if mode == "window" else used_bytes(past))  # causal: used, not the spare capacity
                 held = [0, *range(max(1, t - 4), t + 1)] if t else [0]
                 if mode == "window":
                     assert all(list(past[g].key_set) == held and isinstance(past[g].key_set, FrameKeys) for g in range(T_EARLY, DEPTH))

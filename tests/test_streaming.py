@@ -12,6 +12,7 @@ import torch
 import avggt
 from avggt.causal import LayerCache, cache_bytes
 from avggt.kernels import causal_subsampled_attention
+from avggt.kernels.terms import GROWTH
 from avggt.selection import Layout, select_tokens
 from avggt.testing import build, make_sensitive, random_images
 from avggt.testing.streamvggt import block_causal_mask
@@ -162,6 +163,12 @@ def test_the_model_streams_as_it_runs_whole():
     assert rel(streamed[0]["camera_pose"], whole[0]["camera_pose"]) > 1e-6 and upstream_gap[0] > 1e-6
 
 
+def used_bytes(cache):
+    """Bytes of the kept keys and sums a cache's entries read (their views), without the spare capacity."""
+    tensors = {id(t): t for entry in cache for t in entry.tensors()}  # a layer's zero sums are one tensor
+    return sum(t.numel() * t.element_size() for t in tensors.values())
+
+
 def _required_bytes(agg, cfg, layout, element):
     """What section 8 says frame ``t`` of ``layout`` must leave: for each subsampled layer the
     kept keys and values of the frame (``2 x kept x C`` values)."""
@@ -182,7 +189,8 @@ def test_the_cache_holds_what_a_frame_must_leave(sigma):
     with torch.no_grad():
         for t in range(8):
             _, _, past = agg(images[:, t : t + 1], past_key_values=past, use_cache=True, past_frame_idx=t)
-            sizes.append(cache_bytes(past))
+            sizes.append(used_bytes(past))
+            assert sizes[-1] <= cache_bytes(past) <= GROWTH * sizes[-1] + 24 * 2 * 32 * 8  # held: the storage, grown by GROWTH (rounded up a token)
     later = Layout(batch=1, frames=1, grid=(4, 6), specials=5, frame_offset=1)
     per_frame = (sizes[-1] - sizes[1]) / 6
     required = _required_bytes(agg, cfg, later, 8)
@@ -437,7 +445,8 @@ def test_a_planned_stream_holds_what_a_real_one_does():
         assert cost.trunk_per_frame == (session_sizes[-1] - session_sizes[1]) / 2 > 0
         P, kept = 5 + 4 * 6, 5 + 2 * 2
         layers = 24 if sigma is None else 24 - 9
-        assert cost.trunk_per_frame == layers * 2 * (P if sigma is None else kept) * 32 * 4
+        frame = layers * 2 * (P if sigma is None else kept) * 32 * 4
+        assert cost.trunk_per_frame == frame if sigma is None else frame < cost.trunk_per_frame <= 1.5 * frame  # spare capacity held
         assert cost.peak_per_frame > 0 and cost.frames_that_fit(24) > cost.frames_that_fit(12) > 0
 
 
@@ -526,18 +535,21 @@ def test_a_step_in_another_dtype_or_without_use_cache_is_refused_before_any_laye
     assert past[0].frames == 3
 
 
-def test_a_session_step_holds_the_cache_once():
-    """The session updates its caches in place, a layer at a time: by the time the heads run,
-    no layer's earlier cache is still held beside its new one."""
-    import weakref
-
+def test_a_session_step_holds_the_cache_once_and_copies_linear_bytes():
+    """A step appends each layer's kept keys in place beyond the old length (capacity grown by
+    GROWTH), so the session's entries and the new ones share storage, and the bytes copied
+    over S frames (the prefix at each growth) stay a few times the final cache, not S/2 times."""
     model = _model()
     session = avggt.stream(model, sigma=9)
-    frames = random_images(1, 6, 56, 84, dtype=torch.float64)
-    for t in range(5):
+    frames = random_images(1, 40, 28, 42, dtype=torch.float64)
+    copied, storages = 0, None
+    for t in range(40):
+        before = [(e.key_set.keys.untyped_storage().data_ptr(), e.key_set.keys.numel() * 8) for e in session._trunk
+                  if isinstance(e, LayerCache) and e.key_set is not None]
         session.step(frames[0, t])
-    earlier = [weakref.ref(e.key_set.keys) for e in session._trunk if e.key_set is not None]
-    alive = []
-    model.camera_head.register_forward_pre_hook(lambda *_: alive.append(sum(r() is not None for r in earlier)))
-    session.step(frames[0, 5])
-    assert len(earlier) == 15 and alive == [0]
+        now = [e.key_set.keys.untyped_storage().data_ptr() for e in session._trunk if e.key_set is not None]
+        copied += sum(size for (ptr, size), new in zip(before, now) if ptr != new)
+        storages = sum(ptr == new for (ptr, _), new in zip(before, now)) if before else storages
+    final = sum(e.key_set.keys.numel() * 8 for e in session._trunk if e.key_set is not None)
+    assert len(now) == 15 and storages == 15  # the last step wrote in place: nothing held twice
+    assert copied <= final / (GROWTH - 1) + final

@@ -414,7 +414,7 @@ class CausalSubsampledAttention(SubsampledAttention):
         options = dict(diagonal=cfg.diagonal, mean=cfg.mean, mean_weight=cfg.mean_weight, scale=self.scale, backend=cfg.backend)
         kept = call.selection.kept_in_chunks(P)  # each frame's kept tokens, counted from its first: constants of the layout
         outs = []
-        sets = past if window.bounded and past is not None else FrameKeys()
+        sets = FrameKeys(past if window.bounded and past is not None else {})  # a copy: the cache given is never written
         for f in range(layout.frames):
             rows = slice(f * P, (f + 1) * P)
             frame = (q[:, :, rows], k[:, :, rows], v[:, :, rows], kept[f], call.selection.dropped[rows])

@@ -26,10 +26,13 @@ from .patch import is_patched, patch_model, patched_adapter
 
 class StreamSession:
     """One stream of frames through a patched causal model: its trunk's cache (one entry a
-    global layer) and its camera head's, updated in place a layer at a time. A frame refused
-    before any layer runs (another size, another dtype) leaves both as they were, so the
-    session goes on with the next good frame; an error inside a step (out of memory) says
-    that the cache was left part-updated, and :meth:`reset` starts again."""
+    global layer) and its camera head's. A step is all or nothing: it writes its entries into
+    copies of the caches' lists, taken over only once the whole step (trunk, camera head,
+    dense heads) has run, so a step that fails anywhere (a frame of another size, out of
+    memory, Ctrl-C) leaves the session as before it, and a retry or the next frame goes on as
+    if it never ran. Undoing costs nothing: a new entry is a new object, and the kept keys it
+    appends are written beyond the old entry's length into shared storage
+    (:func:`avggt.kernels.append_frame_keys`), so old and new are held once."""
 
     def __init__(self, model: nn.Module, family: str, dtype: str = "fp32", mode: str | None = None) -> None:
         self.model, self.family, self.dtype = model, registry.family(family), dtype
@@ -54,16 +57,11 @@ class StreamSession:
         device = model_device(self.model, image.device)
         amp = torch.autocast(device.type, dtype=DTYPES[self.dtype]) if self.dtype != "fp32" else contextlib.nullcontext()
         images = image.to(device)[:, None]  # [B=1, S=1, 3, H, W]
-        try:
-            with torch.no_grad(), amp:  # the caches are updated in place, a layer at a time, so only one layer's is ever held twice
-                raw, self._trunk, self._camera = self.family.stream_step(self.model, images, self._trunk, self._camera, **self.options)
-        except Exception as err:
-            if any(getattr(entry, "frames", self.frames) != self.frames for entry in self._trunk):
-                err.add_note("avggt: the step failed part way and left the stream's cache part-updated; call session.reset()")
-            raise
-        self.frames += 1
-        out = self.family.outputs(raw, *image.shape[-2:])
-        return {name: value[0] for name, value in out.items()}
+        with torch.no_grad(), amp:
+            raw, trunk, camera = self.family.stream_step(self.model, images, _lists(self._trunk), _lists(self._camera), **self.options)
+        out = {name: value[0] for name, value in self.family.outputs(raw, *image.shape[-2:]).items()}
+        self._trunk, self._camera, self.frames = trunk, camera, self.frames + 1  # the step has run whole: taken over
+        return out
 
     def cache_bytes(self) -> int:
         """Bytes the stream's caches hold now (the trunk's and the camera head's), measured from their tensors."""
@@ -72,6 +70,12 @@ class StreamSession:
     def trunk_cache_bytes(self) -> int:
         """Bytes of the trunk's cache alone (what AVGGT shrinks)."""
         return cache_bytes(self._trunk)
+
+
+def _lists(cache: list) -> list:
+    """A copy of a cache's nested lists, their entries (tensors, :class:`LayerCache`) shared:
+    what a family's step writes its new entries into, the session's own left as they were."""
+    return [_lists(part) if isinstance(part, list) else part for part in cache]
 
 
 def stream(

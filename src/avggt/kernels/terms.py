@@ -45,18 +45,33 @@ def dropped_sum(dropped: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return total
 
 
+GROWTH = 1.125  # a growing key set's capacity: its kept keys times this, so the bytes copied over S frames grow linearly
+
+
+class Room:
+    """The storage a growing key set's kept keys and values are views of: ``[B, H, capacity,
+    D]`` each, of which the first ``filled`` are written. Appending writes past ``filled`` in
+    place; a key set shorter than ``filled`` (an earlier state kept aside, as a stream step
+    keeps its cache to undo a failure) is never written over: appending to it copies."""
+
+    def __init__(self, keys: torch.Tensor, values: torch.Tensor, filled: int) -> None:
+        self.keys, self.values, self.filled = keys, values, filled
+
+
 @dataclass
 class KeySet:
     """Everything a query attends to besides its own key: the kept keys and values
     ``[B, H, K, D]``, and the sums ``[B, H, D]`` (in :func:`accumulation_dtype`) and number
     of the dropped ones. One process builds it from its tokens (:func:`local_keys`); the
-    frame-parallel mode combines the key sets of all processes into one."""
+    frame-parallel mode combines the key sets of all processes into one. ``room``: where a
+    causal model's growing key set keeps its keys (:func:`append_frame_keys`), or ``None``."""
 
     keys: torch.Tensor
     values: torch.Tensor
     num_dropped: int
     k_sum: torch.Tensor | None = None
     v_sum: torch.Tensor | None = None
+    room: Room | None = None
 
     def means(self) -> tuple[torch.Tensor, torch.Tensor]:
         return self.k_sum / self.num_dropped, self.v_sum / self.num_dropped
@@ -78,9 +93,13 @@ def local_keys(k: torch.Tensor, v: torch.Tensor, kept: torch.Tensor, dropped: to
 
 def append_frame_keys(past: KeySet | None, new: KeySet) -> KeySet:
     """The key set of earlier tokens ``past`` followed by ``new`` (a causal model's frames
-    so far, then the next): kept keys and values concatenated, dropped sums and counts added.
-    The result's tensors are its own (never views of the step's q / k / v), so a cache that
-    holds it holds just their bytes."""
+    so far, then the next): kept keys and values appended, dropped sums and counts added.
+    The result's tensors are its own (never views of the step's q / k / v). The kept keys
+    are written in place into ``past``'s :class:`Room` beyond its length, which is grown by
+    :data:`GROWTH` when full, so nothing held is copied but at a growth (linear bytes over a
+    stream); ``past`` reads as before (its sums are not written, its keys are the same values,
+    re-pointed to the new storage at a growth). The spare capacity is held memory: a cache's
+    bytes (:func:`avggt.causal.cache_bytes`) are its storage's."""
     if past is None:
         return KeySet(new.keys.clone(), new.values.clone(), new.num_dropped, new.k_sum, new.v_sum)
     if past.keys.dtype != new.keys.dtype:
@@ -88,11 +107,21 @@ def append_frame_keys(past: KeySet | None, new: KeySet) -> KeySet:
             f"the cached keys are {past.keys.dtype} but this step computes in {new.keys.dtype}: "
             "keep one autocast setting for a whole stream, or reset it"
         )
+    n, total = past.keys.shape[2], past.keys.shape[2] + new.keys.shape[2]
+    room = past.room
+    if room is None or room.filled != n or room.keys.shape[2] < total:
+        B, H, _, D = past.keys.shape
+        shape = (B, H, math.ceil(total * GROWTH), D)
+        room = Room(past.keys.new_empty(shape), past.values.new_empty(shape), n)
+        room.keys[:, :, :n], room.values[:, :, :n] = past.keys, past.values
+        # past now reads the same values from the new storage, so the old one is freed here (one
+        # layer's held twice, only while it is copied), and past stays undoable for nothing
+        past.keys, past.values, past.room = room.keys[:, :, :n], room.values[:, :, :n], room
+    room.keys[:, :, n:total], room.values[:, :, n:total] = new.keys, new.values
+    room.filled = total
     sums = None if past.k_sum is None or new.k_sum is None else (past.k_sum + new.k_sum, past.v_sum + new.v_sum)
-    return KeySet(
-        torch.cat([past.keys, new.keys], dim=2), torch.cat([past.values, new.values], dim=2),
-        past.num_dropped + new.num_dropped, *(sums or (None, None)),
-    )
+    return KeySet(room.keys[:, :, :total], room.values[:, :, :total], past.num_dropped + new.num_dropped,
+                  *(sums or (None, None)), room=room)
 
 
 class KeyStream:
