@@ -56,6 +56,7 @@ def write_colmap(
     A ``folder`` that holds anything but ``sparse/`` and ``images/`` is refused.
     """
     pycolmap = require_pycolmap()
+    results.require_cameras(result, "a COLMAP model")
     K = results.intrinsics(result)
     results.check_cameras(K)
     frames, height, width = np.asarray(result["conf"]).shape
