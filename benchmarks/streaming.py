@@ -8,7 +8,7 @@ the subsampled layers only. Prints a table at the frames asked for (each time th
 the steps around it) and the ratio of the last to the first, and writes CSV, Markdown and a
 PNG plot (with matplotlib).
 
-    python benchmarks/streaming.py                       # 200 frames, 112 x 112, sigma 9
+    python benchmarks/streaming.py                       # 1,000 frames, 112 x 112, sigma 9
 """
 
 from __future__ import annotations
@@ -77,8 +77,8 @@ def plot(found: dict[str, list[tuple[float, int]]], path: Path) -> bool:
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--frames", type=int, default=200, help="frames streamed")
-    p.add_argument("--at", type=int, nargs="+", default=[20, 200], help="frame indices (1-based) to report")
+    p.add_argument("--frames", type=int, default=1000, help="frames streamed")
+    p.add_argument("--at", type=int, nargs="+", default=[20, 200, 1000], help="frame indices (1-based) to report")
     p.add_argument("--window", type=int, default=5, help="each reported time: the median of this many steps either side")
     p.add_argument("--size", type=int, default=112, help="square image side (multiple of 14)")
     p.add_argument("--width", type=int, default=32)

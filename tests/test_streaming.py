@@ -419,6 +419,18 @@ def test_run_stream_refuses_what_it_cannot_do(tmp_path, capsys):
         assert match in capsys.readouterr().err
 
 
+def test_run_stream_of_an_input_without_frames_says_so(tmp_path, capsys, monkeypatch):
+    """An empty video: a clear message, no StopIteration traceback, before the model loads."""
+    import avggt.images as images_module
+    from avggt.cli import main
+
+    monkeypatch.setattr(images_module, "iter_inputs", lambda *a, **k: iter(()))
+    clip = tmp_path / "empty.mp4"
+    assert main(["run", "--stream", "--model", "streamvggt", "--weights", "random", "--images", str(clip)]) != 0
+    err = capsys.readouterr().err
+    assert f"--images {clip}: no frames to stream" in err and "Traceback" not in err
+
+
 def test_a_planned_stream_holds_what_a_real_one_does():
     """The planner's fake steps of a small stand-in against real CPU steps: the same cache bytes a frame."""
     from torch._subclasses.fake_tensor import FakeTensorMode

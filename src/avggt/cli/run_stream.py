@@ -40,7 +40,11 @@ def command(args: argparse.Namespace, fam: Family, config: AVGGTConfig | None, m
     from ..streaming import stream
 
     frames = iter_inputs(args.images, args.width, fam.patch, args.every, args.max_frames)
-    first = next(frames)  # a missing or unreadable input fails here, before the model loads
+    first = next(frames, None)  # a missing or unreadable input fails here, before the model loads
+    if first is None:
+        given = " ".join(map(str, args.images)) if isinstance(args.images, list) else args.images
+        raise ValueError(f"--images {given}: no frames to stream (an empty video, or --every / --max-frames "
+                         "leave none); give a video or images with at least one frame")
     feedback = Feedback(args.quiet, 3, "avggt run --stream")
     model, what, load_seconds = load_model(args, fam, feedback)
     session = stream(model, args.sigma, config=config, t_early=args.t_early, dtype=args.dtype, memory=memory)
