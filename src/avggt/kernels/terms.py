@@ -107,6 +107,10 @@ def append_frame_keys(past: KeySet | None, new: KeySet) -> KeySet:
             f"the cached keys are {past.keys.dtype} but this step computes in {new.keys.dtype}: "
             "keep one autocast setting for a whole stream, or reset it"
         )
+    sums = None if past.k_sum is None or new.k_sum is None else (past.k_sum + new.k_sum, past.v_sum + new.v_sum)
+    if torch.is_grad_enabled() and (past.keys.requires_grad or new.keys.requires_grad):  # autograd saved the old views: no writes
+        return KeySet(torch.cat([past.keys, new.keys], dim=2), torch.cat([past.values, new.values], dim=2),
+                      past.num_dropped + new.num_dropped, *(sums or (None, None)))
     n, total = past.keys.shape[2], past.keys.shape[2] + new.keys.shape[2]
     room = past.room
     if room is None or room.filled != n or room.keys.shape[2] < total:
@@ -119,7 +123,6 @@ def append_frame_keys(past: KeySet | None, new: KeySet) -> KeySet:
         past.keys, past.values, past.room = room.keys[:, :, :n], room.values[:, :, :n], room
     room.keys[:, :, n:total], room.values[:, :, n:total] = new.keys, new.values
     room.filled = total
-    sums = None if past.k_sum is None or new.k_sum is None else (past.k_sum + new.k_sum, past.v_sum + new.v_sum)
     return KeySet(room.keys[:, :, :total], room.values[:, :, :total], past.num_dropped + new.num_dropped,
                   *(sums or (None, None)), room=room)
 
