@@ -453,12 +453,12 @@ def test_a_planned_stream_holds_what_a_real_one_does():
         with torch.no_grad():
             for t in range(4):
                 _, trunk, camera = family("streamvggt").stream_step(real, random_images(1, 1, 56, 84, seed=t), trunk, camera)
-                session_sizes.append(cache_bytes(trunk))
+                session_sizes.append(cache_bytes(trunk, used=True))  # what the frames left, as the plan counts it
         assert cost.trunk_per_frame == (session_sizes[-1] - session_sizes[1]) / 2 > 0
         P, kept = 5 + 4 * 6, 5 + 2 * 2
         layers = 24 if sigma is None else 24 - 9
         frame = layers * 2 * (P if sigma is None else kept) * 32 * 4
-        assert cost.trunk_per_frame == frame if sigma is None else frame < cost.trunk_per_frame <= 1.5 * frame  # spare capacity held
+        assert cost.trunk_per_frame == frame
         assert cost.peak_per_frame > 0 and cost.frames_that_fit(24) > cost.frames_that_fit(12) > 0
 
 

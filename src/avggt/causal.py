@@ -215,15 +215,19 @@ class LayerCache(tuple):
         return f"LayerCache(frames={self.frames}, tokens={self[0].shape[3]}, bytes={self.nbytes()})"
 
 
-def cache_bytes(cache: Any) -> int:
+def cache_bytes(cache: Any, used: bool = False) -> int:
     """Bytes held by the tensors of a cache: a list of :class:`LayerCache` (avggt's), or of
-    upstream's ``(k, v)`` pairs, each storage counted once."""
+    upstream's ``(k, v)`` pairs, each storage counted once; ``used``: the bytes of the tensors
+    themselves, what the frames left (DESIGN.md section 8), without the spare capacity a
+    growing key set's storage keeps for the next frames."""
     seen: dict[int, int] = {}
 
     def visit(item: Any) -> None:
         if isinstance(item, LayerCache):
             for t in item.tensors():
                 visit(t)
+        elif isinstance(item, torch.Tensor) and used:
+            seen[id(item)] = item.numel() * item.element_size()
         elif isinstance(item, torch.Tensor):
             storage = item.untyped_storage()
             seen[storage._cdata] = storage.nbytes()  # the storage itself (fake tensors have no data pointer)

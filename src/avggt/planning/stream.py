@@ -83,7 +83,7 @@ def stream_cost(model: nn.Module, fake: FakeTensorMode, width: int, height: int,
                 out, trunk, camera = fam.stream_step(model, images, trunk, camera, **options)
                 del out
                 peaks.append(meter.peak)
-                sizes.append((cache_bytes(trunk), cache_bytes(camera)))
+                sizes.append((cache_bytes(trunk, used=True), cache_bytes(camera, used=True)))  # what frames leave; peaks count the rest
     first = steps - STEPS + 1  # frame 1, or the first frame past a window: every later frame is like it
     grow = steps - 1 - first
     return StreamCost(
