@@ -7,6 +7,7 @@ of frames, the stream, the planner, every refusal; and the real class where its 
 
 from __future__ import annotations
 
+import json
 import warnings
 
 import pytest
@@ -414,3 +415,35 @@ def test_avggt_stream_equals_upstreams_session_on_the_real_class():
                 out = session.step(images[0, t])
             ref = FAMILY.outputs({name: value[:, t : t + 1] for name, value in want[mode].items()}, 28, 42)
             assert all(torch.equal(out[name], ref[name][0]) for name in ref), (mode, t)
+
+
+def test_run_streams_the_window_mode_it_is_given(tmp_path):
+    """``avggt run --stream --stream-mode window``: a frame sees frame 0 and the last five, so
+    frames 0..6 equal the causal stream's (they see every earlier frame either way) and frame 7,
+    which no longer sees frame 1, does not; a mode the family lacks, or one without --stream,
+    is refused before any model is built."""
+    import numpy as np
+    from PIL import Image
+    from safetensors.torch import save_file
+
+    from avggt.cli import main
+
+    torch.manual_seed(0)
+    save_file(make_sensitive(build("stream3r")).state_dict(), str(tmp_path / "w.safetensors"))
+    folder = tmp_path / "images"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(8):
+        Image.fromarray((rng.random((42, 70, 3)) * 255).astype("uint8")).save(folder / f"{i}.png")
+    common = ["run", "--model", "stream3r", "--weights", str(tmp_path / "w.safetensors"), "--model-class",
+              "avggt.testing.stream3r:STream3R", "--images", str(folder), "--width", "70", "--quiet", "--stream"]
+    assert main([*common, "--stream-mode", "window", "--out", str(tmp_path / "window.npz")]) == 0
+    assert main([*common, "--out", str(tmp_path / "causal.npz")]) == 0
+    window, causal = np.load(tmp_path / "window.npz"), np.load(tmp_path / "causal.npz")
+    np.testing.assert_array_equal(window["depth"][:7], causal["depth"][:7])
+    assert np.abs(window["depth"][7] - causal["depth"][7]).max() > 1e-6
+    assert json.loads(str(window["settings"]))["stream_mode"] == "window"
+    assert main(["run", "--model", "streamvggt", "--weights", "nowhere.safetensors", "--images", str(folder), "--stream",
+                 "--stream-mode", "window"]) != 0
+    assert main(["run", "--model", "stream3r", "--weights", "nowhere.safetensors", "--images", str(folder),
+                 "--stream-mode", "window"]) != 0

@@ -565,3 +565,52 @@ def test_a_session_step_holds_the_cache_once_and_copies_linear_bytes():
     final = sum(e.key_set.keys.numel() * 8 for e in session._trunk if e.key_set is not None)
     assert len(now) == 15 and storages == 15  # the last step wrote in place: nothing held twice
     assert copied <= final / (GROWTH - 1) + final
+
+
+def test_run_stream_writes_each_frame_to_its_store_and_keeps_them_on_ctrl_c(tmp_path, capsys, monkeypatch):
+    """``run --stream`` writes each frame to its frame store as it comes (``--store``) and the npz
+    from the store; a Ctrl-C at the third frame exits 130 with the first two frames in the
+    store, readable as ``avggt view`` reads it, the earlier npz left as it was; a folder that
+    is not a frame store is refused, untouched."""
+    import numpy as np
+    from PIL import Image
+
+    from avggt.cli import main
+    from avggt.framestore import load_result
+    from avggt.streaming import StreamSession
+
+    folder = tmp_path / "images"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        Image.fromarray((rng.random((42, 70, 3)) * 255).astype("uint8")).save(folder / f"{i}.png")
+    common = ["run", "--stream", "--model", "streamvggt", "--weights", "random", "--images", str(folder), "--width", "70",
+              "--quiet", "--out", str(tmp_path / "r.npz")]
+    assert main([*common, "--store", str(tmp_path / "r.zarr")]) == 0
+    store, npz = load_result(tmp_path / "r.zarr"), np.load(tmp_path / "r.npz")
+    assert len(store) == 4 and store.names == [f"{i}.png" for i in range(4)] == list(npz["names"])
+    for key in ("depth", "points", "conf", "extrinsic", "images"):
+        np.testing.assert_array_equal(store[key], npz[key])
+    before = (tmp_path / "r.npz").read_bytes()
+
+    real, steps = StreamSession.step, []
+
+    def step(self, image):
+        if len(steps) == 2:
+            raise KeyboardInterrupt
+        steps.append(image)
+        return real(self, image)
+
+    monkeypatch.setattr(StreamSession, "step", step)
+    capsys.readouterr()
+    assert main([*common, "--store", str(tmp_path / "stopped.zarr")]) == 130
+    assert f"interrupted: the 2 frames streamed so far are in {tmp_path / 'stopped.zarr'}" in capsys.readouterr().err
+    kept = load_result(tmp_path / "stopped.zarr")
+    assert len(kept) == 2 and kept.names == ["0.png", "1.png"]
+    np.testing.assert_array_equal(kept["depth"], npz["depth"][:2])  # --weights random is seeded: the same model
+    assert (tmp_path / "r.npz").read_bytes() == before
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    (plain / "mine.txt").write_text("keep")
+    assert main([*common, "--store", str(plain)]) != 0
+    assert "is not a frame store" in capsys.readouterr().err and (plain / "mine.txt").read_text() == "keep"

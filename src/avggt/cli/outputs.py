@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from .. import results
+from ..framestore import FrameStore
 from .progress import Feedback
 
 
@@ -36,18 +37,22 @@ def run_settings(args: argparse.Namespace, model: torch.nn.Module) -> dict[str, 
     from ..patch import patch_config
 
     given = {k: getattr(args, k) for k in ("model", "weights", "model_class", "images", "every", "max_frames", "width", "dtype",
-                                            "device", "seed", "stream")}
+                                            "device", "seed", "stream", "stream_mode")}
     return {**given, "avggt": patch_config(model).to_dict()}
 
 
-def write_all(args: argparse.Namespace, model: torch.nn.Module, arrays: dict[str, np.ndarray], outputs: dict[str, Path],
-              names: list[str], feedback: Feedback) -> list[str]:
-    """The npz of ``arrays`` (plus ``names`` and ``settings``), then every other output that
-    can be written; the feedback closed. Returns a line for each output that could not be."""
+def write_all(args: argparse.Namespace, model: torch.nn.Module, arrays: dict[str, np.ndarray] | FrameStore,
+              outputs: dict[str, Path], names: list[str], feedback: Feedback) -> list[str]:
+    """The npz of ``arrays`` (plus ``names`` and ``settings``; a stream's :class:`FrameStore`
+    holds its own), then every other output that can be written; the feedback closed.
+    Returns a line for each output that could not be."""
     feedback.step("writing outputs")
-    arrays["names"] = np.array(names)  # the input files, or a video's frames as <video>_<index>.png
-    arrays["settings"] = np.array(json.dumps(run_settings(args, model)))
-    results.write_npz(outputs["out"], arrays)
+    if isinstance(arrays, FrameStore):  # a stream's: it holds the names and settings, and makes the npz a frame at a time
+        arrays.write_npz(outputs["out"])
+    else:
+        arrays["names"] = np.array(names)  # the input files, or a video's frames as <video>_<index>.png
+        arrays["settings"] = np.array(json.dumps(run_settings(args, model)))
+        results.write_npz(outputs["out"], arrays)
     print(f"wrote {outputs['out']} ({', '.join(sorted(arrays))})")
     failures = []
     for name, write in _writers(arrays, outputs, names).items():

@@ -18,6 +18,7 @@ from . import run_stream
 from .arguments import (DEFAULT_MEMORY, add_command, check_config, check_device, check_distinct, check_output, check_sampling,
                         check_t_early, family_of, input_options, memory_mode, memory_option, model_options, t_early_option)
 from .formatting import peak_memory, table
+from .run_stream import STREAM_MODES
 from .loading import load_model
 from .outputs import exit_code, settings_line, write_all
 from .parallel import frame_parallel, is_lead
@@ -51,6 +52,11 @@ def add_to(sub: Any) -> None:
     p.add_argument("--preview", default=None, metavar="PNG", help="also draw the points and camera path (needs avggt[plot])")
     p.add_argument("--stream", action="store_true",
                    help="a causal model a frame at a time with AVGGT's small cache; frames decoded one by one")
+    p.add_argument("--store", default=None, metavar="DIR",
+                   help="with --stream: the frame store each frame is written to as it comes (Zarr; default: --out's path "
+                        "with .zarr); what a stream stopped midway keeps")
+    p.add_argument("--stream-mode", default=None, choices=STREAM_MODES,
+                   help="with --stream: the family's stream mode (STream3R: causal, the default, or window)")
     p.set_defaults(func=command)
 
 
@@ -68,6 +74,8 @@ def check(args: argparse.Namespace) -> tuple[Family, AVGGTConfig | None, str, di
     memory = memory_mode(args, fam, config)
     if args.stream:
         run_stream.check(args, fam)
+    elif args.stream_mode is not None:
+        raise ValueError(f"--stream-mode {args.stream_mode} is for a stream: add --stream, or leave --stream-mode out")
     check_t_early(args.t_early, fam)
     check_sampling(args)
     if args.compare and args.repeats < 1:
@@ -82,6 +90,10 @@ def check(args: argparse.Namespace) -> tuple[Family, AVGGTConfig | None, str, di
 
         require_pycolmap()
         outputs["colmap"] = check_output("--colmap", args.colmap, folder=True)
+    if args.stream:
+        outputs["store"] = run_stream.check_store(args.store or outputs["out"].with_suffix(".zarr"))
+    elif args.store is not None:
+        raise ValueError(f"--store {args.store} is for a stream: add --stream, or leave --store out")
     check_distinct(outputs)
     if args.preview:
         try:

@@ -21,7 +21,8 @@ EXAMPLE = "avggt view result.npz\n  avggt view --weights random --model vggt\n  
 def add_to(sub: Any) -> None:
     p = add_command(sub, "view", "an interactive web viewer of a 'run' result (needs avggt[view]), or --glb: the result as a .glb",
                     EXAMPLE)
-    p.add_argument("result", nargs="?", default=None, help="the .npz that 'avggt run' wrote (or --weights random)")
+    p.add_argument("result", nargs="?", default=None,
+                   help="the .npz that 'avggt run' wrote, or a --stream run's frame store (or --weights random)")
     p.add_argument("--weights", choices=[RANDOM], default=None, help="show a random-weight model's result on random images instead")
     p.add_argument("--model", default=DEFAULT_FAMILY, choices=FAMILY_NAMES, help="with --weights random: the family")
     seed_option(p)
@@ -34,7 +35,7 @@ def add_to(sub: Any) -> None:
 
 
 def command(args: argparse.Namespace) -> int:
-    from ..results import load_result
+    from ..framestore import load_result  # a result .npz, or a stream's frame store (a folder)
     from ..viewer import random_result, serve
 
     if (args.result is None) == (args.weights is None):
