@@ -351,25 +351,33 @@ def test_real_stream3r_computes_each_modes_rule_in_both_paths():
     assert rel(got["window"], want["window"]) > 1e-4
 
 
-def test_run_on_the_command_line_streams_as_it_runs_whole(tmp_path):
-    """``avggt run --model stream3r`` (the registry's record, no code of its own in the command
-    line): the whole sequence in upstream's default "causal" mode, and ``--stream`` a frame a
-    step, give the same depth and points."""
+def _cli_run(tmp_path, frames: int, size: tuple[int, int]) -> list[str]:
+    """``avggt run``'s arguments for a sensitive STream3R stand-in's checkpoint on ``frames``
+    random images of ``size`` (height, width), written under ``tmp_path``."""
     import numpy as np
     from PIL import Image
     from safetensors.torch import save_file
-
-    from avggt.cli import main
 
     torch.manual_seed(0)
     save_file(make_sensitive(build("stream3r")).state_dict(), str(tmp_path / "w.safetensors"))
     folder = tmp_path / "images"
     folder.mkdir()
     rng = np.random.default_rng(0)
-    for i in range(3):
-        Image.fromarray((rng.random((60, 100, 3)) * 255).astype("uint8")).save(folder / f"{i}.png")
-    common = ["run", "--model", "stream3r", "--weights", str(tmp_path / "w.safetensors"), "--model-class",
-              "avggt.testing.stream3r:STream3R", "--images", str(folder), "--width", "70", "--quiet"]
+    for i in range(frames):
+        Image.fromarray((rng.random((*size, 3)) * 255).astype("uint8")).save(folder / f"{i}.png")
+    return ["run", "--model", "stream3r", "--weights", str(tmp_path / "w.safetensors"), "--model-class",
+            "avggt.testing.stream3r:STream3R", "--images", str(folder), "--width", "70", "--quiet"]
+
+
+def test_run_on_the_command_line_streams_as_it_runs_whole(tmp_path):
+    """``avggt run --model stream3r`` (the registry's record, no code of its own in the command
+    line): the whole sequence in upstream's default "causal" mode, and ``--stream`` a frame a
+    step, give the same depth and points."""
+    import numpy as np
+
+    from avggt.cli import main
+
+    common = _cli_run(tmp_path, 3, (60, 100))
     assert main([*common, "--out", str(tmp_path / "w.npz")]) == 0
     assert main([*common, "--stream", "--out", str(tmp_path / "s.npz")]) == 0
     whole, streamed = np.load(tmp_path / "w.npz"), np.load(tmp_path / "s.npz")
@@ -423,20 +431,11 @@ def test_run_streams_the_window_mode_it_is_given(tmp_path):
     which no longer sees frame 1, does not; a mode the family lacks, or one without --stream,
     is refused before any model is built."""
     import numpy as np
-    from PIL import Image
-    from safetensors.torch import save_file
 
     from avggt.cli import main
 
-    torch.manual_seed(0)
-    save_file(make_sensitive(build("stream3r")).state_dict(), str(tmp_path / "w.safetensors"))
+    common = [*_cli_run(tmp_path, 8, (42, 70)), "--stream"]
     folder = tmp_path / "images"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    for i in range(8):
-        Image.fromarray((rng.random((42, 70, 3)) * 255).astype("uint8")).save(folder / f"{i}.png")
-    common = ["run", "--model", "stream3r", "--weights", str(tmp_path / "w.safetensors"), "--model-class",
-              "avggt.testing.stream3r:STream3R", "--images", str(folder), "--width", "70", "--quiet", "--stream"]
     assert main([*common, "--stream-mode", "window", "--out", str(tmp_path / "window.npz")]) == 0
     assert main([*common, "--out", str(tmp_path / "causal.npz")]) == 0
     window, causal = np.load(tmp_path / "window.npz"), np.load(tmp_path / "causal.npz")
