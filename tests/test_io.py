@@ -257,3 +257,66 @@ def test_random_weights_build_the_stand_in_only_where_upstream_is_not_installed_
     assert why.startswith("cannot import depth_anything_3.model.da3: depth_anything_3 is not installed (pip install")
     model, what = build_model("da3", "random")
     assert type(model).__module__.startswith("avggt.testing") and what.endswith(why)
+
+
+def corrupt_frame(video, index):
+    """Overwrite the coded picture of frame ``index`` of ``video`` with bytes no decoder takes."""
+    import av
+
+    with av.open(str(video)) as container:
+        pos, size = [(p.pos, p.size) for p in container.demux(video=0) if p.size][index]
+    data = bytearray(video.read_bytes())
+    data[pos:pos + size] = bytes(min(size, 4)) + b"\xff" * max(size - 4, 0)
+    video.write_bytes(bytes(data))
+    return video
+
+
+def test_a_video_frame_that_does_not_decode_is_named_or_skipped(tmp_path):
+    """Frame 3 of 7 garbled: read whole, the video is refused naming the frame; a stream stops
+    at it (frames 0 to 2 given first), or with ``skip`` is told its name and goes on with frame
+    4, every later frame keeping its name; a sampling that does not choose it never sees it."""
+    from avggt.images import BadFrame, iter_inputs
+
+    video = corrupt_frame(write_video(tmp_path / "clip.mp4", frames=7), 3)
+    with pytest.raises(ValueError, match="cannot decode frame 3 of video .*clip.mp4"):
+        read_video(video)
+    given = []
+    with pytest.raises(BadFrame, match="frame clip_000003.png: cannot decode it") as stop:
+        for image, name in iter_inputs(video, width=70):
+            given.append((name, round(image.mean().item() * 255 / 30)))
+    assert stop.value.name == "clip_000003.png" and given == [(f"clip_{i:06d}.png", i) for i in range(3)]
+    skipped = []
+    frames = iter_inputs(video, width=70, skip=lambda name, why: skipped.append((name, why)))
+    given = [(name, round(image.mean().item() * 255 / 30)) for image, name in frames]
+    assert given == [(f"clip_{i:06d}.png", i) for i in (0, 1, 2, 4, 5, 6)]
+    assert [name for name, _ in skipped] == ["clip_000003.png"] and "Invalid data" in skipped[0][1]
+    assert [name for _, name in iter_inputs(video, width=70, every=2)] == [f"clip_{i:06d}.png" for i in (0, 2, 4, 6)]
+    chosen = iter_inputs(video, width=70, every=3)
+    assert next(chosen)[1] == "clip_000000.png"
+    with pytest.raises(BadFrame, match="frame clip_000003.png"):
+        next(chosen)
+
+
+def test_an_image_that_cannot_be_used_midway_is_named_or_skipped(folder):
+    """A truncated image (its header whole, so no check up front sees it) stops a stream there,
+    named, after the images before it, or is skipped; an image of another size is refused
+    before the first frame, or with ``skip`` skipped, named with both sizes."""
+    from avggt.images import BadFrame, iter_inputs
+
+    data = (folder / "2.png").read_bytes()
+    (folder / "2.png").write_bytes(data[: len(data) // 2])
+    given = []
+    with pytest.raises(BadFrame, match=r"frame 2.png: cannot read image .*2.png") as stop:
+        for _, name in iter_inputs(folder, width=70):
+            given.append(name)
+    assert given == ["0.png", "1.png"] and stop.value.name == "2.png"
+    skipped = []
+    assert [n for _, n in iter_inputs(folder, width=70, skip=lambda *bad: skipped.append(bad))] == ["0.png", "1.png", "3.png", "4.png"]
+    assert [name for name, _ in skipped] == ["2.png"]
+    (folder / "2.png").write_bytes(data)
+    Image.new("RGB", (80, 60)).save(folder / "3.png")
+    with pytest.raises(ValueError, match="images must all have one size"):
+        next(iter_inputs(folder, width=70))
+    skipped.clear()
+    assert [n for _, n in iter_inputs(folder, width=70, skip=lambda *bad: skipped.append(bad))] == ["0.png", "1.png", "2.png", "4.png"]
+    assert skipped == [("3.png", "it is 80x60, the stream's frames are 100x60")]

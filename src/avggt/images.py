@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import glob
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -50,10 +50,15 @@ def is_video(files: list[Path]) -> bool:
     return len(files) == 1 and files[0].suffix.lower() in VIDEO_SUFFIXES
 
 
-def iter_video(path: str | Path, every: int = 1, max_frames: int | None = None) -> Iterator[Any]:
-    """Every ``every``-th frame of a video (at most ``max_frames``) as an RGB PIL image, decoded
-    one at a time with PyAV (the ``video`` extra: FFmpeg's decoders in a wheel, no system
-    FFmpeg needed), so a long video is never in memory whole."""
+def iter_video(path: str | Path, every: int = 1, max_frames: int | None = None,
+               bad: Callable[[int, str], None] | None = None) -> Iterator[tuple[int, Any]]:
+    """Every ``every``-th frame of a video (at most ``max_frames``) as ``(index in the video, RGB
+    PIL image)``, decoded one at a time with PyAV (the ``video`` extra: FFmpeg's decoders in a
+    wheel, no system FFmpeg needed), so a long video is never in memory whole.
+
+    A chosen frame the decoder refuses raises, naming it; with ``bad`` it is reported to
+    ``bad(index, why)`` instead and decoding goes on with the next frame. It keeps its place
+    in the count, so every later frame keeps its index."""
     sample_frames(1, every, max_frames)  # checks every and max_frames
     try:
         import av
@@ -63,44 +68,98 @@ def iter_video(path: str | Path, every: int = 1, max_frames: int | None = None) 
         container = av.open(str(path))
     except (av.error.FFmpegError, ValueError) as err:
         raise ValueError(f"cannot read video {path}: {err}") from None
-    given = 0
+    index = chosen = 0
     with container:
         if not container.streams.video:
             kinds = ", ".join(sorted({stream.type for stream in container.streams})) or "none"
             raise ValueError(f"video {path} has no video stream (its streams: {kinds}); give a video file with pictures")
-        try:
-            for i, frame in enumerate(container.decode(video=0)):
-                if i % every == 0:
-                    given += 1
-                    yield frame.to_image()
-                    if max_frames is not None and given >= max_frames:
-                        break
-        except (av.error.FFmpegError, ValueError, IndexError) as err:
-            raise ValueError(f"cannot read video {path}: {err}") from None
-    if not given:
+        for packet in _packets(container, path):
+            try:
+                frames = [frame.to_image() for frame in packet.decode()]
+            except (av.error.FFmpegError, ValueError, IndexError) as err:
+                frames = [err] if packet.size else []  # a frame that did not decode keeps its place
+            for frame in frames:
+                if index % every == 0:
+                    chosen += 1
+                    if not isinstance(frame, Exception):
+                        yield index, frame
+                    elif bad is None:
+                        raise ValueError(f"cannot decode frame {index} of video {path}: {frame}") from None
+                    else:
+                        bad(index, f"cannot decode it: {frame}")
+                    if max_frames is not None and chosen >= max_frames:
+                        return
+                index += 1
+    if not index:
         raise ValueError(f"video {path} has no frames")
+
+
+def _packets(container: Any, path: str | Path) -> Iterator[Any]:
+    """The video stream's packets; a container that cannot be read on ends the video there, with an error."""
+    import av
+
+    try:
+        yield from container.demux(video=0)
+    except (av.error.FFmpegError, ValueError, IndexError) as err:
+        raise ValueError(f"cannot read video {path} past this point: {err}") from None
 
 
 def read_video(path: str | Path, every: int = 1, max_frames: int | None = None) -> list[Any]:
     """:func:`iter_video`'s frames, all of them in a list."""
-    return list(iter_video(path, every, max_frames))
+    return [image for _, image in iter_video(path, every, max_frames)]
 
 
 def iter_inputs(
-    spec: str | Path | list[str | Path], width: int = 518, patch: int = 14, every: int = 1, max_frames: int | None = None
+    spec: str | Path | list[str | Path], width: int = 518, patch: int = 14, every: int = 1, max_frames: int | None = None,
+    skip: Callable[[str, str], None] | None = None,
 ) -> Iterator[tuple[torch.Tensor, str]]:
     """:func:`load_inputs` one frame at a time: ``([3, H, W] in [0, 1], name)``, each frame
-    decoded (or read) and resized as it is asked for."""
+    decoded (or read) and resized as it is asked for.
+
+    A frame that cannot be read, or whose size is not the first frame's, raises
+    :class:`BadFrame` naming it (images of several sizes are refused before the first frame
+    is given); with ``skip`` it is reported to ``skip(name, why)`` instead and the next
+    frame follows."""
+    def reject(name: str, why: str) -> None:
+        if skip is None:
+            raise BadFrame(name, why)
+        skip(name, why)
+
     files = find_images(spec)
     if is_video(files):
-        for i, image in enumerate(iter_video(files[0], every, max_frames)):
-            name = f"{files[0].stem}_{i * every:06d}.png"
-            yield images_to_tensor([image], [name], width, patch)[0], name
-        return
-    chosen = [files[i] for i in sample_frames(len(files), every, max_frames)]
-    check_one_size(chosen)  # before the first frame is given, not at the first odd one
-    for f in chosen:
-        yield load_images([f], width, patch)[0], f.name
+        video = files[0]
+        pictures: Iterator[tuple[str, Any]] = (
+            (_video_frame_name(video, i), image)
+            for i, image in iter_video(video, every, max_frames, lambda i, why: reject(_video_frame_name(video, i), why)))
+    else:
+        chosen = [files[i] for i in sample_frames(len(files), every, max_frames)]
+        if skip is None:
+            check_one_size(chosen)  # before the first frame is given, not at the first odd one
+        pictures = ((f.name, f) for f in chosen)
+    size = None
+    for name, picture in pictures:
+        try:
+            image = open_image(picture) if isinstance(picture, Path) else picture
+        except ValueError as err:
+            reject(name, str(err))
+            continue
+        if size is not None and image.size != size:
+            reject(name, f"it is {image.size[0]}x{image.size[1]}, the stream's frames are {size[0]}x{size[1]}")
+            continue
+        size = image.size
+        yield images_to_tensor([image], [name], width, patch)[0], name
+
+
+class BadFrame(ValueError):
+    """A frame of a stream that cannot be used; ``name`` is its input's."""
+
+    def __init__(self, name: str, why: str) -> None:
+        super().__init__(f"frame {name}: {why}")
+        self.name = name
+
+
+def _video_frame_name(video: Path, index: int) -> str:
+    return f"{video.stem}_{index:06d}.png"
 
 
 def load_inputs(
@@ -112,9 +171,9 @@ def load_inputs(
     (a video's: those decoded)."""
     files = find_images(spec)
     if is_video(files):
-        opened = read_video(files[0], every, max_frames)
-        names = [f"{files[0].stem}_{i * every:06d}.png" for i in range(len(opened))]
-        return images_to_tensor(opened, names, width, patch), names, len(opened)
+        indexed = list(iter_video(files[0], every, max_frames))
+        names = [_video_frame_name(files[0], i) for i, _ in indexed]
+        return images_to_tensor([image for _, image in indexed], names, width, patch), names, len(indexed)
     chosen = [files[i] for i in sample_frames(len(files), every, max_frames)]
     return load_images(chosen, width, patch), [f.name for f in chosen], len(files)
 
@@ -123,18 +182,20 @@ def load_images(files: list[Path], width: int = 518, patch: int = 14) -> torch.T
     """``[S, 3, H, W]`` in [0, 1]: each image resized to ``width`` with the height scaled
     to keep its aspect and rounded to a multiple of ``patch``, then centre-cropped to at most
     ``width`` rows (the upstream demos' "crop" preprocessing). All inputs must share one size."""
+    check_width(width, patch)
+    return images_to_tensor([open_image(f) for f in files], [Path(f).name for f in files], width, patch)
+
+
+def open_image(path: str | Path) -> Any:
+    """The image file ``path`` read whole, as an RGB PIL image; a ValueError naming it if it cannot be."""
     try:
         from PIL import Image
     except ImportError:
         raise ImportError("reading images needs Pillow: pip install pillow") from None
-    check_width(width, patch)
-    opened = []
-    for f in files:
-        try:
-            opened.append(Image.open(f).convert("RGB"))
-        except Exception as err:  # noqa: BLE001 - PIL raises many kinds
-            raise ValueError(f"cannot read image {f}: {err}") from None
-    return images_to_tensor(opened, [Path(f).name for f in files], width, patch)
+    try:
+        return Image.open(path).convert("RGB")
+    except Exception as err:  # noqa: BLE001 - PIL raises many kinds
+        raise ValueError(f"cannot read image {path}: {err}") from None
 
 
 def check_one_size(files: list[Path]) -> None:
