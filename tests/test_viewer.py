@@ -205,3 +205,41 @@ def test_a_live_scene_grows_in_an_open_page(tmp_path):
     finally:
         live.stop()
     assert live.frames == 3 and live.points == 3 * 1200
+
+
+@pytest.mark.slow
+def test_run_stream_view_shows_the_stream_in_a_browser(tmp_path):
+    """``avggt run --stream --view`` as a person runs it: the server announced before the first
+    frame, every frame's points in the page with the panel's count, the viewer kept after the
+    stream until Ctrl-C, which ends the command cleanly with the store complete."""
+    from avggt.framestore import load_result
+
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for i in range(4):
+        Image.new("RGB", (98, 70), RED).save(folder / f"{i}.png")
+    port = free_port()
+    command = [sys.executable, "-m", "avggt", "run", "--stream", "--view", "--port", str(port), "--model", "streamvggt",
+               "--weights", "random", "--images", str(folder), "--width", "98", "--out", str(tmp_path / "r.npz")]
+    run = subprocess.Popen(command, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=dict(os.environ))
+    try:
+        said = []
+        deadline = time.monotonic() + 120
+        while not any("the viewer shows the 4 frames until Ctrl-C" in line for line in said):
+            assert time.monotonic() < deadline and run.poll() is None, "".join(said)
+            said.append(run.stderr.readline())
+        announced = next(i for i, line in enumerate(said) if f"http://127.0.0.1:{port} (bound to 127.0.0.1" in line)
+        assert announced < next(i for i, line in enumerate(said) if line.startswith("frame 1 (0.png)")), said
+        with browser_page(f"http://127.0.0.1:{port}/", tmp_path / "stream.png", tmp_path / "profile", deadline=150) as page:
+            pixels, text = page.until(lambda shot, text: "4 frames" in text and point_pixels(shot) > ENOUGH)
+        assert "4 frames" in text and "(the last: 3.png)" in text, text
+        assert point_pixels(pixels) > ENOUGH, f"only {point_pixels(pixels)} point-coloured pixels in {tmp_path / 'stream.png'}"
+    finally:
+        run.send_signal(signal.SIGINT)
+        try:
+            code = run.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            run.kill()
+            raise
+    assert code == 0
+    assert load_result(tmp_path / "r.zarr").names == [f"{i}.png" for i in range(4)] and (tmp_path / "r.npz").exists()

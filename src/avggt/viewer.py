@@ -35,6 +35,11 @@ def random_result(family: str, seed: int = 0) -> tuple[dict[str, np.ndarray], st
     return arrays, what
 
 
+def require_viser() -> None:
+    """Raise, saying how to install it, unless viser (the ``view`` extra) can be imported."""
+    _viser()
+
+
 def _viser():
     try:
         import viser

@@ -64,6 +64,12 @@ def seed_option(p: argparse.ArgumentParser) -> None:
                    help="seed of torch's generator before the model is built: --weights random gives the same model every run")
 
 
+def serve_options(p: argparse.ArgumentParser, what: str = "") -> None:
+    """``--host`` and ``--port`` of a served viewer."""
+    p.add_argument("--host", default="127.0.0.1", help=f"{what}address to bind (127.0.0.1: this machine only; 0.0.0.0: the network)")
+    p.add_argument("--port", type=int, default=8080, help=f"{what}port")
+
+
 def input_options(p: argparse.ArgumentParser, what: str, max_frames: int | None = None) -> None:
     p.add_argument("--images", required=True, nargs="+", help=what)
     p.add_argument("--every", type=int, default=1, help="take every N-th frame or image")

@@ -51,8 +51,11 @@ class Feedback:
 
     def say(self, line: str) -> None:
         """A status line, above the bar (not into it); none with ``--quiet``."""
-        if self.quiet:
-            return
+        if not self.quiet:
+            self.warn(line)
+
+    def warn(self, line: str) -> None:
+        """A line that must be seen: as :meth:`say` writes it, and with ``--quiet`` too."""
         if self.bar.disable:
             print(line, file=self.stream, flush=True)
         else:

@@ -16,9 +16,10 @@ from ..config import AVGGTConfig, available_configs, sigma_to_strides
 from ..weights import RANDOM
 from . import run_stream
 from .arguments import (DEFAULT_MEMORY, add_command, check_config, check_device, check_distinct, check_output, check_sampling,
-                        check_t_early, family_of, input_options, memory_mode, memory_option, model_options, t_early_option)
+                        check_t_early, family_of, input_options, memory_mode, memory_option, model_options, serve_options,
+                        t_early_option)
 from .formatting import peak_memory, table
-from .run_stream import STREAM_MODES
+from .run_stream import BAD_FRAMES, STREAM_MODES
 from .loading import load_model
 from .outputs import exit_code, settings_line, write_all
 from .parallel import frame_parallel, is_lead
@@ -57,6 +58,14 @@ def add_to(sub: Any) -> None:
                         "with .zarr); what a stream stopped midway keeps")
     p.add_argument("--stream-mode", default=None, choices=STREAM_MODES,
                    help="with --stream: the family's stream mode (STream3R: causal, the default, or window)")
+    p.add_argument("--bad-frames", default=None, choices=BAD_FRAMES,
+                   help="with --stream: a frame that cannot be read or is of another size midway: stop there (the frames "
+                        "before it kept, the outputs written from them, exit 1) or skip it with a warning naming it "
+                        "(default: stop)")
+    p.add_argument("--view", action="store_true",
+                   help="with --stream: serve the scene growing a frame at a time to a browser while the stream runs, "
+                        "and after it until Ctrl-C (needs avggt[view])")
+    serve_options(p, "with --view: ")
     p.set_defaults(func=command)
 
 
@@ -74,8 +83,8 @@ def check(args: argparse.Namespace) -> tuple[Family, AVGGTConfig | None, str, di
     memory = memory_mode(args, fam, config)
     if args.stream:
         run_stream.check(args, fam)
-    elif args.stream_mode is not None:
-        raise ValueError(f"--stream-mode {args.stream_mode} is for a stream: add --stream, or leave --stream-mode out")
+    else:
+        run_stream.refuse_stream_flags(args)
     check_t_early(args.t_early, fam)
     check_sampling(args)
     if args.compare and args.repeats < 1:
@@ -92,8 +101,6 @@ def check(args: argparse.Namespace) -> tuple[Family, AVGGTConfig | None, str, di
         outputs["colmap"] = check_output("--colmap", args.colmap, folder=True)
     if args.stream:
         outputs["store"] = run_stream.check_store(args.store or outputs["out"].with_suffix(".zarr"))
-    elif args.store is not None:
-        raise ValueError(f"--store {args.store} is for a stream: add --stream, or leave --store out")
     check_distinct(outputs)
     if args.preview:
         try:

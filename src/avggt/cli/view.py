@@ -12,7 +12,7 @@ from typing import Any
 from ..adapters.registry import DEFAULT_FAMILY
 from ..viewer import MAX_POINTS
 from ..weights import RANDOM
-from .arguments import FAMILY_NAMES, add_command, check_output, seed_option
+from .arguments import FAMILY_NAMES, add_command, check_output, seed_option, serve_options
 from .outputs import write_glb_file
 
 EXAMPLE = "avggt view result.npz\n  avggt view --weights random --model vggt\n  avggt view result.npz --glb scene.glb"
@@ -28,8 +28,7 @@ def add_to(sub: Any) -> None:
     seed_option(p)
     p.add_argument("--glb", default=None, metavar="GLB",
                    help="write the scene (confident points, camera frusta) to this glTF binary instead of serving it (needs avggt[glb])")
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1: this machine only)")
-    p.add_argument("--port", type=int, default=8080, help="port")
+    serve_options(p)
     p.add_argument("--max-points", type=int, default=MAX_POINTS, help="draw at most this many points")
     p.set_defaults(func=command)
 
