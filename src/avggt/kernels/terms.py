@@ -137,7 +137,7 @@ class KeyStream:
 
     def __init__(self, num_kept: int, dropped: torch.Tensor, *, sums: bool, own: bool) -> None:
         self.num_kept, self.dropped, self.sums, self.own = num_kept, dropped, sums, own
-        self.keys: KeySet | None = None
+        self._gathered: KeySet | None = None  # filled by add(); whole once every token is in
         self.own_dots: torch.Tensor | None = None
         self.filled = self.covered = 0  # kept keys gathered, tokens taken in
 
@@ -151,33 +151,33 @@ class KeyStream:
                 f"and {self.filled} of {self.num_kept} kept keys, and was given tokens {start}:{stop} "
                 f"({k.shape[2]} keys) with {kept.numel()} kept"
             )
-        if self.keys is None:
+        if self._gathered is None:
             B, H, _, D = k.shape
             acc = accumulation_dtype(k.dtype)
             kept_shape = (B, H, self.num_kept, D)
-            self.keys = KeySet(k.new_empty(kept_shape), v.new_empty(kept_shape), self.dropped.numel() - self.num_kept)
+            self._gathered = KeySet(k.new_empty(kept_shape), v.new_empty(kept_shape), self.dropped.numel() - self.num_kept)
             if self.sums:
-                self.keys.k_sum, self.keys.v_sum = (k.new_zeros((B, H, D), dtype=acc) for _ in range(2))
+                self._gathered.k_sum, self._gathered.v_sum = (k.new_zeros((B, H, D), dtype=acc) for _ in range(2))
             if self.own:
                 self.own_dots = k.new_empty((B, H, self.dropped.numel()), dtype=acc)
         here = slice(self.filled, self.filled + kept.numel())
-        self.keys.keys[:, :, here], self.keys.values[:, :, here] = k.index_select(2, kept), v.index_select(2, kept)
+        self._gathered.keys[:, :, here], self._gathered.values[:, :, here] = k.index_select(2, kept), v.index_select(2, kept)
         self.filled, self.covered = here.stop, stop
         with no_autocast(k.device):
-            if self.sums and self.keys.num_dropped:
-                self.keys.k_sum += dropped_sum(self.dropped[rows], k)
-                self.keys.v_sum += dropped_sum(self.dropped[rows], v)
+            if self.sums and self._gathered.num_dropped:
+                self._gathered.k_sum += dropped_sum(self.dropped[rows], k)
+                self._gathered.v_sum += dropped_sum(self.dropped[rows], v)
             if self.own:
                 self.own_dots[:, :, rows] = own_key_dots(q, k)
 
     def key_set(self) -> KeySet:
         """The key set, once every token has been taken in."""
-        if self.keys is None or self.covered != self.dropped.numel() or self.filled != self.num_kept:
+        if self._gathered is None or self.covered != self.dropped.numel() or self.filled != self.num_kept:
             raise ValueError(
                 f"k is a KeyStream that has taken in {self.covered} of its {self.dropped.numel()} tokens "
                 f"and {self.filled} of its {self.num_kept} kept keys"
             )
-        return self.keys
+        return self._gathered
 
 
 def rowwise_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
