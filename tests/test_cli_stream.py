@@ -80,3 +80,36 @@ def test_the_flags_of_a_stream_are_refused_by_name_without_stream(tmp_path, caps
                  "--out", str(tmp_path / "r.npz"), *flags]) == 2
     assert f"{shown} is for a stream: add --stream" in capsys.readouterr().err
     assert not (tmp_path / "r.npz").exists()
+
+
+def test_a_streams_colmap_ply_glb_and_preview_are_read_from_its_store(tmp_path, capsys):
+    """``run --stream --colmap`` (refused before the store read a frame at a time) and the other
+    outputs beside it: the COLMAP model the npz would give, its images named as the inputs."""
+    pycolmap = pytest.importorskip("pycolmap")
+    import torch
+    from safetensors.torch import save_file
+
+    from avggt.colmap import write_colmap
+    from avggt.testing import build
+
+    torch.manual_seed(0)
+    model = build("streamvggt")
+    with torch.no_grad():  # random weights give negative focals, which no COLMAP camera holds
+        model.camera_head.pose_branch.weight[7:9] = 0
+        model.camera_head.pose_branch.bias[7:9] = 0.25
+    save_file(model.state_dict(), str(tmp_path / "w.safetensors"))
+    folder = images(tmp_path / "images", 3)
+    outs = {"colmap": tmp_path / "colmap", "ply": tmp_path / "p.ply", "glb": tmp_path / "s.glb", "preview": tmp_path / "p.png"}
+    assert main(["run", "--stream", "--model", "streamvggt", "--weights", str(tmp_path / "w.safetensors"), "--model-class",
+                 "avggt.testing.streamvggt:StreamVGGT", "--images", str(folder), "--width", "70", "--quiet",
+                 "--out", str(tmp_path / "r.npz"), *[f for k, v in outs.items() for f in (f"--{k}", str(v))]]) == 0
+    said = capsys.readouterr().out
+    assert all(f" {path}" in said for path in outs.values()), said
+    npz = dict(np.load(tmp_path / "r.npz"))
+    write_colmap(npz, tmp_path / "from_npz", image_names=list(npz["names"]))
+    for part in ("cameras.bin", "images.bin", "points3D.bin"):
+        assert (outs["colmap"] / "sparse" / "0" / part).read_bytes() == (tmp_path / "from_npz" / "sparse" / "0" / part).read_bytes()
+    read = pycolmap.Reconstruction()
+    read.read(str(outs["colmap"] / "sparse" / "0"))
+    assert sorted(i.name for i in read.images.values()) == ["0.png", "1.png", "2.png"] and read.num_points3D() > 0
+    assert sorted(p.name for p in (outs["colmap"] / "images").iterdir()) == ["0.png", "1.png", "2.png"]

@@ -91,10 +91,23 @@ def test_views_read_a_store_as_they_read_an_npz(tmp_path):
     assert results.write_confident_ply(tmp_path / "a.ply", lazy) == results.write_confident_ply(tmp_path / "b.ply", loaded)
     assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
     assert np.array_equal(results.confident(lazy), results.confident(loaded))
+    lazy._arrays = {k: Unread(a) for k, a in lazy._arrays.items()}  # what 'in', shape and the checks read of a store: no array
+    assert "points" in lazy and "names" in lazy and "nothing" not in lazy and lazy.shape("points") == loaded["points"].shape
+    results.check_result(lazy, "s.zarr")
     store = FrameStore.create(tmp_path / "partial.zarr")
     store.append({k: v for k, v in frames[0].items() if k != "camera_to_world"}, "0.png")
     with pytest.raises(ValueError, match="lacks camera_to_world"):
         load_result(tmp_path / "partial.zarr")
+
+
+class Unread:
+    """An array's shape, which fails when its values are read."""
+
+    def __init__(self, array):
+        self.shape, self.dtype = array.shape, array.dtype
+
+    def __getitem__(self, index):
+        raise AssertionError("an array was read")
 
 
 WRITER = textwrap.dedent("""

@@ -27,8 +27,12 @@ def scene(rng, frames=4, height=7, width=9, ties=False):
             "names": np.array([f"frame {i}.png" for i in range(frames)]), "settings": np.array('{"model": "x"}')}
 
 
+PER_PIXEL = ("points", "conf", "images", "depth", "local_points")  # what a long stream cannot hold whole
+
+
 class Frames(dict):
-    """A result that hands out one frame at a time and fails if anything reads it whole."""
+    """A result that hands out one frame at a time (as a frame store does) and fails if anything
+    reads a per-pixel array whole; the cameras and names, a few numbers a frame, read whole."""
 
     def __init__(self, arrays):
         super().__init__(arrays)
@@ -39,8 +43,13 @@ class Frames(dict):
             self.reads += 1
             yield {k: dict.__getitem__(self, k)[i].copy() for k in keys}
 
+    def shape(self, key):
+        return dict.__getitem__(self, key).shape
+
     def __getitem__(self, key):
-        raise AssertionError(f"{key} read whole")
+        if key in PER_PIXEL:
+            raise AssertionError(f"{key} read whole")
+        return dict.__getitem__(self, key)
 
 
 @pytest.mark.parametrize("quantile", [0.0, 0.3, 0.5, 0.77, 1.0])
@@ -54,8 +63,58 @@ def test_confident_ply_frame_by_frame_equals_the_whole_arrays(tmp_path, quantile
     lazy = Frames(arrays)
     said = results.write_confident_ply(tmp_path / "frames.ply", lazy, quantile)
     assert (tmp_path / "frames.ply").read_bytes() == (tmp_path / "whole.ply").read_bytes()
-    assert said == results.kept_points(arrays, keep) if quantile == 0.5 else f"{int(keep.sum()):,} of" in said
+    finite = np.isfinite(arrays["points"]).all(-1) & np.isfinite(arrays["conf"])
+    constant = bool(np.ptp(arrays["conf"][finite]) == 0)
+    assert said == results.kept_words(int(keep.sum()), int(finite.sum()), constant)
     assert lazy.reads == 4 * 5  # a frame at a time: the count pass, two radix passes, the writing pass
+
+
+@pytest.mark.parametrize("quantile, max_points", [(0.5, None), (0.5, 17), (0.9, 5), (None, None), (None, 40), (0.5, 10_000)])
+def test_sampled_points_read_a_frame_at_a_time_are_the_whole_arrays_choice(quantile, max_points):
+    """The points :func:`sample_points` reads a frame at a time are those of the whole arrays:
+    the confident (or, with no quantile, the finite) pixels in frame order, and the seeded
+    subset is ``default_rng(seed).choice`` of their ``np.nonzero`` indices, sorted."""
+    rng = np.random.default_rng(3)
+    arrays = scene(rng, frames=5, height=7, width=9)
+    arrays["points"][2] = np.nan  # a frame with no finite point
+    finite = np.isfinite(arrays["points"]).all(-1) & np.isfinite(arrays["conf"])
+    keep = finite if quantile is None else finite & (arrays["conf"] >= np.quantile(arrays["conf"][finite], quantile))
+    where = np.nonzero(keep)
+    if max_points is not None and len(where[0]) > max_points:
+        pick = np.sort(np.random.default_rng(11).choice(len(where[0]), max_points, replace=False))
+        where = tuple(axis[pick] for axis in where)
+    sample = results.sample_points(Frames(arrays), quantile, max_points, seed=11)
+    for got, want in zip((sample.frame, sample.row, sample.col), where):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(sample.points, arrays["points"][where])
+    np.testing.assert_array_equal(sample.conf, arrays["conf"][where])
+    np.testing.assert_array_equal(sample.rgb, arrays["images"].transpose(0, 2, 3, 1)[where])
+    assert sample.kept == int(keep.sum()) and sample.finite == int(finite.sum())
+    with pytest.raises(ValueError, match="max_points must be positive"):
+        results.sample_points(arrays, quantile, 0)
+
+
+def test_the_views_of_a_result_read_it_a_frame_at_a_time(tmp_path):
+    """COLMAP, the glb and the preview written from a result that only gives one frame at a
+    time (as a long stream's store is read) are the files the whole arrays give, byte for byte."""
+    pytest.importorskip("pycolmap")
+    from avggt.colmap import write_colmap
+    from avggt.glb import write_glb
+    from avggt.preview import save_preview
+
+    arrays = scene(np.random.default_rng(5), frames=4, height=14, width=21)
+    arrays["intrinsic"] = np.tile(np.array([[20, 0, 10], [0, 20, 7], [0, 0, 1]], np.float32), (4, 1, 1))
+    names = [f"{i}.png" for i in range(4)]
+    finite = np.isfinite(arrays["points"]).all(-1) & np.isfinite(arrays["conf"])
+    kept = int((arrays["conf"][finite] >= np.median(arrays["conf"][finite])).sum())
+    for source, lazy in (("whole", arrays), ("frames", Frames(arrays))):
+        (tmp_path / source).mkdir()
+        write_colmap(lazy, tmp_path / source / "colmap", image_names=names, max_points=50)
+        assert write_glb(tmp_path / source / "scene.glb", lazy)["kept"].startswith(f"{kept:,} of {int(finite.sum()):,} points")
+        save_preview(lazy, tmp_path / source / "preview.png", max_points=60)
+    for path in sorted((tmp_path / "whole").rglob("*")):
+        if path.is_file():
+            assert path.read_bytes() == (tmp_path / "frames" / path.relative_to(tmp_path / "whole")).read_bytes(), path
 
 
 def test_threshold_is_numpys_quantile_on_random_data():

@@ -42,7 +42,7 @@ def write_colmap(
       the centre of pixel ``(0, 0)`` at ``(0.5, 0.5)``, the models at ``(0, 0)``: the
       principal point is shifted by half a pixel on the way.
     - Image poses are the predicted world-to-camera ``extrinsic`` (COLMAP's ``cam_from_world``).
-    - Points: the confident world points (:func:`avggt.results.confident`), at most
+    - Points: the confident world points (:func:`avggt.results.sample_points`), at most
       ``max_points`` (a seeded random subset), coloured by their pixel; each has a one-view
       track, observed at the centre of the pixel it was predicted for.
     - ``images/NAME`` holds the input images as the model saw them (resized and cropped), so
@@ -59,21 +59,15 @@ def write_colmap(
     results.require_cameras(result, "a COLMAP model")
     K = results.intrinsics(result)
     results.check_cameras(K)
-    frames, height, width = np.asarray(result["conf"]).shape
+    frames, height, width = results.shape_of(result, "conf")
     names = list(image_names) if image_names is not None else [f"frame_{i:04d}.png" for i in range(frames)]
     if len(names) != frames or len(set(names)) != frames:
         raise ValueError(f"image_names must be {frames} distinct names; got {len(names)} ({len(set(names))} distinct)")
     for name in names:
         _check_image_name(name)
-    if max_points < 1:
-        raise ValueError(f"max_points must be positive; got {max_points}")
-    keep = results.confident(result, conf_quantile)
-    frame_of, row, col = np.nonzero(keep)
-    if len(frame_of) > max_points:
-        pick = np.sort(np.random.default_rng(seed).choice(len(frame_of), max_points, replace=False))
-        frame_of, row, col = frame_of[pick], row[pick], col[pick]
-    xyz = np.asarray(result["points"], dtype=np.float64)[frame_of, row, col]
-    rgb = (results.colors(result)[frame_of, row, col] * 255).round().astype(np.uint8)
+    sample = results.sample_points(result, conf_quantile, max_points, seed)  # a frame at a time: a stream's store fits
+    frame_of, row, col = sample.frame, sample.row, sample.col
+    xyz, rgb = sample.points.astype(np.float64), (sample.rgb * 255).round().astype(np.uint8)
 
     folder = Path(folder)
     others = sorted(p.name for p in folder.iterdir() if p.name not in MODEL_PARTS) if folder.is_dir() else []
@@ -89,22 +83,22 @@ def _write_model(pycolmap: ModuleType, folder: Path, result: results.Result, K: 
                  frame_of: np.ndarray, row: np.ndarray, col: np.ndarray, xyz: np.ndarray, rgb: np.ndarray, text: bool) -> None:
     from PIL import Image
 
-    frames, height, width = np.asarray(result["conf"]).shape
+    frames, height, width = results.shape_of(result, "conf")
     sparse, image_dir = folder / "sparse" / "0", folder / "images"
     sparse.mkdir(parents=True, exist_ok=True)
     image_dir.mkdir(parents=True, exist_ok=True)
     model = pycolmap.Reconstruction()
     extrinsic = np.asarray(result["extrinsic"], dtype=np.float64)
-    first_index = np.searchsorted(frame_of, np.arange(frames))  # points are sorted by frame
-    for i in range(frames):
+    first_index = np.searchsorted(frame_of, np.arange(frames + 1))  # points are sorted by frame
+    for i, frame in enumerate(results.frames(result, ("images",))):
         fx, fy, cx, cy = K[i, 0, 0], K[i, 1, 1], K[i, 0, 2] + 0.5, K[i, 1, 2] + 0.5
         model.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=width, height=height,
                                                           params=[fx, fy, cx, cy], camera_id=i + 1))
-        mine = frame_of == i
+        mine = slice(first_index[i], first_index[i + 1])
         keypoints = np.stack([col[mine] + 0.5, row[mine] + 0.5], -1).astype(np.float64)
         image = pycolmap.Image(name=names[i], keypoints=keypoints, camera_id=i + 1, image_id=i + 1)
         model.add_image_with_trivial_frame(image, pycolmap.Rigid3d(extrinsic[i, :3, :4]))
-        pixels = (np.asarray(result["images"][i]).transpose(1, 2, 0).clip(0, 1) * 255).round().astype(np.uint8)
+        pixels = (frame["images"].transpose(1, 2, 0).clip(0, 1) * 255).round().astype(np.uint8)
         (image_dir / names[i]).parent.mkdir(parents=True, exist_ok=True)
         Image.fromarray(pixels).save(image_dir / names[i])
     for p in range(len(xyz)):

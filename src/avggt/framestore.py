@@ -200,6 +200,16 @@ class FrameStore(Mapping[str, np.ndarray]):
             raise KeyError(key)
         return self._arrays[key][: len(self)]
 
+    def __contains__(self, key: object) -> bool:
+        """Without reading an array (Mapping's own ``in`` would read it whole)."""
+        return key in self._arrays or key == "names" or (key == "settings" and self.settings is not None)
+
+    def shape(self, key: str) -> tuple[int, ...]:
+        """The shape ``store[key]`` has, its committed frames first, without reading it."""
+        if key not in self._arrays:
+            raise KeyError(key)
+        return (len(self), *self._arrays[key].shape[1:])
+
     def __iter__(self) -> Iterator[str]:
         yield from self._arrays
         yield "names"

@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 
@@ -51,21 +52,24 @@ def _scene_size(points: np.ndarray, centres: np.ndarray) -> float:
     return size if size > 0 else 1.0
 
 
-def write_glb(path: str | Path, result: results.Result) -> dict[str, int]:
+def write_glb(path: str | Path, result: results.Result) -> dict[str, Any]:
     """Write ``result``'s scene to ``path``: a point cloud (``points``, the points
     :func:`avggt.results.confident` keeps, as the PLY and COLMAP outputs do) and, where the
     result has cameras, a frustum ``camera_<i>`` for each, at its intrinsics' vertical field of
     view (:data:`NOMINAL_FOV` where its focal lengths are unusable, as random weights give).
-    Returns the counts written: ``points``, ``cameras`` and ``nominal`` (frusta drawn at the nominal field of view)."""
+    Returns the counts written: ``points``, ``cameras`` and ``nominal`` (frusta drawn at the
+    nominal field of view), and ``kept``: the points in words (:func:`avggt.results.kept_words`).
+    The points are read a frame at a time: a stream's store of any length takes the memory of
+    the confident points alone."""
     trimesh = require_trimesh()
-    keep = results.confident(result)
-    points = np.asarray(result["points"], dtype=np.float32)[keep]
-    rgb = (results.colors(result)[keep] * 255).round().astype(np.uint8)
+    sample = results.sample_points(result)
+    points = sample.points.astype(np.float32)
+    rgb = (sample.rgb * 255).round().astype(np.uint8)
     scene = trimesh.Scene()
     scene.add_geometry(trimesh.PointCloud(points, colors=rgb), geom_name="points", node_name="points")
-    counts = {"points": len(points), "cameras": 0, "nominal": 0}
+    counts: dict[str, Any] = {"points": len(points), "kept": sample.words(), "cameras": 0, "nominal": 0}
     if "camera_to_world" in result and ("intrinsic" in result or "local_points" in result):
-        frames, height, width = np.asarray(result["conf"]).shape
+        frames, height, width = results.shape_of(result, "conf")
         focal = results.intrinsics(result)[:, 1, 1]
         c2w = np.asarray(result["camera_to_world"], dtype=np.float64)
         depth = FRUSTUM_SCALE * _scene_size(points, c2w[:, :3, 3])

@@ -34,12 +34,9 @@ def save_preview(result: results.Result, path: str | Path, conf_quantile: float 
         from matplotlib.ticker import MaxNLocator
     except ImportError:
         raise ImportError("the preview needs matplotlib: pip install 'avggt[plot]'") from None
-    keep = results.confident(result, conf_quantile)
-    xyz, rgb = np.asarray(result["points"], dtype=np.float64)[keep], results.colors(result)[keep]
-    if len(xyz) > max_points:
-        pick = np.random.default_rng(seed).choice(len(xyz), max_points, replace=False)
-        xyz, rgb = xyz[pick], rgb[pick]
-    frames = len(np.asarray(result["conf"]))
+    sample = results.sample_points(result, conf_quantile, max_points, seed)  # a frame at a time: a stream's store fits
+    xyz, rgb = sample.points.astype(np.float64), sample.rgb
+    frames = results.shape_of(result, "conf")[0]
     cameras = "camera_to_world" in result  # MapAnything's stand-in predicts no cameras
     c2w = np.asarray(result["camera_to_world"], dtype=np.float64) if cameras else np.zeros((0, 4, 4))
     centres, forward = _axes_view(c2w[:, :3, 3]), _axes_view(c2w[:, :3, 2])
@@ -71,7 +68,7 @@ def save_preview(result: results.Result, path: str | Path, conf_quantile: float 
     for axis in (ax3d.xaxis, ax3d.yaxis, ax3d.zaxis, top.xaxis, top.yaxis):
         axis.set_major_locator(MaxNLocator(4))  # a few ticks, so their labels do not run into each other
     path_note = "camera path in green" if cameras else "no cameras in this model's outputs"
-    fig.suptitle(f"{frames} frames, {int(keep.sum()):,} confident points ({len(xyz):,} drawn); {path_note}")
+    fig.suptitle(f"{frames} frames, {sample.kept:,} confident points ({len(xyz):,} drawn); {path_note}")
     fig.tight_layout(rect=(0, 0.05, 1, 0.94))
     path = Path(path)
     try:

@@ -10,6 +10,7 @@ frame at a time (:func:`frames`)."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import shutil
@@ -70,14 +71,9 @@ def _finite(result: Result) -> tuple[np.ndarray, np.ndarray]:
     return conf, np.isfinite(result["points"]).all(-1) & np.isfinite(conf)
 
 
-def kept_points(result: Result, keep: np.ndarray) -> str:
-    """What :func:`confident` kept of ``result``, in words: ``keep``'s count and the rule that
-    chose it (every finite point where the confidence is one value everywhere)."""
-    conf, finite = _finite(result)
-    return _kept_words(int(keep.sum()), int(finite.sum()), bool(finite.any() and np.ptp(conf[finite]) == 0))
-
-
-def _kept_words(kept: int, finite: int, constant: bool) -> str:
+def kept_words(kept: int, finite: int, constant: bool) -> str:
+    """What :func:`confident` kept, in words: ``kept`` of the ``finite`` points and the rule
+    that chose them (every finite point where the confidence is one value everywhere)."""
     if constant:
         return f"{kept:,} points: all the finite ones, the confidence being one value everywhere"
     return f"{kept:,} of {finite:,} points, confidence at least its median"
@@ -170,10 +166,68 @@ def frames(result: Result, keys: Iterable[str]) -> Iterator[dict[str, np.ndarray
         yield {k: np.asarray(result[k][i]) for k in keys}
 
 
+def shape_of(result: Result, key: str) -> tuple[int, ...]:
+    """``result[key]``'s shape, without reading a store's array."""
+    return result.shape(key) if hasattr(result, "shape") else np.shape(result[key])
+
+
+@dataclasses.dataclass
+class PointSample:
+    """Points of a result chosen by :func:`sample_points`, in frame order: where they are
+    (``frame``, ``row``, ``col``), ``points [N, 3]``, ``conf [N]``, ``rgb [N, 3]`` in [0, 1];
+    ``kept`` the points the rule kept before the subset was drawn, of ``finite``, and whether
+    the finite confidences are one value (``constant``)."""
+
+    frame: np.ndarray
+    row: np.ndarray
+    col: np.ndarray
+    points: np.ndarray
+    conf: np.ndarray
+    rgb: np.ndarray
+    kept: int
+    finite: int
+    constant: bool
+
+    def words(self) -> str:
+        """:func:`kept_words` of the points the rule kept (before any subset)."""
+        return kept_words(self.kept, self.finite, self.constant)
+
+
+def sample_points(result: Result, quantile: float | None = CONF_QUANTILE, max_points: int | None = None,
+                  seed: int = 0) -> PointSample:
+    """The finite points of ``result`` whose confidence is at least its ``quantile`` (every
+    finite one with ``None``), at most ``max_points`` of them (a seeded random subset:
+    ``np.random.default_rng(seed).choice`` of their frame-major indices, sorted), read a frame
+    at a time, so a store of any length fits in memory: the same points as :func:`confident`
+    and the subset of its ``np.nonzero``."""
+    if max_points is not None and max_points < 1:
+        raise ValueError(f"max_points must be positive; got {max_points}")
+    threshold, finite, constant = (None, 0, False) if quantile is None else _threshold(result, quantile)
+
+    def kept_in(frame: dict[str, np.ndarray]) -> np.ndarray:
+        keep = np.isfinite(frame["points"]).all(-1) & np.isfinite(frame["conf"])
+        return keep if threshold is None else keep & (frame["conf"] >= threshold)
+
+    counts = [int(kept_in(frame).sum()) for frame in frames(result, ("points", "conf"))]
+    kept = sum(counts)
+    pick = np.arange(kept)
+    if max_points is not None and kept > max_points:
+        pick = np.sort(np.random.default_rng(seed).choice(kept, max_points, replace=False))
+    starts = np.cumsum([0, *counts])
+    chosen = [(np.zeros(0, np.int64),) * 3 + (np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.float32))]
+    for i, frame in enumerate(frames(result, ("points", "conf", "images")) if len(pick) else ()):
+        mine = pick[(pick >= starts[i]) & (pick < starts[i + 1])] - starts[i]
+        row, col = (axis[mine] for axis in np.nonzero(kept_in(frame)))
+        rgb = colors({"images": frame["images"][None]})[0][row, col]
+        chosen.append((np.full(len(mine), i), row, col, frame["points"][row, col], frame["conf"][row, col], rgb))
+    frame_of, row, col, points, conf, rgb = (np.concatenate(parts) for parts in zip(*chosen))
+    return PointSample(frame_of, row, col, points, conf, rgb, kept, kept if quantile is None else finite, constant)
+
+
 def write_confident_ply(path: str | Path, result: Result, quantile: float = CONF_QUANTILE) -> str:
     """The PLY of :func:`confident`'s points of ``result`` in their colours, read a frame at a
     time (a store of any length fits in memory: two passes find the threshold, one writes);
-    returns :func:`kept_points`' words. Equal to ``write_ply(path, points[keep], colors[keep])``."""
+    returns :func:`kept_words`. Equal to ``write_ply(path, points[keep], colors[keep])``."""
     threshold, finite, constant = _threshold(result, quantile)
     kept = [0]
 
@@ -186,7 +240,7 @@ def write_confident_ply(path: str | Path, result: Result, quantile: float = CONF
             yield frame["points"][keep], colors({"images": frame["images"][None]})[0][keep]
 
     write_ply_parts(path, parts())
-    return _kept_words(kept[0], finite, constant)
+    return kept_words(kept[0], finite, constant)
 
 
 def _threshold(result: Result, quantile: float) -> tuple[Any, int, bool]:

@@ -60,15 +60,10 @@ def serve(result: results.Result, host: str = "127.0.0.1", port: int = 8080, max
     Frames whose intrinsics are unusable (random weights give negative focals) get no frustum,
     and the panel says so."""
     viser = _viser()
-    frames, height, width = np.asarray(result["conf"]).shape
-    points = np.asarray(result["points"], dtype=np.float32).reshape(-1, 3)
-    conf = np.asarray(result["conf"], dtype=np.float64).reshape(-1)
-    rgb = (results.colors(result).reshape(-1, 3) * 255).round().astype(np.uint8)
-    frame_of = np.repeat(np.arange(frames), height * width)
-    finite = np.flatnonzero(np.isfinite(points).all(-1) & np.isfinite(conf))
-    if len(finite) > max_points:
-        finite = np.sort(np.random.default_rng(seed).choice(finite, max_points, replace=False))
-    points, conf, rgb, frame_of = points[finite], conf[finite], rgb[finite], frame_of[finite]
+    frames, height, width = results.shape_of(result, "conf")
+    sample = results.sample_points(result, None, max_points, seed)  # a frame at a time: a stream's store fits
+    points, conf, frame_of = sample.points.astype(np.float32), sample.conf.astype(np.float64), sample.frame
+    rgb = (sample.rgb * 255).round().astype(np.uint8)
     rank = np.empty(len(conf))
     rank[np.argsort(conf, kind="stable")] = np.arange(len(conf)) / max(len(conf) - 1, 1) * 100  # percentile of each point
     centre = np.median(points, 0) if len(points) else np.zeros(3)
@@ -89,8 +84,8 @@ def serve(result: results.Result, host: str = "127.0.0.1", port: int = 8080, max
     K = results.intrinsics(result)
     c2w = np.asarray(result["camera_to_world"], dtype=np.float64)
     usable = np.isfinite(K[:, [0, 1], [0, 1]]).all(-1) & (K[:, [0, 1], [0, 1]] > 0).all(-1)
-    thumbnails = _thumbnails(results.colors(result))
-    frusta = {i: _frustum(server, f"/cameras/{i}", K[i], c2w[i], (height, width), thumbnails[i], radius) for i in np.flatnonzero(usable)}
+    frusta = {i: _frustum(server, f"/cameras/{i}", K[i], c2w[i], (height, width), _thumbnail(frame["images"]), radius)
+              for i, frame in enumerate(results.frames(result, ("images",))) if usable[i]}
     note = "" if usable.all() else f" {int((~usable).sum())} of {frames} frames have unusable intrinsics: no frustum."
 
     names = [str(n) for n in result["names"]] if "names" in result else [f"frame {i}" for i in range(frames)]
@@ -152,7 +147,7 @@ class LiveScene:
         self.server.scene.add_point_cloud(f"/frames/{i}", points, (rgb * 255).round().astype(np.uint8), point_size=self._size)
         K = results.intrinsics(one)[0]
         if np.isfinite(K[[0, 1], [0, 1]]).all() and (K[[0, 1], [0, 1]] > 0).all():
-            _frustum(self.server, f"/cameras/{i}", K, c2w, keep.shape, _thumbnails(results.colors(one))[0], self._radius)
+            _frustum(self.server, f"/cameras/{i}", K, c2w, keep.shape, _thumbnail(one["images"][0]), self._radius)
         self.frames, self.points = self.frames + 1, self.points + len(points)
         plural = "s" if self.frames != 1 else ""
         self.status.content = f"{self.frames:,} frame{plural}, {self.points:,} points" + (f" (the last: {name})" if name else "")
@@ -161,10 +156,11 @@ class LiveScene:
         self.server.stop()
 
 
-def _thumbnails(rgb: np.ndarray) -> np.ndarray:
-    """``[S, H, W, 3]`` colours in [0, 1] -> uint8 images about 64 pixels across, for the frusta."""
-    height, width = rgb.shape[1:3]
-    return (rgb[:, :: max(height // 64, 1), :: max(width // 64, 1)] * 255).astype(np.uint8)
+def _thumbnail(image: np.ndarray) -> np.ndarray:
+    """A frame's ``[3, H, W]`` image in [0, 1] -> a uint8 image about 64 pixels across, for its frustum."""
+    rgb = results.colors({"images": image[None]})[0]
+    height, width = rgb.shape[:2]
+    return (rgb[:: max(height // 64, 1), :: max(width // 64, 1)] * 255).astype(np.uint8)
 
 
 def _frustum(server: Any, name: str, K: np.ndarray, c2w: np.ndarray, size: tuple[int, int], thumbnail: np.ndarray,

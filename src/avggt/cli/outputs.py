@@ -101,4 +101,4 @@ def write_glb_file(arrays: results.Result, path: Path) -> str:
     cameras = f"{counts['cameras']} camera frusta" if counts["cameras"] else "no camera frusta: the outputs hold no cameras"
     if counts["nominal"]:
         cameras += f", {counts['nominal']} at a nominal {math.degrees(NOMINAL_FOV):.0f}-degree field of view (unusable focal lengths)"
-    return f"wrote {path} ({results.kept_points(arrays, results.confident(arrays))}; {cameras})"
+    return f"wrote {path} ({counts['kept']}; {cameras})"

@@ -58,9 +58,8 @@ def check(args: argparse.Namespace, fam: Family) -> None:
     if args.stream_mode is not None and args.stream_mode not in fam.stream_modes:
         accepted = f"one of {', '.join(fam.stream_modes)}" if fam.stream_modes else "none: leave --stream-mode out"
         raise ValueError(f"--stream-mode {args.stream_mode}: a {fam.name} stream takes {accepted}")
-    for flag in ("compare", "colmap"):
-        if getattr(args, flag):
-            raise ValueError(f"--{flag} is not implemented with --stream; run without --stream for it")
+    if args.compare:
+        raise ValueError("--compare is not implemented with --stream; run without --stream for it")
     if world_size() > 1:
         raise ValueError("--stream runs in one process: a causal model's frames follow each other; run it without torchrun")
     if args.view:
