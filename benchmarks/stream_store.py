@@ -25,12 +25,13 @@ from avggt.bench import format_table
 from avggt.framestore import FrameStore
 
 
-def rss_mb() -> float:
-    with open("/proc/self/status") as status:
+def rss_mb(pid: int | str = "self") -> float:
+    """The resident memory of process ``pid`` (this one by default), in MB, from /proc."""
+    with open(f"/proc/{pid}/status") as status:
         for line in status:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmRSS in /proc/self/status (Linux only)")
+    raise RuntimeError(f"no VmRSS in /proc/{pid}/status (Linux only)")
 
 
 def random_frames(height: int, width: int, seed: int = 0):

@@ -111,3 +111,14 @@ def test_stream_store_benchmark():
     assert "4 frames of 28x28 (a StreamVGGT stand-in's outputs" in out
     rows = [line.split("|")[1].strip() for line in out.splitlines() if line.startswith("| ") and "RSS" not in line]
     assert rows == ["1", "4", "npz assembled"], out
+
+
+@pytest.mark.slow
+def test_stream_cli_benchmark():
+    pytest.importorskip("zarr", minversion="3.1.3", reason="the frame store needs zarr 3.1.3 (the stream extra)")
+    out = run("stream_cli.py", "--frames", 6, "--size", "42x28", "--at", 1, 6, "--kill-at", 3)
+    rows = [line.split("|")[1].strip() for line in out.splitlines() if line.startswith("| ") and "RSS" not in line]
+    assert rows == ["1", "6"], out
+    assert "store complete: 6 frames (00000.png .. 00005.png" in out
+    assert re.search(r"killed with SIGKILL at the line of frame 3 .*: the store holds [34] frames \(00000.png", out), out
+    assert re.search(r"--glb: exit 0: wrote .*killed.glb", out), out
