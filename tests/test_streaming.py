@@ -567,28 +567,37 @@ def test_a_session_step_holds_the_cache_once_and_copies_linear_bytes():
     assert copied <= final / (GROWTH - 1) + final
 
 
+def _image_folder(tmp_path, count, size=(42, 70)):
+    """``count`` (at most 100) random images of ``size`` (height, width) named ``00.png``,
+    ``01.png``, ... (their order as names and as inputs) in a folder under ``tmp_path``:
+    ``run --stream``'s input."""
+    import numpy as np
+    from PIL import Image
+
+    folder = tmp_path / "images"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(count):
+        Image.fromarray((rng.random((*size, 3)) * 255).astype("uint8")).save(folder / f"{i:02d}.png")
+    return folder
+
+
 def test_run_stream_writes_each_frame_to_its_store_and_keeps_them_on_ctrl_c(tmp_path, capsys, monkeypatch):
     """``run --stream`` writes each frame to its frame store as it comes (``--store``) and the npz
     from the store; a Ctrl-C at the third frame exits 130 with the first two frames in the
     store, readable as ``avggt view`` reads it, the earlier npz left as it was; a folder that
     is not a frame store is refused, untouched."""
     import numpy as np
-    from PIL import Image
 
     from avggt.cli import main
     from avggt.framestore import load_result
     from avggt.streaming import StreamSession
 
-    folder = tmp_path / "images"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    for i in range(4):
-        Image.fromarray((rng.random((42, 70, 3)) * 255).astype("uint8")).save(folder / f"{i}.png")
-    common = ["run", "--stream", "--model", "streamvggt", "--weights", "random", "--images", str(folder), "--width", "70",
-              "--quiet", "--out", str(tmp_path / "r.npz")]
+    common = ["run", "--stream", "--model", "streamvggt", "--weights", "random", "--images", str(_image_folder(tmp_path, 4)),
+              "--width", "70", "--quiet", "--out", str(tmp_path / "r.npz")]
     assert main([*common, "--store", str(tmp_path / "r.zarr")]) == 0
     store, npz = load_result(tmp_path / "r.zarr"), np.load(tmp_path / "r.npz")
-    assert len(store) == 4 and store.names == [f"{i}.png" for i in range(4)] == list(npz["names"])
+    assert len(store) == 4 and store.names == [f"{i:02d}.png" for i in range(4)] == list(npz["names"])
     for key in ("depth", "points", "conf", "extrinsic", "images"):
         np.testing.assert_array_equal(store[key], npz[key])
     before = (tmp_path / "r.npz").read_bytes()
@@ -606,7 +615,7 @@ def test_run_stream_writes_each_frame_to_its_store_and_keeps_them_on_ctrl_c(tmp_
     assert main([*common, "--store", str(tmp_path / "stopped.zarr")]) == 130
     assert f"interrupted: the 2 frames streamed so far are in {tmp_path / 'stopped.zarr'}" in capsys.readouterr().err
     kept = load_result(tmp_path / "stopped.zarr")
-    assert len(kept) == 2 and kept.names == ["0.png", "1.png"]
+    assert len(kept) == 2 and kept.names == ["00.png", "01.png"]
     np.testing.assert_array_equal(kept["depth"], npz["depth"][:2])  # --weights random is seeded: the same model
     assert (tmp_path / "r.npz").read_bytes() == before
     plain = tmp_path / "plain"
@@ -614,3 +623,50 @@ def test_run_stream_writes_each_frame_to_its_store_and_keeps_them_on_ctrl_c(tmp_
     (plain / "mine.txt").write_text("keep")
     assert main([*common, "--store", str(plain)]) != 0
     assert "is not a frame store" in capsys.readouterr().err and (plain / "mine.txt").read_text() == "keep"
+
+
+@pytest.mark.slow
+def test_python_dash_m_run_stream_killed_with_sigkill_leaves_its_frames(tmp_path):
+    """``python -m avggt run --stream`` on 30 images, killed with SIGKILL when the status line of
+    frame 10 arrives: the store holds every frame whose line was printed (each line follows its
+    frame's commit; at most ``flush_every``, 1, fewer), named as the inputs in order, each array
+    bit for bit a clean run's (``--weights random`` is seeded), and ``avggt view STORE --glb``
+    writes the scene from it. A store that counted a frame before its chunks were on disk, or
+    lost the names, or a line printed before the commit, fails here."""
+    import signal
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from avggt.framestore import load_result
+
+    folder = _image_folder(tmp_path, 30, size=(28, 42))
+    common = [sys.executable, "-m", "avggt", "run", "--model", "streamvggt", "--weights", "random", "--stream",
+              "--images", str(folder), "--width", "42", "--sigma", "4"]
+    child = subprocess.Popen([*common, "--out", str(tmp_path / "killed.npz")], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                             text=True, cwd=tmp_path)
+    printed = []
+    for line in child.stderr:
+        if line.startswith("frame "):
+            printed.append(line.split(" (")[0])
+            if len(printed) == 10:
+                child.send_signal(signal.SIGKILL)
+                break
+    child.wait()
+    printed += [line.split(" (")[0] for line in child.stderr.read().splitlines() if line.startswith("frame ")]
+    child.stderr.close()
+    assert child.returncode == -signal.SIGKILL and printed == [f"frame {i}" for i in range(1, len(printed) + 1)]
+    assert not (tmp_path / "killed.npz").exists()
+    clean = subprocess.run([*common, "--quiet", "--max-frames", str(len(printed) + 2), "--out", str(tmp_path / "clean.npz")],
+                           capture_output=True, text=True, cwd=tmp_path)  # a causal stream's first frames do not wait on the rest
+    assert clean.returncode == 0, clean.stderr
+    kept, whole = load_result(tmp_path / "killed.zarr"), np.load(tmp_path / "clean.npz")
+    assert len(printed) - 1 <= len(kept) <= len(printed) + 1 < 30 and len(whole["names"]) == len(printed) + 2
+    assert kept.names == [f"{i:02d}.png" for i in range(len(kept))] == list(whole["names"][: len(kept)])
+    for key in ("depth", "depth_conf", "points", "conf", "extrinsic", "intrinsic", "camera_to_world", "images"):
+        assert kept[key].dtype == whole[key].dtype and np.array_equal(kept[key], whole[key][: len(kept)]), key
+    view = subprocess.run([sys.executable, "-m", "avggt", "view", str(tmp_path / "killed.zarr"), "--glb", str(tmp_path / "x.glb")],
+                          capture_output=True, text=True, cwd=tmp_path)
+    assert view.returncode == 0, view.stderr
+    assert f"{len(kept)} camera frusta" in view.stdout and (tmp_path / "x.glb").stat().st_size > 1000
