@@ -11,8 +11,10 @@ Two runs of the same stream:
    opened (``avggt.framestore.load_result``: its frame count and names) and ``python -m avggt
    view STORE --glb`` must write the scene from it (exit 0).
 
-The model is ``--weights random`` (avggt's StreamVGGT stand-in, width 32, where upstream's
-package is not installed; upstream's class at random weights where it is).
+The model is ``--weights random --model-class avggt.testing.streamvggt:StreamVGGT``: avggt's
+StreamVGGT stand-in (width 32, 24 + 24 blocks), the same model ``--weights random`` builds
+where upstream's package is not installed, and never upstream's 1B class, which it builds
+where it is.
 
     python benchmarks/stream_cli.py                               # 1,000 frames of 56 x 42, killed at 500
     python benchmarks/stream_cli.py --frames 40 --at 1 20 40 --kill-at 20
@@ -39,6 +41,7 @@ from stream_store import rss_mb  # noqa: E402
 from avggt.bench import format_table  # noqa: E402
 from avggt.framestore import load_result  # noqa: E402
 
+STAND_IN = "avggt.testing.streamvggt:StreamVGGT"
 STATUS = re.compile(r"frame (\d+) \((.+)\): .*cache ([\d.]+) MB")
 
 
@@ -106,8 +109,8 @@ def main() -> None:
     folder = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="stream_cli_"))
     try:
         names = write_images(folder / "images", args.frames, width, height)
-        common = [sys.executable, "-m", "avggt", "run", "--model", "streamvggt", "--weights", "random", "--stream",
-                  "--images", str(folder / "images"), "--width", str(width), "--sigma", str(args.sigma)]
+        common = [sys.executable, "-m", "avggt", "run", "--model", "streamvggt", "--weights", "random", "--model-class", STAND_IN,
+                  "--stream", "--images", str(folder / "images"), "--width", str(width), "--sigma", str(args.sigma)]
         rows, _, summary = stream([*common, "--out", str(folder / "full.npz")], set(args.at))
         complete = check_store(folder / "full.zarr", names, args.frames)
         killed_rows, last, _ = stream([*common, "--out", str(folder / "killed.npz")], set(), kill_at=args.kill_at)
@@ -117,8 +120,8 @@ def main() -> None:
     finally:
         if not args.dir:
             shutil.rmtree(folder, ignore_errors=True)
-    print(f"python -m avggt run --model streamvggt --weights random --stream --width {width} --sigma {args.sigma} "
-          f"on {args.frames} images of {width}x{height}:")
+    print(f"python -m avggt run --model streamvggt --weights random --model-class {STAND_IN} --stream --width {width} "
+          f"--sigma {args.sigma} on {args.frames} images of {width}x{height}:")
     print(format_table(rows, ["frame", "RSS MB", "cache MB", "RSS - cache MB", "seconds"]))
     print(f"store complete: {complete}")
     print(next((line for line in summary.splitlines() if line.startswith("load ")), summary.strip()))

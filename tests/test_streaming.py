@@ -642,8 +642,8 @@ def test_python_dash_m_run_stream_killed_with_sigkill_leaves_its_frames(tmp_path
     from avggt.framestore import load_result
 
     folder = _image_folder(tmp_path, 30, size=(28, 42))
-    common = [sys.executable, "-m", "avggt", "run", "--model", "streamvggt", "--weights", "random", "--stream",
-              "--images", str(folder), "--width", "42", "--sigma", "4"]
+    common = [sys.executable, "-m", "avggt", "run", "--model", "streamvggt", "--weights", "random", "--stream", "--images", str(folder),
+              "--model-class", "avggt.testing.streamvggt:StreamVGGT", "--width", "42", "--sigma", "4"]  # upstream's installed or not
     child = subprocess.Popen([*common, "--out", str(tmp_path / "killed.npz")], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
                              text=True, cwd=tmp_path)
     printed = []
