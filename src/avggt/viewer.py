@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from typing import Any, Mapping, TextIO
 
 import numpy as np
@@ -154,6 +155,15 @@ class LiveScene:
 
     def stop(self) -> None:
         self.server.stop()
+
+
+def until_ctrl_c() -> None:
+    """Block while the viewer's server threads serve, until Ctrl-C (which ends it quietly)."""
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
 
 
 def _thumbnail(image: np.ndarray) -> np.ndarray:

@@ -166,10 +166,8 @@ def _stream(args: argparse.Namespace, model: torch.nn.Module, what: str, load_se
           f"{peak_memory(args.device)}")
     code = exit_code(failures)
     if live is not None:
+        from ..viewer import until_ctrl_c
+
         print(f"avggt run: the viewer shows the {count} frames until Ctrl-C", file=sys.stderr, flush=True)
-        try:
-            while True:
-                time.sleep(3600)
-        except KeyboardInterrupt:
-            pass
+        until_ctrl_c()
     return code

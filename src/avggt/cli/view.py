@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +34,7 @@ def add_to(sub: Any) -> None:
 
 def command(args: argparse.Namespace) -> int:
     from ..framestore import load_result  # a result .npz, or a stream's frame store (a folder)
-    from ..viewer import random_result, serve
+    from ..viewer import random_result, serve, until_ctrl_c
 
     if (args.result is None) == (args.weights is None):
         print("avggt view: give a result .npz or --weights random (one of them)", file=sys.stderr)
@@ -54,9 +53,6 @@ def command(args: argparse.Namespace) -> int:
         print(write_glb_file(result, Path(args.glb)))
         return 0
     server = serve(result, host=args.host, port=args.port, max_points=args.max_points)
-    try:
-        while True:
-            time.sleep(3600)
-    except KeyboardInterrupt:
-        server.stop()
+    until_ctrl_c()
+    server.stop()
     return 0
