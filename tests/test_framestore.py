@@ -2,6 +2,7 @@
 it equal to the one written from the stacked arrays; a writer killed with SIGKILL mid-stream
 leaves a store whose committed frames all read back correctly."""
 
+import io
 import signal
 import subprocess
 import sys
@@ -94,6 +95,13 @@ def test_views_read_a_store_as_they_read_an_npz(tmp_path):
     lazy._arrays = {k: Unread(a) for k, a in lazy._arrays.items()}  # what 'in', shape and the checks read of a store: no array
     assert "points" in lazy and "names" in lazy and "nothing" not in lazy and lazy.shape("points") == loaded["points"].shape
     results.check_result(lazy, "s.zarr")
+    from test_viewer import free_port
+
+    from avggt.viewer import serve
+
+    said = io.StringIO()  # the viewer serves a store (read a frame at a time) as it serves its npz
+    serve(load_result(tmp_path / "s.zarr"), port=free_port(), log=said).stop()
+    assert "avggt view: http://127.0.0.1:" in said.getvalue()
     store = FrameStore.create(tmp_path / "partial.zarr")
     store.append({k: v for k, v in frames[0].items() if k != "camera_to_world"}, "0.png")
     with pytest.raises(ValueError, match="lacks camera_to_world"):
