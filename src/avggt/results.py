@@ -106,14 +106,20 @@ def require_cameras(result: Result, purpose: str) -> None:
                          f"{', '.join(sorted(k for k in result if k not in ('images', 'names', 'settings')))}")
 
 
+def usable_focals(K: np.ndarray) -> np.ndarray:
+    """Bool ``[...]``: whether the intrinsics ``K [..., 3, 3]`` have finite, positive focal
+    lengths (random weights give others, which no frustum or COLMAP camera can take)."""
+    focal = np.stack([K[..., 0, 0], K[..., 1, 1]], -1)
+    return np.isfinite(focal).all(-1) & (focal > 0).all(-1)
+
+
 def check_cameras(K: np.ndarray) -> None:
     """Refuse cameras no viewer or COLMAP tool can use: non-finite or non-positive focal lengths."""
-    focal = np.stack([K[:, 0, 0], K[:, 1, 1]], -1)
-    bad = ~(np.isfinite(focal).all(-1) & (focal > 0).all(-1))
+    bad = ~usable_focals(K)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"{int(bad.sum())} of {len(K)} frames have unusable focal lengths (frame {i}: fx={focal[i, 0]:.4g}, "
-                         f"fy={focal[i, 1]:.4g}); cameras need finite positive focals (random weights give such cameras)")
+        raise ValueError(f"{int(bad.sum())} of {len(K)} frames have unusable focal lengths (frame {i}: fx={K[i, 0, 0]:.4g}, "
+                         f"fy={K[i, 1, 1]:.4g}); cameras need finite positive focals (random weights give such cameras)")
 
 
 PLY_RECORD = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
@@ -203,12 +209,7 @@ def sample_points(result: Result, quantile: float | None = CONF_QUANTILE, max_po
     if max_points is not None and max_points < 1:
         raise ValueError(f"max_points must be positive; got {max_points}")
     threshold, finite, constant = (None, 0, False) if quantile is None else _threshold(result, quantile)
-
-    def kept_in(frame: dict[str, np.ndarray]) -> np.ndarray:
-        keep = np.isfinite(frame["points"]).all(-1) & np.isfinite(frame["conf"])
-        return keep if threshold is None else keep & (frame["conf"] >= threshold)
-
-    counts = [int(kept_in(frame).sum()) for frame in frames(result, ("points", "conf"))]
+    counts = [int(_kept_in(frame, threshold).sum()) for frame in frames(result, ("points", "conf"))]
     kept = sum(counts)
     pick = np.arange(kept)
     if max_points is not None and kept > max_points:
@@ -217,11 +218,18 @@ def sample_points(result: Result, quantile: float | None = CONF_QUANTILE, max_po
     chosen = [(np.zeros(0, np.int64),) * 3 + (np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.float32))]
     for i, frame in enumerate(frames(result, ("points", "conf", "images")) if len(pick) else ()):
         mine = pick[(pick >= starts[i]) & (pick < starts[i + 1])] - starts[i]
-        row, col = (axis[mine] for axis in np.nonzero(kept_in(frame)))
+        row, col = (axis[mine] for axis in np.nonzero(_kept_in(frame, threshold)))
         rgb = colors({"images": frame["images"][None]})[0][row, col]
         chosen.append((np.full(len(mine), i), row, col, frame["points"][row, col], frame["conf"][row, col], rgb))
     frame_of, row, col, points, conf, rgb = (np.concatenate(parts) for parts in zip(*chosen))
     return PointSample(frame_of, row, col, points, conf, rgb, kept, kept if quantile is None else finite, constant)
+
+
+def _kept_in(frame: dict[str, np.ndarray], threshold: Any) -> np.ndarray:
+    """Bool ``[H, W]`` of one frame: its point and confidence finite, the confidence at least
+    ``threshold`` (every finite one with ``None``)."""
+    keep = np.isfinite(frame["points"]).all(-1) & np.isfinite(frame["conf"])
+    return keep if threshold is None else keep & (frame["conf"] >= threshold)
 
 
 def write_confident_ply(path: str | Path, result: Result, quantile: float = CONF_QUANTILE) -> str:
@@ -233,9 +241,7 @@ def write_confident_ply(path: str | Path, result: Result, quantile: float = CONF
 
     def parts() -> Iterator[tuple[np.ndarray, np.ndarray]]:
         for frame in frames(result, ("points", "conf", "images")):
-            keep = np.isfinite(frame["points"]).all(-1) & np.isfinite(frame["conf"])
-            if threshold is not None:
-                keep &= frame["conf"] >= threshold
+            keep = _kept_in(frame, threshold)
             kept[0] += int(keep.sum())
             yield frame["points"][keep], colors({"images": frame["images"][None]})[0][keep]
 

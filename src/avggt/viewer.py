@@ -84,7 +84,7 @@ def serve(result: results.Result, host: str = "127.0.0.1", port: int = 8080, max
 
     K = results.intrinsics(result)
     c2w = np.asarray(result["camera_to_world"], dtype=np.float64)
-    usable = np.isfinite(K[:, [0, 1], [0, 1]]).all(-1) & (K[:, [0, 1], [0, 1]] > 0).all(-1)
+    usable = results.usable_focals(K)
     frusta = {i: _frustum(server, f"/cameras/{i}", K[i], c2w[i], (height, width), _thumbnail(frame["images"]), radius)
               for i, frame in enumerate(results.frames(result, ("images",))) if usable[i]}
     note = "" if usable.all() else f" {int((~usable).sum())} of {frames} frames have unusable intrinsics: no frustum."
@@ -147,7 +147,7 @@ class LiveScene:
         i = self.frames
         self.server.scene.add_point_cloud(f"/frames/{i}", points, (rgb * 255).round().astype(np.uint8), point_size=self._size)
         K = results.intrinsics(one)[0]
-        if np.isfinite(K[[0, 1], [0, 1]]).all() and (K[[0, 1], [0, 1]] > 0).all():
+        if results.usable_focals(K):
             _frustum(self.server, f"/cameras/{i}", K, c2w, keep.shape, _thumbnail(one["images"][0]), self._radius)
         self.frames, self.points = self.frames + 1, self.points + len(points)
         plural = "s" if self.frames != 1 else ""
