@@ -18,7 +18,8 @@ import torch.multiprocessing as mp
 
 import avggt
 from avggt import select_tokens, sigma_to_strides, subsampled_attention
-from avggt.distributed import join_shard_keys, shard_sizes
+from avggt.distributed import shard_sizes
+from avggt.kernels import join_key_sets
 from avggt.kernels.terms import local_keys
 from avggt.selection import Layout
 from avggt.memory.storage import HostStore, default_store, using_store
@@ -58,7 +59,7 @@ def test_one_layer_decomposes_into_shards(backend, sigma, sizes, whole):
             rows = slice(offset * P, (offset + n) * P)
             shards.append((select_tokens(layout, strides, whole), q[:, :, rows], k[:, :, rows], v[:, :, rows]))
             offset += n
-        joined = join_shard_keys([local_keys(k_, v_, s.kept, s.dropped, sums=flags.get("mean", True)) for s, _, k_, v_ in shards])
+        joined = join_key_sets([local_keys(k_, v_, s.kept, s.dropped, sums=flags.get("mean", True)) for s, _, k_, v_ in shards])
         got = torch.cat([
             subsampled_attention(q_, k_, v_, s.kept, s.dropped, backend=backend, combine=lambda _: joined, **flags)
             for s, q_, k_, v_ in shards

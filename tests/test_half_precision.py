@@ -17,7 +17,7 @@ import torch
 
 import avggt
 from avggt import select_tokens, subsampled_attention
-from avggt.distributed import join_shard_keys as join_shards
+from avggt.kernels import join_key_sets as join_shards
 from avggt.kernels import KeyStream, causal_subsampled_attention
 from avggt.kernels.terms import local_keys
 from avggt.selection import Layout

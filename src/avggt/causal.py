@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from .config import AVGGTConfig
-from .kernels import KeySet, append_frame_keys, causal_subsampled_attention, subsampled_attention
+from .kernels import KeySet, append_frame_keys, causal_subsampled_attention, join_key_sets, subsampled_attention
 from .layers import FrameBlock, GlobalLayers, MeanAttention, SubsampledAttention
 from .patch_state import Call, current_call, layer_name
 from .qkv import attention_qkv
@@ -54,41 +54,24 @@ class FrameWindow:
         """The earlier frames frame ``t`` sees, in order."""
         if self.recent is None:
             return tuple(range(t))
-        return tuple(u for u in range(t) if u < self.anchors or u >= t - self.recent)
+        return tuple(range(min(self.anchors, t))) + tuple(range(max(self.anchors, t - self.recent), t))
 
     def visibility(self, frames: int, device: torch.device | str = "cpu") -> torch.Tensor:
         """Bool ``[frames, frames]``: whether frame ``t`` (row) sees frame ``u`` (column), itself included."""
-        seen = torch.eye(frames, dtype=torch.bool)
-        for t in range(frames):
-            seen[t, list(self.seen(t))] = True
-        return seen.to(device)
+        t, u = torch.arange(frames, device=device)[:, None], torch.arange(frames, device=device)[None]
+        seen = u <= t
+        return seen if self.recent is None else seen & ((u < self.anchors) | (u >= t - self.recent))
 
 
 class FrameKeys(dict):
     """A windowed layer's cache: each window frame's own :class:`~avggt.kernels.KeySet`
     (its kept keys and values, its dropped sums and count), by frame index, in order."""
 
-    def joined(self, frames: tuple[int, ...]) -> KeySet | None:
-        """One key set of ``frames`` (kept keys concatenated in frame order, sums added); ``None`` for none."""
-        return join_sets([self[u] for u in frames])
-
     def tensors(self) -> list[torch.Tensor]:
-        return [t for keys in self.values() for t in (keys.keys, keys.values, keys.k_sum, keys.v_sum) if t is not None]
+        return [t for keys in self.values() for t in keys.tensors()]
 
     def num_kept(self) -> int:
         return sum(keys.keys.shape[2] for keys in self.values())
-
-
-def join_sets(sets: list[KeySet]) -> KeySet | None:
-    """The key set of several frames' (in their order): kept keys and values concatenated,
-    dropped sums and counts added; ``None`` for none."""
-    if not sets:
-        return None
-    if len(sets) == 1:
-        return sets[0]
-    sums = None if any(s.k_sum is None for s in sets) else (sum(s.k_sum for s in sets), sum(s.v_sum for s in sets))
-    return KeySet(torch.cat([s.keys for s in sets], dim=2), torch.cat([s.values for s in sets], dim=2),
-                  sum(s.num_dropped for s in sets), *(sums or (None, None)))
 
 
 @dataclass(frozen=True)
@@ -204,8 +187,7 @@ class LayerCache(tuple):
             return []
         if isinstance(self.key_set, FrameKeys):
             return self.key_set.tensors()
-        k = self.key_set
-        return [t for t in (k.keys, k.values, k.k_sum, k.v_sum) if t is not None]
+        return self.key_set.tensors()
 
     def nbytes(self) -> int:
         """Bytes of the storage its tensors hold (measured, not computed from a formula)."""
@@ -382,14 +364,15 @@ class CausalFrameBlock(FrameBlock):
         return out, LayerCache(StreamOwner.of(call), call.layout.frame_offset + call.layout.frames, None, attn.num_heads, attn.head_dim, window)
 
 
-def _attend_window(q, k, v, kept, dropped, seen: KeySet | None, options: dict) -> tuple[torch.Tensor, KeySet]:
-    """One frame's queries over the key set ``seen`` of the earlier frames they see and this
-    frame's own; returns the output and this frame's own key set (its own tensors, for a cache)."""
+def _attend_window(q, k, v, kept, dropped, seen: list[KeySet], options: dict) -> tuple[torch.Tensor, KeySet]:
+    """One frame's queries over the key sets ``seen`` of the earlier frames they see and this
+    frame's own, joined once; returns the output and this frame's own key set (its own
+    tensors, for a cache)."""
     own: list[KeySet] = []
 
     def with_seen(new: KeySet) -> KeySet:
         own.append(append_frame_keys(None, new))
-        return new if seen is None else join_sets([seen, new])
+        return join_key_sets([*seen, new])
 
     out = subsampled_attention(q, k, v, kept, dropped, combine=with_seen, **options)
     return out, own[0]
@@ -426,7 +409,7 @@ class CausalSubsampledAttention(SubsampledAttention):
                 out, past = causal_subsampled_attention(*frame, past, **options)
             else:  # the window's frames, each its own key set; a frame that leaves the window is let go
                 t = layout.frame_offset + f
-                out, sets[t] = _attend_window(*frame, sets.joined(window.seen(t)), options)
+                out, sets[t] = _attend_window(*frame, [sets[u] for u in window.seen(t)], options)
                 sets = FrameKeys({u: sets[u] for u in window.seen(t + 1)})
             outs.append(out)
         out = self._avggt_project(outs[0] if len(outs) == 1 else torch.cat(outs, dim=2))
@@ -450,4 +433,4 @@ def _causal_refusal(config: AVGGTConfig) -> str | None:
 CAUSAL_LAYERS = GlobalLayers(CausalFrameBlock, CausalSubsampledAttention, MeanAttention, refusal=_causal_refusal)
 
 __all__ = ["CAUSAL_LAYERS", "BlockCausal", "CacheSide", "CausalCalls", "FrameKeys", "FrameWindow", "LayerCache", "StreamOwner", "StreamStart",
-           "block_causal_mask", "cache_bytes", "causal_calls", "check_block_causal", "join_sets", "stream_frames"]
+           "block_causal_mask", "cache_bytes", "causal_calls", "check_block_causal", "stream_frames"]

@@ -28,7 +28,7 @@ import torch.distributed as dist
 
 from .adapters.registry import detect
 from .context import STATE
-from .kernels import KeySet
+from .kernels import KeySet, join_key_sets
 from .kernels.terms import accumulation_dtype
 from .memory.devices import model_device
 from .patch import is_patched, patch_config, patch_lock, patch_model, patched_model, takes_host_images, unpatch_model
@@ -40,20 +40,6 @@ GATHER = ("rank0", "all", "none")
 def shard_sizes(frames: int, world: int) -> list[int]:
     """Contiguous shard sizes of ``frames`` over ``world`` processes, the remainder to the lowest ranks."""
     return [frames // world + (r < frames % world) for r in range(world)]
-
-
-def join_shard_keys(parts: list[KeySet]) -> KeySet:
-    """The key set of a whole sequence from those of its shards, in frame order: kept keys
-    and values side by side, dropped sums and counts added. With the dropped sums of no
-    shard given (no mean column), none is."""
-    sums = [p for p in parts if p.k_sum is not None]
-    return KeySet(
-        torch.cat([p.keys for p in parts], dim=2),
-        torch.cat([p.values for p in parts], dim=2),
-        sum(p.num_dropped for p in parts),
-        sum(p.k_sum for p in sums) if sums else None,
-        sum(p.v_sum for p in sums) if sums else None,
-    )
 
 
 @dataclass
@@ -205,7 +191,7 @@ class ShardCall:
         for m, pair in zip(metas, kv):
             sums = (s.reshape(B, H, D).to(acc) for s in m[2:].split(B * H * D)) if with_sums else ()
             parts.append(KeySet(pair[0], pair[1], int(m[1]), *sums))
-        return join_shard_keys(parts)
+        return join_key_sets(parts)
 
     def sequence_mean(self, v: torch.Tensor) -> torch.Tensor:
         """The mean of ``v [B, H, N, D]`` over the tokens of the whole sequence (G2M)."""

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from .lse import BackendUnavailable, flash_attn_support, flash_attn_with_lse, sdpa_support, sdpa_with_lse
 from .merged import merged_attention
 from .reference import reference_attention
-from .terms import KeySet, KeyStream, append_frame_keys, local_keys, no_autocast, own_key_dots, rowwise_dot
+from .terms import KeySet, KeyStream, append_frame_keys, join_key_sets, local_keys, no_autocast, own_key_dots, rowwise_dot
 
 __all__ = [
     "BACKENDS", "MEAN_WEIGHTS", "BackendUnavailable", "KeySet", "KeyStream", "attention_dtype", "available_backends",

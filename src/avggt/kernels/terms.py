@@ -76,6 +76,21 @@ class KeySet:
     def means(self) -> tuple[torch.Tensor, torch.Tensor]:
         return self.k_sum / self.num_dropped, self.v_sum / self.num_dropped
 
+    def tensors(self) -> list[torch.Tensor]:
+        """The tensors it holds (the sums where it has them)."""
+        return [t for t in (self.keys, self.values, self.k_sum, self.v_sum) if t is not None]
+
+
+def join_key_sets(parts: list[KeySet]) -> KeySet:
+    """The key set of several token ranges' key sets, in their order (the shards of a sequence,
+    the frames of a window, a cache and its next frame): kept keys and values side by side,
+    dropped sums and counts added; no sums where a part has none. One part is returned as it is."""
+    if len(parts) == 1:
+        return parts[0]
+    sums = None if any(p.k_sum is None for p in parts) else (sum(p.k_sum for p in parts), sum(p.v_sum for p in parts))
+    return KeySet(torch.cat([p.keys for p in parts], dim=2), torch.cat([p.values for p in parts], dim=2),
+                  sum(p.num_dropped for p in parts), *(sums or (None, None)))
+
 
 def local_keys(k: torch.Tensor, v: torch.Tensor, kept: torch.Tensor, dropped: torch.Tensor, sums: bool) -> KeySet:
     """The key set of one process's tokens; the dropped sums only when the mean column is
@@ -107,10 +122,9 @@ def append_frame_keys(past: KeySet | None, new: KeySet) -> KeySet:
             f"the cached keys are {past.keys.dtype} but this step computes in {new.keys.dtype}: "
             "keep one autocast setting for a whole stream, or reset it"
         )
-    sums = None if past.k_sum is None or new.k_sum is None else (past.k_sum + new.k_sum, past.v_sum + new.v_sum)
     if torch.is_grad_enabled() and (past.keys.requires_grad or new.keys.requires_grad):  # autograd saved the old views: no writes
-        return KeySet(torch.cat([past.keys, new.keys], dim=2), torch.cat([past.values, new.values], dim=2),
-                      past.num_dropped + new.num_dropped, *(sums or (None, None)))
+        return join_key_sets([past, new])
+    sums = None if past.k_sum is None or new.k_sum is None else (past.k_sum + new.k_sum, past.v_sum + new.v_sum)
     n, total = past.keys.shape[2], past.keys.shape[2] + new.keys.shape[2]
     room = past.room
     if room is None or room.filled != n or room.keys.shape[2] < total:

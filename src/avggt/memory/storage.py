@@ -119,7 +119,6 @@ class HostStore(Store):
         self.side: dict[torch.device, Any] = {}
         self.pending: list[tuple[Any, torch.Tensor, torch.Tensor]] = []  # (event, pinned buffer, its place), not landed
         self.free: dict[tuple[tuple[int, ...], torch.dtype], list[torch.Tensor]] = {}  # pinned buffers not in use
-        self.buffers = 0  # pinned buffers this store has made
 
     def empty(self, t: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
         if t.device.type in ("cpu", "meta"):
@@ -151,7 +150,6 @@ class HostStore(Store):
         if not self.free[key]:
             in_flight = [p for p in self.pending if (tuple(p[1].shape), p[1].dtype) == key]
             if len(in_flight) < self.depth:
-                self.buffers += 1
                 return torch.empty(source.shape, dtype=source.dtype, device="cpu", pin_memory=is_real_accelerator(source))
             self._land(in_flight[0])
         return self.free[key].pop()
