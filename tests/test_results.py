@@ -117,6 +117,24 @@ def test_the_views_of_a_result_read_it_a_frame_at_a_time(tmp_path):
             assert path.read_bytes() == (tmp_path / "frames" / path.relative_to(tmp_path / "whole")).read_bytes(), path
 
 
+def test_a_cut_found_once_serves_every_view_in_a_pass_each(tmp_path):
+    """The confidence rule found once (three passes) and given to the PLY and to the points
+    sampled with and without a limit: one pass each (two with a limit, to count), the same
+    files and points as each finding it itself."""
+    arrays = scene(np.random.default_rng(9), frames=5, height=7, width=9)
+    lazy = Frames(arrays)
+    cut = results.confidence_cut(lazy)
+    assert lazy.reads == 3 * 5
+    assert results.write_confident_ply(tmp_path / "cut.ply", lazy, cut) == results.write_confident_ply(tmp_path / "own.ply", arrays)
+    assert (tmp_path / "cut.ply").read_bytes() == (tmp_path / "own.ply").read_bytes() and lazy.reads == 4 * 5
+    for max_points, passes in ((None, 1), (20, 2)):
+        before = lazy.reads
+        got, want = results.sample_points(lazy, cut, max_points), results.sample_points(arrays, 0.5, max_points)
+        assert lazy.reads - before == passes * 5
+        for field in ("frame", "row", "col", "points", "conf", "rgb", "kept", "finite", "constant"):
+            np.testing.assert_array_equal(getattr(got, field), getattr(want, field))
+
+
 def test_threshold_is_numpys_quantile_on_random_data():
     rng = np.random.default_rng(7)
     for trial in range(200):

@@ -29,7 +29,7 @@ def write_colmap(
     result: results.Result,
     folder: str | Path,
     image_names: Sequence[str] | None = None,
-    conf_quantile: float = results.CONF_QUANTILE,
+    conf_quantile: float | results.Cut = results.CONF_QUANTILE,
     max_points: int = MAX_POINTS,
     seed: int = 0,
     text: bool = False,

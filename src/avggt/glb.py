@@ -52,7 +52,7 @@ def _scene_size(points: np.ndarray, centres: np.ndarray) -> float:
     return size if size > 0 else 1.0
 
 
-def write_glb(path: str | Path, result: results.Result) -> dict[str, Any]:
+def write_glb(path: str | Path, result: results.Result, quantile: float | results.Cut = results.CONF_QUANTILE) -> dict[str, Any]:
     """Write ``result``'s scene to ``path``: a point cloud (``points``, the points
     :func:`avggt.results.confident` keeps, as the PLY and COLMAP outputs do) and, where the
     result has cameras, a frustum ``camera_<i>`` for each, at its intrinsics' vertical field of
@@ -62,7 +62,7 @@ def write_glb(path: str | Path, result: results.Result) -> dict[str, Any]:
     The points are read a frame at a time: a stream's store of any length takes the memory of
     the confident points alone."""
     trimesh = require_trimesh()
-    sample = results.sample_points(result)
+    sample = results.sample_points(result, quantile)
     points = sample.points.astype(np.float32)
     rgb = (sample.rgb * 255).round().astype(np.uint8)
     scene = trimesh.Scene()

@@ -18,7 +18,7 @@ def _axes_view(xyz: np.ndarray) -> np.ndarray:
     return np.stack([xyz[..., 0], xyz[..., 2], -xyz[..., 1]], -1)
 
 
-def save_preview(result: results.Result, path: str | Path, conf_quantile: float = results.CONF_QUANTILE,
+def save_preview(result: results.Result, path: str | Path, conf_quantile: float | results.Cut = results.CONF_QUANTILE,
                  max_points: int = MAX_POINTS, seed: int = 0) -> Path:
     """Write ``path`` (PNG): on the left a perspective view, on the right the view from above,
     of at most ``max_points`` confident points (a seeded random subset, in their pixels'

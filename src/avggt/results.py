@@ -199,30 +199,54 @@ class PointSample:
         return kept_words(self.kept, self.finite, self.constant)
 
 
-def sample_points(result: Result, quantile: float | None = CONF_QUANTILE, max_points: int | None = None,
-                  seed: int = 0) -> PointSample:
-    """The finite points of ``result`` whose confidence is at least its ``quantile`` (every
-    finite one with ``None``), at most ``max_points`` of them (a seeded random subset:
-    ``np.random.default_rng(seed).choice`` of their frame-major indices, sorted), read a frame
-    at a time, so a store of any length fits in memory: the same points as :func:`confident`
-    and the subset of its ``np.nonzero``."""
+@dataclasses.dataclass(frozen=True)
+class Cut:
+    """A result's confidence rule found once (:func:`confidence_cut`), for the views that keep
+    its confident points to share: the ``threshold`` (``None`` where no point is finite), the
+    ``finite`` count, and whether the finite confidences are one value (``constant``)."""
+
+    threshold: Any
+    finite: int
+    constant: bool
+
+
+def confidence_cut(result: Result, quantile: float = CONF_QUANTILE) -> Cut:
+    """The ``quantile`` of ``result``'s finite confidences, found a frame at a time (three
+    passes; :func:`_threshold`), as a :class:`Cut` that every view of ``result`` can take in
+    place of ``quantile``, so several outputs of one long stream read its store once for it."""
+    return Cut(*_threshold(result, quantile))
+
+
+def sample_points(result: Result, quantile: float | Cut | None = CONF_QUANTILE, max_points: int | None = None,
+                  seed: int | np.random.Generator = 0) -> PointSample:
+    """The finite points of ``result`` whose confidence is at least its ``quantile`` (or a
+    :class:`Cut` of it; every finite one with ``None``), at most ``max_points`` of them (a
+    seeded random subset: ``np.random.default_rng(seed).choice`` of their frame-major indices,
+    sorted), read a frame at a time, so a store of any length fits in memory: the same points
+    as :func:`confident` and the subset of its ``np.nonzero``."""
     if max_points is not None and max_points < 1:
         raise ValueError(f"max_points must be positive; got {max_points}")
-    threshold, finite, constant = (None, 0, False) if quantile is None else _threshold(result, quantile)
-    counts = [int(_kept_in(frame, threshold).sum()) for frame in frames(result, ("points", "conf"))]
-    kept = sum(counts)
-    pick = np.arange(kept)
-    if max_points is not None and kept > max_points:
-        pick = np.sort(np.random.default_rng(seed).choice(kept, max_points, replace=False))
-    starts = np.cumsum([0, *counts])
+    cut = quantile if isinstance(quantile, Cut) or quantile is None else confidence_cut(result, quantile)
+    threshold = None if cut is None else cut.threshold
+    pick = starts = None
+    if max_points is not None:  # a pass to count the kept points, so the subset is drawn over all of them
+        counts = [int(_kept_in(frame, threshold).sum()) for frame in frames(result, ("points", "conf"))]
+        if sum(counts) > max_points:
+            pick = np.sort(np.random.default_rng(seed).choice(sum(counts), max_points, replace=False))
+            starts = np.cumsum([0, *counts])
+    kept = 0
     chosen = [(np.zeros(0, np.int64),) * 3 + (np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.float32))]
-    for i, frame in enumerate(frames(result, ("points", "conf", "images")) if len(pick) else ()):
-        mine = pick[(pick >= starts[i]) & (pick < starts[i + 1])] - starts[i]
-        row, col = (axis[mine] for axis in np.nonzero(_kept_in(frame, threshold)))
+    for i, frame in enumerate(frames(result, ("points", "conf", "images"))):
+        row, col = np.nonzero(_kept_in(frame, threshold))
+        kept += len(row)
+        if pick is not None:
+            mine = pick[(pick >= starts[i]) & (pick < starts[i + 1])] - starts[i]
+            row, col = row[mine], col[mine]
         rgb = colors({"images": frame["images"][None]})[0][row, col]
-        chosen.append((np.full(len(mine), i), row, col, frame["points"][row, col], frame["conf"][row, col], rgb))
+        chosen.append((np.full(len(row), i), row, col, frame["points"][row, col], frame["conf"][row, col], rgb))
     frame_of, row, col, points, conf, rgb = (np.concatenate(parts) for parts in zip(*chosen))
-    return PointSample(frame_of, row, col, points, conf, rgb, kept, kept if quantile is None else finite, constant)
+    return PointSample(frame_of, row, col, points, conf, rgb, kept, kept if cut is None else cut.finite,
+                       False if cut is None else cut.constant)
 
 
 def _kept_in(frame: dict[str, np.ndarray], threshold: Any) -> np.ndarray:
@@ -232,11 +256,12 @@ def _kept_in(frame: dict[str, np.ndarray], threshold: Any) -> np.ndarray:
     return keep if threshold is None else keep & (frame["conf"] >= threshold)
 
 
-def write_confident_ply(path: str | Path, result: Result, quantile: float = CONF_QUANTILE) -> str:
+def write_confident_ply(path: str | Path, result: Result, quantile: float | Cut = CONF_QUANTILE) -> str:
     """The PLY of :func:`confident`'s points of ``result`` in their colours, read a frame at a
-    time (a store of any length fits in memory: two passes find the threshold, one writes);
-    returns :func:`kept_words`. Equal to ``write_ply(path, points[keep], colors[keep])``."""
-    threshold, finite, constant = _threshold(result, quantile)
+    time (a store of any length fits in memory: three passes find the threshold, unless a
+    :class:`Cut` is given, one writes); returns :func:`kept_words`. Equal to
+    ``write_ply(path, points[keep], colors[keep])``."""
+    threshold, finite, constant = dataclasses.astuple(quantile if isinstance(quantile, Cut) else confidence_cut(result, quantile))
     kept = [0]
 
     def parts() -> Iterator[tuple[np.ndarray, np.ndarray]]:

@@ -7,6 +7,7 @@ failures are reported at the end."""
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -73,31 +74,35 @@ def exit_code(failures: list[str]) -> int:
 
 
 def _writers(arrays: dict[str, np.ndarray], outputs: dict[str, Path], names: list[str]) -> dict[str, Callable[[], str]]:
-    """Each output but the npz: a function that writes it and says what it wrote."""
+    """Each output but the npz: a function that writes it and says what it wrote. The
+    confidence rule they share is found once, by the first that needs it (three passes over a
+    stream's store, not three an output)."""
+    cut = functools.cache(lambda: results.confidence_cut(arrays))
+
     def ply() -> str:
-        return f"wrote {outputs['ply']} ({results.write_confident_ply(outputs['ply'], arrays)})"
+        return f"wrote {outputs['ply']} ({results.write_confident_ply(outputs['ply'], arrays, cut())})"
 
     def colmap() -> str:
         from ..colmap import write_colmap
 
-        counts = write_colmap(arrays, outputs["colmap"], image_names=names)
+        counts = write_colmap(arrays, outputs["colmap"], image_names=names, conf_quantile=cut())
         return (f"wrote a COLMAP model to {outputs['colmap']}: sparse/0 ({counts['cameras']} cameras, {counts['points']:,} points) "
                 "and images/ (the images as the model saw them)")
 
     def preview() -> str:
         from ..preview import save_preview
 
-        save_preview(arrays, outputs["preview"])
+        save_preview(arrays, outputs["preview"], conf_quantile=cut())
         return f"wrote {outputs['preview']}"
 
-    return {"ply": ply, "colmap": colmap, "preview": preview, "glb": lambda: write_glb_file(arrays, outputs["glb"])}
+    return {"ply": ply, "colmap": colmap, "preview": preview, "glb": lambda: write_glb_file(arrays, outputs["glb"], cut())}
 
 
-def write_glb_file(arrays: results.Result, path: Path) -> str:
+def write_glb_file(arrays: results.Result, path: Path, quantile: float | results.Cut = results.CONF_QUANTILE) -> str:
     """``arrays``' scene written to the glTF binary ``path`` (:func:`avggt.glb.write_glb`); what was written, in words."""
     from ..glb import NOMINAL_FOV, write_glb
 
-    counts = write_glb(path, arrays)
+    counts = write_glb(path, arrays, quantile)
     cameras = f"{counts['cameras']} camera frusta" if counts["cameras"] else "no camera frusta: the outputs hold no cameras"
     if counts["nominal"]:
         cameras += f", {counts['nominal']} at a nominal {math.degrees(NOMINAL_FOV):.0f}-degree field of view (unusable focal lengths)"
