@@ -44,10 +44,6 @@ def test_frames_read_back_exactly_with_their_names(tmp_path):
     for k in stacked:
         assert np.array_equal(store[k], stacked[k])
     assert np.array_equal(store.frame(5)["points"], frames[5]["points"])
-    taken = store.take([4, 1])
-    assert list(taken["names"]) == ["clip.mp4_0004.png", "clip.mp4_0001.png"] and str(taken["settings"]) == '{"stream": true}'
-    for k in stacked:
-        assert np.array_equal(taken[k], stacked[k][[4, 1]])
     with pytest.raises(IndexError, match="frame 6 of a store of 6"):
         store.frame(6)
     with pytest.raises(ValueError, match="opened read-only"):

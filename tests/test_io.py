@@ -12,7 +12,7 @@ from safetensors.torch import save_file
 from avggt.geometry import quaternion_to_matrix
 from avggt.inference import model_inputs, standardize
 from avggt.adapters.registry import checkpoint_family
-from avggt.images import find_images, load_inputs, read_video
+from avggt.images import find_images, iter_video, load_inputs
 from avggt.weights import checkpoint_keys, load_state_dict
 from avggt.testing import build
 
@@ -41,9 +41,9 @@ def folder(tmp_path):
 
 def test_video_frames_are_sampled_every_n_up_to_max(tmp_path):
     video = write_video(tmp_path / "clip.mp4")
-    frames = read_video(video, every=3)
+    frames = [image for _, image in iter_video(video, every=3)]
     assert [round(np.asarray(f).mean() / 30) for f in frames] == [0, 3, 6]
-    assert len(read_video(video, every=2, max_frames=2)) == 2
+    assert len(list(iter_video(video, every=2, max_frames=2))) == 2
     images, names, available = load_inputs(video, width=70, every=2, max_frames=3)
     assert images.shape == (3, 3, 42, 70) and names == ["clip_000000.png", "clip_000002.png", "clip_000004.png"]
     assert available == 3
@@ -55,7 +55,7 @@ def test_a_broken_video_is_named(tmp_path):
     bad = tmp_path / "bad.mp4"
     bad.write_bytes(b"not a video at all" * 10)
     with pytest.raises(ValueError, match="cannot read video .*bad.mp4"):
-        read_video(bad)
+        list(iter_video(bad))
 
 
 def test_folder_sampling_and_file_lists(folder):
@@ -279,7 +279,7 @@ def test_a_video_frame_that_does_not_decode_is_named_or_skipped(tmp_path):
 
     video = corrupt_frame(write_video(tmp_path / "clip.mp4", frames=7), 3)
     with pytest.raises(ValueError, match="cannot decode frame 3 of video .*clip.mp4"):
-        read_video(video)
+        list(iter_video(video))
     given = []
     with pytest.raises(BadFrame, match="frame clip_000003.png: cannot decode it") as stop:
         for image, name in iter_inputs(video, width=70):

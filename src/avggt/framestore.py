@@ -174,18 +174,6 @@ class FrameStore(Mapping[str, np.ndarray]):
         for i in range(len(self)):
             yield {k: self._arrays[k][i] for k in keys}
 
-    def take(self, indices: Iterable[int]) -> dict[str, np.ndarray]:
-        """The frames ``indices`` as an npz-like dict in memory (their arrays stacked, their
-        names, the settings): a viewer's every k-th frame of a store too long to hold whole."""
-        indices = list(indices)
-        frames = [self.frame(i) for i in indices]
-        taken = {k: np.stack([f[k] for f in frames]) if frames else a[:0] for k, a in self._arrays.items()}
-        names = self.names
-        taken["names"] = np.array([names[i] for i in indices])
-        if self.settings is not None:
-            taken["settings"] = np.array(self.settings)
-        return taken
-
     def _frames_of(self, key: str) -> Iterator[np.ndarray]:
         array = self._arrays[key]
         for i in range(len(self)):

@@ -104,11 +104,6 @@ def _packets(container: Any, path: str | Path) -> Iterator[Any]:
         raise ValueError(f"cannot read video {path} past this point: {err}") from None
 
 
-def read_video(path: str | Path, every: int = 1, max_frames: int | None = None) -> list[Any]:
-    """:func:`iter_video`'s frames, all of them in a list."""
-    return [image for _, image in iter_video(path, every, max_frames)]
-
-
 def iter_inputs(
     spec: str | Path | list[str | Path], width: int = 518, patch: int = 14, every: int = 1, max_frames: int | None = None,
     skip: Callable[[str, str], None] | None = None,

@@ -67,16 +67,13 @@ def serve(result: results.Result, host: str = "127.0.0.1", port: int = 8080, max
     rgb = (sample.rgb * 255).round().astype(np.uint8)
     rank = np.empty(len(conf))
     rank[np.argsort(conf, kind="stable")] = np.arange(len(conf)) / max(len(conf) - 1, 1) * 100  # percentile of each point
-    centre = np.median(points, 0) if len(points) else np.zeros(3)
-    radius = float(np.percentile(np.linalg.norm(points - centre, axis=-1), 90)) if len(points) else 1.0
+    centre, radius, initial_size = _scale(points, np.zeros(3))
 
     server = viser.ViserServer(host=host, port=port, verbose=False)
     server.scene.set_up_direction("-y")  # OpenCV axes: y points down
     gui = server.gui
     percentile = gui.add_slider("Confidence percentile", min=0, max=100, step=1, initial_value=50)
     frame_range = gui.add_multi_slider("Frames", min=0, max=max(frames - 1, 1), step=1, initial_value=(0, max(frames - 1, 1)))
-    # About the size at which the points shown at first would tile a square as wide as the cloud.
-    initial_size = 2 * radius / math.sqrt(max(len(points) / 2, 1))
     size = gui.add_slider("Point size", min=initial_size / 10, max=initial_size * 10, step=initial_size / 10, initial_value=initial_size)
     show_cameras = gui.add_checkbox("Cameras", initial_value=True)
     status = gui.add_markdown("")
@@ -133,28 +130,32 @@ class LiveScene:
         (``points [H, W, 3]``, ``conf [H, W]``, ``images [3, H, W]``, ``camera_to_world [4, 4]``,
         ``intrinsic [3, 3]`` or ``local_points``), ``name`` its input's, shown in the panel."""
         one = {k: np.asarray(v)[None] for k, v in frame.items()}
-        keep = results.confident(one)[0]
-        points, rgb = np.asarray(one["points"][0], dtype=np.float32)[keep], results.colors(one)[0][keep]
-        if len(points) > self.frame_points:
-            pick = np.sort(self._rng.choice(len(points), self.frame_points, replace=False))
-            points, rgb = points[pick], rgb[pick]
+        sample = results.sample_points(one, max_points=self.frame_points, seed=self._rng)
+        points, rgb = sample.points.astype(np.float32), sample.rgb
         c2w = np.asarray(one["camera_to_world"][0], dtype=np.float64)
         if self.frames == 0:  # the scale of the scene, and where new browsers start, from the first frame
-            centre = np.median(points, 0) if len(points) else c2w[:3, 3]
-            self._radius = float(np.percentile(np.linalg.norm(points - centre, axis=-1), 90)) if len(points) else 1.0
-            self._size = 2 * self._radius / math.sqrt(max(len(points) / 2, 1))
+            centre, self._radius, self._size = _scale(points, c2w[:3, 3])
             _aim(self.server, centre, self._radius, c2w)
         i = self.frames
         self.server.scene.add_point_cloud(f"/frames/{i}", points, (rgb * 255).round().astype(np.uint8), point_size=self._size)
         K = results.intrinsics(one)[0]
         if results.usable_focals(K):
-            _frustum(self.server, f"/cameras/{i}", K, c2w, keep.shape, _thumbnail(one["images"][0]), self._radius)
+            _frustum(self.server, f"/cameras/{i}", K, c2w, one["conf"].shape[1:], _thumbnail(one["images"][0]), self._radius)
         self.frames, self.points = self.frames + 1, self.points + len(points)
         plural = "s" if self.frames != 1 else ""
         self.status.content = f"{self.frames:,} frame{plural}, {self.points:,} points" + (f" (the last: {name})" if name else "")
 
     def stop(self) -> None:
         self.server.stop()
+
+
+def _scale(points: np.ndarray, empty_centre: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """A scene's centre (the points' median; ``empty_centre`` for none), radius (90% of the
+    points within it) and point size: about the size at which the points shown at first
+    (half of them) would tile a square as wide as the cloud."""
+    centre = np.median(points, 0) if len(points) else empty_centre
+    radius = float(np.percentile(np.linalg.norm(points - centre, axis=-1), 90)) if len(points) else 1.0
+    return centre, radius, 2 * radius / math.sqrt(max(len(points) / 2, 1))
 
 
 def until_ctrl_c() -> None:

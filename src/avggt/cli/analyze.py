@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from .. import results
 from ..adapters.registry import FAMILIES
 from .arguments import add_command, check_device, check_output, check_sampling, family_of, input_options, model_options
 from .formatting import peak_memory, table
@@ -86,6 +87,6 @@ def command(args: argparse.Namespace) -> int:
         for name, _ in sweeps:
             written.append(analysis.plot_sweep(report[f"sweep_{name}"], name, folder / f"sweep_{name}.png"))
         print("wrote " + ", ".join(map(str, written)))
-    out.write_text(json.dumps(report, indent=2, default=str))
+    results.write_text(out, json.dumps(report, indent=2, default=str))
     print(f"wrote {out}; load {load_seconds:.1f} s, {peak_memory(args.device)}")
     return 0

@@ -7,6 +7,7 @@ import json
 import time
 from typing import Any
 
+from .. import results
 from .arguments import (add_command, check_config, check_device, check_output, check_t_early, family_of, model_options,
                         t_early_option)
 from .formatting import peak_memory, table
@@ -66,8 +67,7 @@ def command(args: argparse.Namespace) -> int:
     feedback.close()
     print(table(rows))
     written = write_rows(rows, out)
-    written.append(out.with_suffix(".json"))
-    written[-1].write_text(json.dumps(rows, indent=2))
+    written.append(results.write_text(out.with_suffix(".json"), json.dumps(rows, indent=2)))
     print("wrote " + ", ".join(map(str, written)))
     print(f"model: {what}; load {load_seconds:.1f} s, evaluation {time.perf_counter() - start:.1f} s, {peak_memory(args.device)}")
     return 0

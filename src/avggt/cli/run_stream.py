@@ -95,7 +95,7 @@ def command(args: argparse.Namespace, fam: Family, config: AVGGTConfig | None, m
     except BadFrame as err:
         raise ValueError(f"{err}; nothing was streamed ({SKIP_HINT})") from None
     if first is None:
-        given = " ".join(map(str, args.images)) if isinstance(args.images, list) else args.images
+        given = " ".join(map(str, args.images))
         why = f"all {len(skipped)} frames were skipped" if skipped else "an empty video, or --every / --max-frames leave none"
         raise ValueError(f"--images {given}: no frames to stream ({why}); give a video or images with at least one frame")
     model, what, load_seconds = load_model(args, fam, feedback)

@@ -37,8 +37,7 @@ def command(args: argparse.Namespace) -> int:
     from ..viewer import random_result, serve, until_ctrl_c
 
     if (args.result is None) == (args.weights is None):
-        print("avggt view: give a result .npz or --weights random (one of them)", file=sys.stderr)
-        return 2
+        raise ValueError("give a result .npz or --weights random (one of them)")
     if args.glb:
         from ..glb import require_trimesh
 
