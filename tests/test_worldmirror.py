@@ -179,6 +179,27 @@ def test_normalized_rope_rotates_the_specials_and_is_sized_from_the_layout():
     assert type(patched).__name__.startswith("AVGGTGridSizedRope")
 
 
+@pytest.mark.parametrize("axis", [0, 1])
+def test_a_rope_position_past_the_grid_is_a_clear_error_before_the_lookup(axis):
+    """The grid-sized RoPE reads cell ``row * columns + column``: a column one past the grid
+    read the next row's cell (a wrong rotation, no error), a row past it an IndexError (a CUDA
+    device-side assert). Now either is a ValueError naming the patch grid and the table's
+    cells, raised before any RoPE table is read (no attention with RoPE has returned)."""
+    model = stand_in()
+    trunk = model.visual_geometry_transformer
+    getter = trunk.pos_getter
+    shift = torch.tensor([1, 0] if axis == 0 else [0, 1])
+    trunk.pos_getter = lambda *args: getter(*args) + shift  # every row (or column) one further: the last past the grid
+    avggt.patch_model(model, sigma=4, t_early=1)
+    returned = []
+    for m in model.modules():
+        if hasattr(m, "qkv") and getattr(m, "rope", None) is not None:
+            m.register_forward_hook(lambda *_: returned.append(True))
+    with torch.no_grad(), pytest.raises(ValueError, match=r"grid of 3 x 5 patches .* RoPE grid to 4 x 6 cells"):
+        _whole(model, *views(1, 2))
+    assert not returned
+
+
 def test_two_threads_with_different_shapes_and_priors():
     model = avggt.patch_model(stand_in(), mean_weight="count")
     inputs = [views(1, 3, True, seed=1), views(2, 2, False, seed=2)]

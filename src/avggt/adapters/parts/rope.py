@@ -9,8 +9,8 @@ forward the call's layout bounds every position: patches sit at their grid index
 special tokens take position 0), so ``max(n_h, n_w) + 1`` table rows cover them. The
 table's rows do not depend on its length (row ``p`` is ``cos/sin(p * inv_freq)`` whatever
 the length), so the module's own table, called with that length, gives the same numbers as
-its forward; a position past the bound is a clear error before the first lookup
-(:func:`check_positions`) rather than a wrong rotation or a CUDA device-side assert.
+its forward; a position past the bound (of either table) is a clear error before the first
+lookup (:func:`check_positions`) rather than a wrong rotation or a CUDA device-side assert.
 Outside its model's forward the module runs as upstream's.
 
 The rotation is the one these modules apply, each half of a head (rows, then columns) as
@@ -69,11 +69,7 @@ def layout_sized(parts: RopeTable) -> type:
         if call is None or call.state is not self._avggt_state:
             return super(mixin, self).forward(tokens, positions)
         length = max(call.layout.grid) + 1
-        # compiled, a read would break the graph; a planner's fake tensors and meta tensors have no values to read
-        if (not torch.compiler.is_compiling() and not is_fake(positions) and positions.device.type != "meta"
-                and "rope" not in call.checked):
-            check_positions(positions, length, call.layout)
-            call.checked.add("rope")
+        check_once(call, positions, (length, length), f"table to {length} rows (positions 0 to {length - 1})")
         cos, sin = parts.lookup(self, tokens.size(-1) // 2, length, tokens.device, tokens.dtype)
         return rotate_2d(tokens, positions, cos, sin)
 
@@ -82,19 +78,30 @@ def layout_sized(parts: RopeTable) -> type:
     return mixin
 
 
-def check_positions(positions: torch.Tensor, length: int, layout: Any) -> None:
-    """Raise a clear error if a position lies outside a table of ``length`` rows, before the
-    lookup reads it: on CUDA an index past an embedding table is a device-side assert, which
-    poisons the process's CUDA context. Checked once a call, on its first RoPE (one read of
-    the device; not under ``torch.compile``, which would break the graph there)."""
-    low, high = (int(v) for v in torch.aminmax(positions.detach()))
-    if low < 0 or high >= length:
+def check_once(call: Any, positions: torch.Tensor, bounds: tuple[int, int], table: str) -> None:
+    """:func:`check_positions` once a call, on its first RoPE: one read of the device, where
+    there are values to read (compiled, a read would break the graph; a planner's fake
+    tensors and meta tensors have none)."""
+    if torch.compiler.is_compiling() or is_fake(positions) or positions.device.type == "meta" or "rope" in call.checked:
+        return
+    check_positions(positions, bounds, call.layout, table)
+    call.checked.add("rope")
+
+
+def check_positions(positions: torch.Tensor, bounds: tuple[int, int], layout: Any, table: str) -> None:
+    """Raise a clear error if a ``(row, column)`` position lies outside the ``bounds`` of a
+    RoPE table (described by ``table``), before the lookup reads it: on CUDA an index past an
+    embedding table is a device-side assert, which poisons the process's CUDA context; in a
+    grid's table a column past the grid reads the next row's cell, a wrong rotation."""
+    flat = positions.detach().reshape(-1, positions.shape[-1])
+    low, *highs = (int(v) for v in torch.cat([flat.amin().reshape(1), flat.amax(0)]))
+    if low < 0 or any(high >= bound for high, bound in zip(highs, bounds)):
         n_h, n_w = layout.grid
         raise ValueError(
-            f"avggt: the model's RoPE positions run from {low} to {high}, but the call's images are a grid of "
-            f"{n_h} x {n_w} patches ({layout.describe()}), which sizes the RoPE table to {length} rows "
-            f"(positions 0 to {length - 1}); the positions the model built do not match the image size it was "
-            "called on (its patch size, or a position offset avggt does not know)"
+            f"avggt: the model's RoPE positions run from {low} to {highs[0]} (rows) and {highs[1]} (columns), but the "
+            f"call's images are a grid of {n_h} x {n_w} patches ({layout.describe()}), which sizes the RoPE {table}; "
+            "the positions the model built do not match the image size it was called on (its patch size, or a "
+            "position offset avggt does not know)"
         )
 
 
@@ -156,6 +163,7 @@ def grid_sized(parts: GridRopeTable) -> type:
             return super(mixin, self).forward(tokens, positions)
         shift = 1 if call.layout.specials else 0
         rows, cols = (n + shift for n in call.layout.grid)
+        check_once(call, positions, (rows, cols), f"grid to {rows} x {cols} cells (rows 0 to {rows - 1}, columns 0 to {cols - 1})")
         sin, cos = getattr(self, parts.table)(rows, cols, tokens.device, tokens.dtype)
         cell = (positions[..., 0] * cols + positions[..., 1]).long()
         return tokens * F.embedding(cell, cos).unsqueeze(1) + rotate_half(tokens) * F.embedding(cell, sin).unsqueeze(1)
