@@ -6,7 +6,7 @@ layout: one frame, numbered after the frames its cache holds, checked before any
 from __future__ import annotations
 
 import inspect
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import nn
@@ -45,6 +45,24 @@ class CausalAggregator(AlternatingAggregator):
             return (f"its aggregator runs aa_order={list(agg.aa_order)} with aa_block_size={agg.aa_block_size}; avggt's "
                     "causal block loop runs the released order (aa_order ['frame', 'global'], aa_block_size 1)")
         return super().refusal()
+
+    def causal_blocks(self, tokens: torch.Tensor, pos: torch.Tensor, B: int, S: int, memory: str,
+                      run_global: Callable[[int, nn.Module, torch.Tensor, torch.Tensor], torch.Tensor]) -> list[torch.Tensor | None]:
+        """The released block loop, which :meth:`refusal` admits alone: frame block ``g`` on
+        ``tokens [B*S, P, C]`` (positions ``pos``), then ``run_global(g, block, x, pos)``, the
+        family's call of global block ``g`` on ``x [B, S*P, C]`` with its mask or cache entry
+        (a cached step's one frame: ``S`` is 1). Returns each pair's outputs side by side;
+        under ``"heads"`` only those the heads read (``None`` elsewhere)."""
+        agg = self.entry()
+        P, C = tokens.shape[-2:]
+        keep = self.head_layers() if memory == "heads" else range(len(agg.global_blocks))
+        outputs: list[torch.Tensor | None] = []
+        for g in range(len(agg.global_blocks)):
+            tokens = agg.frame_blocks[g](tokens.reshape(B * S, P, C), pos=pos.reshape(B * S, P, 2))
+            frame_out = tokens.reshape(B, S, P, C)
+            tokens = run_global(g, agg.global_blocks[g], tokens.reshape(B, S * P, C), pos.reshape(B, S * P, 2))
+            outputs.append(torch.cat([frame_out, tokens.reshape(B, S, P, C)], dim=-1) if g in keep else None)
+        return outputs
 
     def frame_parallel_refusal(self) -> str:
         return ("its global layers are causal: a frame attends to the frames before it, which a frame-parallel split "

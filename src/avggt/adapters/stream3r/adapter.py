@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import Any, Callable
 
 import torch
+from torch import nn
 
 from ...causal import CAUSAL_LAYERS, BlockCausal, CausalCalls, FrameWindow, LayerCache, StreamStart
 from ...config import AVGGTConfig
@@ -86,17 +87,14 @@ class STream3RAdapter(CausalAggregator):
         agg = self.entry()
         tokens, pos = trunk_inputs(method, (images,), {"mode": "full"}, self.first_block())
         B, S = images.shape[:2]
-        P, C = tokens.shape[-2:]
-        keep = self.head_layers() if memory == "heads" else range(len(agg.global_blocks))
-        mask = None if mode == "full" else BlockCausal(S, P, MASK_WINDOW if mode == "window" else CAUSAL)
-        outputs: list[torch.Tensor | None] = []
-        for g in range(len(agg.global_blocks)):
-            tokens = agg.frame_blocks[g](tokens.reshape(B * S, P, C), pos=pos.reshape(B * S, P, 2))
-            frame_out = tokens.reshape(B, S, P, C)
-            if past is not None:
-                entry = past[g] if isinstance(past[g], LayerCache) else StreamStart(self.cache_window(mode))
-                tokens, past[g] = agg.global_blocks[g](tokens.reshape(B, P, C), pos=pos.reshape(B, P, 2), kv_cache=entry)
-            else:
-                tokens = agg.global_blocks[g](tokens.reshape(B, S * P, C), pos=pos.reshape(B, S * P, 2), attn_mask=mask)
-            outputs.append(torch.cat([frame_out, tokens.reshape(B, S, P, C)], dim=-1) if g in keep else None)
+        mask = None if mode == "full" else BlockCausal(S, tokens.shape[-2], MASK_WINDOW if mode == "window" else CAUSAL)
+
+        def run_global(g: int, block: nn.Module, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+            if past is None:
+                return block(x, pos=p, attn_mask=mask)
+            entry = past[g] if isinstance(past[g], LayerCache) else StreamStart(self.cache_window(mode))
+            out, past[g] = block(x, pos=p, kv_cache=entry)
+            return out
+
+        outputs = self.causal_blocks(tokens, pos, B, S, memory, run_global)
         return (outputs, agg.patch_start_idx) if past is None else (outputs, agg.patch_start_idx, past)

@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Any, Callable
 
 import torch
+from torch import nn
 
 from ...causal import CAUSAL_LAYERS, BlockCausal
 from ...config import AVGGTConfig
@@ -67,20 +68,14 @@ class StreamVGGTAdapter(CausalAggregator):
         agg = self.entry()
         tokens, pos = trunk_inputs(method, (images,), {}, self.first_block())
         B, S = images.shape[:2]
-        P, C = tokens.shape[-2:]
-        keep = self.head_layers() if memory == "heads" else range(len(agg.global_blocks))
-        step = dict(use_cache=True) if cached else dict(attn_mask=BlockCausal(S, P))  # the causal layers need no dense mask
-        outputs: list[torch.Tensor | None] = []
-        for g in range(len(agg.global_blocks)):
-            out = {}
-            for kind in agg.aa_order:
-                if kind == "frame":
-                    tokens = agg.frame_blocks[g](tokens.reshape(B * S, P, C), pos=pos.reshape(B * S, P, 2))
-                elif cached:
-                    tokens, past[g] = agg.global_blocks[g](tokens.reshape(B, P, C), pos=pos.reshape(B, P, 2), past_key_values=past[g], **step)
-                else:
-                    tokens = agg.global_blocks[g](tokens.reshape(B, S * P, C), pos=pos.reshape(B, S * P, 2), **step)
-                out[kind] = tokens.reshape(B, S, P, C)
-            outputs.append(torch.cat([out["frame"], out["global"]], dim=-1) if g in keep else None)
+        mask = BlockCausal(S, tokens.shape[-2])  # the causal layers need no dense mask
+
+        def run_global(g: int, block: nn.Module, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+            if not cached:
+                return block(x, pos=p, attn_mask=mask)
+            out, past[g] = block(x, pos=p, past_key_values=past[g], use_cache=True)
+            return out
+
+        outputs = self.causal_blocks(tokens, pos, B, S, memory, run_global)
         return (outputs, agg.patch_start_idx, past) if cached else (outputs, agg.patch_start_idx)
 
