@@ -68,7 +68,7 @@ def write_glb(path: str | Path, result: results.Result, quantile: float | result
     scene = trimesh.Scene()
     scene.add_geometry(trimesh.PointCloud(points, colors=rgb), geom_name="points", node_name="points")
     counts: dict[str, Any] = {"points": len(points), "kept": sample.words(), "cameras": 0, "nominal": 0}
-    if "camera_to_world" in result and ("intrinsic" in result or "local_points" in result):
+    if "camera_to_world" in result and results.has_intrinsics(result):
         frames, height, width = results.shape_of(result, "conf")
         focal = results.intrinsics(result)[:, 1, 1]
         c2w = np.asarray(result["camera_to_world"], dtype=np.float64)

@@ -70,10 +70,4 @@ def save_preview(result: results.Result, path: str | Path, conf_quantile: float 
     path_note = "camera path in green" if cameras else "no cameras in this model's outputs"
     fig.suptitle(f"{frames} frames, {sample.kept:,} confident points ({len(xyz):,} drawn); {path_note}")
     fig.tight_layout(rect=(0, 0.05, 1, 0.94))
-    path = Path(path)
-    try:
-        with results.atomic_output(path) as tmp:  # the earlier preview stays until this one is whole
-            fig.savefig(tmp)
-    finally:
-        plt.close(fig)
-    return path
+    return results.save_figure(fig, path)  # the earlier preview stays until this one is whole

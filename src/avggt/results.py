@@ -50,7 +50,7 @@ def check_result(result: Result, path: str | Path) -> Result:
     missing = [k for k in REQUIRED if k not in result]
     if missing:
         raise ValueError(f"{path} lacks {', '.join(missing)}: write it with 'avggt run'")
-    if "intrinsic" not in result and "local_points" not in result:
+    if not has_intrinsics(result):
         raise ValueError(f"{path} has neither 'intrinsic' (VGGT) nor 'local_points' (pi3) to place the cameras")
     return result
 
@@ -84,6 +84,12 @@ def colors(result: Result) -> np.ndarray:
     return np.clip(np.asarray(result["images"], dtype=np.float32).transpose(0, 2, 3, 1), 0, 1)
 
 
+def has_intrinsics(result: Result) -> bool:
+    """Whether ``result`` gives its cameras' intrinsics: the model's own (``intrinsic``) or
+    camera-frame points to fit them from (``local_points``)."""
+    return "intrinsic" in result or "local_points" in result
+
+
 def intrinsics(result: Result) -> np.ndarray:
     """``[S, 3, 3]`` pixel intrinsics (VGGT's convention: pixel ``(v, u)`` at ``(u, v)``): the
     model's own (VGGT), or fitted to the camera-frame points for pi3, which predicts none
@@ -99,7 +105,7 @@ def require_cameras(result: Result, purpose: str) -> None:
     poses (``extrinsic``) and intrinsics (``intrinsic``, or ``local_points`` to fit them from);
     a model that predicts world points only (MapAnything's stand-in) has neither."""
     missing = ["'extrinsic'"] if "extrinsic" not in result else []
-    if "intrinsic" not in result and "local_points" not in result:
+    if not has_intrinsics(result):
         missing.append("'intrinsic' (or 'local_points' to fit it from)")
     if missing:
         raise ValueError(f"{purpose} needs cameras, and this model's outputs have no {' nor '.join(missing)}: they hold "
@@ -357,6 +363,19 @@ def write_text(path: str | Path, text: str) -> Path:
     """``text`` (UTF-8) at ``path``, written atomically (:func:`atomic_output`)."""
     with atomic_output(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
+def save_figure(fig: Any, path: str | Path, **savefig: Any) -> Path:
+    """A matplotlib figure written to ``path`` atomically (:func:`atomic_output`: an earlier
+    picture there stays until this one is whole), then closed."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp, **savefig)
+    finally:
+        plt.close(fig)
     return Path(path)
 
 

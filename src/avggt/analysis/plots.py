@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 
-from ..results import atomic_output
+from ..results import save_figure
 from .stats import LayerStats
 
 
@@ -19,16 +19,6 @@ def _pyplot():
     except ImportError:
         raise ImportError("plots need matplotlib: pip install 'avggt[plot]'") from None
     return plt
-
-
-def _save(fig, path: str | Path, dpi: int) -> Path:
-    """``fig`` written to ``path`` atomically (an earlier plot stays until this one is whole), then closed."""
-    try:
-        with atomic_output(path) as tmp:
-            fig.savefig(tmp, dpi=dpi)
-    finally:
-        _pyplot().close(fig)
-    return Path(path)
 
 
 def plot_layer_curves(stats: list[LayerStats], path: str | Path, t_early: int | None = None, t_end: int | None = None) -> Path:
@@ -51,7 +41,7 @@ def plot_layer_curves(stats: list[LayerStats], path: str | Path, t_early: int | 
                 ax.text(mark, ax.get_ylim()[1], label, ha="center", va="bottom", fontsize=8)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    return _save(fig, path, dpi=100)
+    return save_figure(fig, path, dpi=100)
 
 
 def plot_layer_attention(stats: LayerStats, images: torch.Tensor, path: str | Path, patch: int = 14, zoom: int = 64) -> Path:
@@ -84,7 +74,7 @@ def plot_layer_attention(stats: LayerStats, images: torch.Tensor, path: str | Pa
         axes[0, 2].imshow(stats.matrix[:zoom, :zoom].numpy(), cmap="viridis")
         axes[0, 2].set(title=f"zoom: first {zoom} tokens")
     fig.tight_layout()
-    return _save(fig, path, dpi=100)
+    return save_figure(fig, path, dpi=100)
 
 
 def plot_sweep(rows: list[dict], param: str, path: str | Path) -> Path:
@@ -104,4 +94,4 @@ def plot_sweep(rows: list[dict], param: str, path: str | Path) -> Path:
     ax_speed.set(title="speedup", xlabel=param)
     ax_speed.legend(fontsize=8)
     fig.tight_layout()
-    return _save(fig, path, dpi=100)
+    return save_figure(fig, path, dpi=100)
