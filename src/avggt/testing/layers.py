@@ -105,6 +105,17 @@ class PositionGetter:
         return grid.reshape(1, height * width, 2).to(device).expand(batch, -1, -1).clone()
 
 
+RESNET_MEAN = (0.485, 0.456, 0.406)  # the image normalisation of the VGGT-style trunks
+RESNET_STD = (0.229, 0.224, 0.225)
+
+
+def per_frame(token: torch.Tensor, B: int, S: int, first: bool = True) -> torch.Tensor:
+    """``(1, 2, n, C)`` -> ``(B*S, n, C)``: slot 0 for the call's first frame where it is the
+    sequence's frame 0 (``first``; a cached step's later frame is not), slot 1 for every other frame."""
+    opening = token[:, :1] if first else token[:, 1:]
+    return torch.cat([opening.expand(B, 1, -1, -1), token[:, 1:].expand(B, S - 1, -1, -1)], dim=1).reshape(B * S, *token.shape[2:])
+
+
 def special_positions(patch_pos: torch.Tensor, specials: int) -> torch.Tensor:
     """Patch positions shifted by one, with ``(0, 0)`` for the special tokens in front."""
     zeros = torch.zeros(patch_pos.shape[0], specials, 2, dtype=patch_pos.dtype, device=patch_pos.device)

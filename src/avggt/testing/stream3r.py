@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from . import streamvggt
-from .layers import RopeAttention, RopeBlock, special_positions
+from .layers import RopeAttention, RopeBlock, per_frame, special_positions
 from .vggt import VGGT
 from .vggt import Aggregator as VGGTAggregator
 
@@ -78,13 +78,6 @@ class Block(RopeBlock):
         return x + self.ls2(self.mlp(self.norm2(x))), kv_cache
 
 
-def _slots(token: torch.Tensor, B: int, S: int, first: bool) -> torch.Tensor:
-    """``(1, 2, n, C)`` -> ``(B*S, n, C)``: slot 0 for the call's first frame when it is the
-    stream's frame 0 (``first``), slot 1 for every other frame."""
-    opening = token[:, :1] if first else token[:, 1:]
-    return torch.cat([opening.expand(B, 1, -1, -1), token[:, 1:].expand(B, S - 1, -1, -1)], dim=1).reshape(B * S, *token.shape[2:])
-
-
 class STreamAggregator(VGGTAggregator):
     """VGGT's aggregator with upstream's masked or cached global blocks."""
 
@@ -97,7 +90,7 @@ class STreamAggregator(VGGTAggregator):
         if isinstance(patches, dict):
             patches = patches["x_norm_patchtokens"]
         first = kv_cache_list is None or kv_cache_list[0][0] is None
-        tokens = torch.cat([_slots(self.camera_token, B, S, first), _slots(self.register_token, B, S, first), patches], dim=1)
+        tokens = torch.cat([per_frame(self.camera_token, B, S, first), per_frame(self.register_token, B, S, first), patches], dim=1)
         pos = special_positions(self.position_getter(B * S, H // self.patch_size, W // self.patch_size, images.device), self.patch_start_idx)
         P, C = tokens.shape[1:]
         mask = attention_mask(S, P, mode, tokens.dtype, tokens.device) if kv_cache_list is None else None

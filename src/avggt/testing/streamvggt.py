@@ -25,7 +25,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from .layers import RopeAttention, RopeBlock, special_positions
-from .vggt import VGGT, _per_frame
+from .layers import per_frame
+from .vggt import VGGT
 from .vggt import Aggregator as VGGTAggregator
 
 
@@ -87,9 +88,9 @@ class Aggregator(VGGTAggregator):
         if isinstance(patches, dict):
             patches = patches["x_norm_patchtokens"]
         if use_cache:
-            camera, register = _per_frame(self.camera_token, B, frames)[-1:], _per_frame(self.register_token, B, frames)[-1:]
+            camera, register = per_frame(self.camera_token, B, frames)[-1:], per_frame(self.register_token, B, frames)[-1:]
         else:
-            camera, register = _per_frame(self.camera_token, B, S), _per_frame(self.register_token, B, S)
+            camera, register = per_frame(self.camera_token, B, S), per_frame(self.register_token, B, S)
         tokens = torch.cat([camera, register, patches], dim=1)
         pos = special_positions(self.position_getter(B * S, H // self.patch_size, W // self.patch_size, images.device), self.patch_start_idx)
         P, C = tokens.shape[1:]

@@ -7,10 +7,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import EncoderBlock, PatchEmbed, PatchEncoder, PositionGetter, RoPE2D, RopeAttention, RopeBlock, special_positions
+from .layers import (RESNET_MEAN, RESNET_STD, EncoderBlock, PatchEmbed, PatchEncoder, PositionGetter, RoPE2D, RopeAttention,
+                     RopeBlock, per_frame, special_positions)
 
-_MEAN = (0.485, 0.456, 0.406)
-_STD = (0.229, 0.224, 0.225)
 HEAD_LAYERS = (4, 11, 17, 23)
 
 
@@ -29,13 +28,6 @@ class Block(RopeBlock):
 
     def forward(self, x: torch.Tensor, pos: torch.Tensor | None = None) -> torch.Tensor:
         return self._run(x, pos=pos)
-
-
-def _per_frame(token: torch.Tensor, B: int, S: int) -> torch.Tensor:
-    """``(1, 2, n, C)`` -> ``(B*S, n, C)``: index 0 for frame 0, index 1 for every later frame."""
-    first = token[:, :1].expand(B, 1, -1, -1)
-    rest = token[:, 1:].expand(B, S - 1, -1, -1)
-    return torch.cat([first, rest], dim=1).reshape(B * S, *token.shape[2:])
 
 
 class Aggregator(nn.Module):
@@ -80,8 +72,8 @@ class Aggregator(nn.Module):
         self.camera_token = nn.Parameter(torch.randn(1, 2, 1, embed_dim) * 1e-6)
         self.register_token = nn.Parameter(torch.randn(1, 2, num_register_tokens, embed_dim) * 1e-6)
         self.patch_start_idx = 1 + num_register_tokens
-        self.register_buffer("_resnet_mean", torch.tensor(_MEAN).view(1, 1, 3, 1, 1), persistent=False)
-        self.register_buffer("_resnet_std", torch.tensor(_STD).view(1, 1, 3, 1, 1), persistent=False)
+        self.register_buffer("_resnet_mean", torch.tensor(RESNET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
+        self.register_buffer("_resnet_std", torch.tensor(RESNET_STD).view(1, 1, 3, 1, 1), persistent=False)
 
     def forward(self, images: torch.Tensor) -> tuple[list[torch.Tensor], int]:
         """Returns one ``[B, S, P, 2C]`` tensor per frame/global pair and ``patch_start_idx``."""
@@ -90,7 +82,7 @@ class Aggregator(nn.Module):
         patches = self.patch_embed(x.to(self.camera_token.dtype))
         if isinstance(patches, dict):
             patches = patches["x_norm_patchtokens"]
-        tokens = torch.cat([_per_frame(self.camera_token, B, S), _per_frame(self.register_token, B, S), patches], dim=1)
+        tokens = torch.cat([per_frame(self.camera_token, B, S), per_frame(self.register_token, B, S), patches], dim=1)
         grid = self.position_getter(B * S, H // self.patch_size, W // self.patch_size, images.device)
         pos = special_positions(grid, self.patch_start_idx)
         P, C = tokens.shape[1:]

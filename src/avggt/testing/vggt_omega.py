@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import LayerScale, Mlp, PatchEmbed
+from .layers import LayerScale, Mlp, PatchEmbed, per_frame
 
 CACHED_LAYERS = (4, 11, 17, 23)
 REGISTER_LAYERS = (2, 6, 9, 14, 20)
@@ -120,11 +120,6 @@ class RopePositionEmbedding(nn.Module):
         return angles.sin(), angles.cos()
 
 
-def _per_frame(token: torch.Tensor, B: int, S: int) -> torch.Tensor:
-    """``(1, 2, n, C)`` -> ``(B*S, n, C)``: index 0 for frame 0, index 1 for every later frame."""
-    return torch.cat([token[:, :1].expand(B, 1, -1, -1), token[:, 1:].expand(B, S - 1, -1, -1)], dim=1).reshape(B * S, *token.shape[2:])
-
-
 class Aggregator(nn.Module):
     """``forward(images [B, S, 3, H, W]) -> (24 outputs, None except at 4, 11, 17, 23; 17)``."""
 
@@ -151,7 +146,7 @@ class Aggregator(nn.Module):
     def forward(self, images: torch.Tensor) -> tuple[list[torch.Tensor | None], int]:
         B, S, _, H, W = images.shape
         x = ((images - self._resnet_mean) / self._resnet_std).reshape(B * S, 3, H, W)
-        tokens = torch.cat([_per_frame(self.camera_token, B, S), _per_frame(self.register_token, B, S), self.patch_embed(x)], dim=1)
+        tokens = torch.cat([per_frame(self.camera_token, B, S), per_frame(self.register_token, B, S), self.patch_embed(x)], dim=1)
         P, C = tokens.shape[1:]
         h, w = H // self.patch_size, W // self.patch_size
         with torch.no_grad():

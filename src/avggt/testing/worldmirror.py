@@ -13,11 +13,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..geometry import extrinsic_to_c2w, vggt_pose_to_cameras
-from .layers import PatchEmbed, PatchEncoder, PositionGetter, RopeAttention, RopeBlock
+from .layers import RESNET_MEAN, RESNET_STD, PatchEmbed, PatchEncoder, PositionGetter, RopeAttention, RopeBlock, per_frame
 from .vggt import CameraHead, DenseHead
 
-_MEAN = (0.485, 0.456, 0.406)
-_STD = (0.229, 0.224, 0.225)
 HEAD_LAYERS = (4, 11, 17, 23)
 
 
@@ -104,11 +102,6 @@ class DepthEmbed(PatchEmbed):
         return self.mlp(super().forward(x))
 
 
-def _per_frame(token: torch.Tensor, B: int, S: int) -> torch.Tensor:
-    """``(1, 2, n, C)`` -> ``(B*S, n, C)``: index 0 for frame 0, index 1 for every later frame."""
-    return torch.cat([token[:, :1].expand(B, 1, -1, -1), token[:, 1:].expand(B, S - 1, -1, -1)], dim=1).flatten(0, 1)
-
-
 class VisualGeometryTransformer(nn.Module):
     """Frame and global attention over ``[B, S, 3, H, W]`` images in [0, 1], in a loop fixed
     in code (``frame_blocks[i]``, then ``global_blocks[i]``; no ``aa_order``). Each frame
@@ -143,8 +136,8 @@ class VisualGeometryTransformer(nn.Module):
         self.cam_token = nn.Parameter(torch.randn(1, 2, 1, embed_dim) * 1e-6)
         self.reg_token = nn.Parameter(torch.randn(1, 2, num_register_tokens, embed_dim) * 1e-6)
         self.patch_start_idx = 1 + num_register_tokens + (2 if enable_cond else 0)
-        self.register_buffer("_resnet_mean", torch.tensor(_MEAN).view(1, 1, 3, 1, 1), persistent=False)
-        self.register_buffer("_resnet_std", torch.tensor(_STD).view(1, 1, 3, 1, 1), persistent=False)
+        self.register_buffer("_resnet_mean", torch.tensor(RESNET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
+        self.register_buffer("_resnet_std", torch.tensor(RESNET_STD).view(1, 1, 3, 1, 1), persistent=False)
 
     def _priors(self, priors, cond_flags, B: int, S: int, patches: torch.Tensor, H: int, W: int):
         """The pose and ray prior tokens ``[B*S, 1, C]`` and the depth prior's patch tokens
@@ -167,7 +160,7 @@ class VisualGeometryTransformer(nn.Module):
             patches = self.patch_embed(x.to(self.cam_token.dtype))
             if isinstance(patches, dict):
                 patches = patches["x_norm_patchtokens"]
-        specials = [_per_frame(self.cam_token, B, S), _per_frame(self.reg_token, B, S)]
+        specials = [per_frame(self.cam_token, B, S), per_frame(self.reg_token, B, S)]
         if self.enable_cond:
             pose, dense, ray = self._priors(priors, cond_flags, B, S, patches, H, W)
             patches = patches + dense
