@@ -44,10 +44,10 @@ class CausalAggregator(Aggregator):
         frame = torch.arange(S * P) // P
         mask = frame[:, None] >= frame[None, :]
         x = ((images - self._resnet_mean) / self._resnet_std).reshape(B * S, 3, H, W)
-        from avggt.testing.vggt import _per_frame
+        from avggt.testing.layers import per_frame
         from avggt.testing.layers import special_positions
 
-        tokens = torch.cat([_per_frame(self.camera_token, B, S), _per_frame(self.register_token, B, S), self.patch_embed(x)], 1)
+        tokens = torch.cat([per_frame(self.camera_token, B, S), per_frame(self.register_token, B, S), self.patch_embed(x)], 1)
         pos = special_positions(self.position_getter(B * S, H // 14, W // 14, images.device), self.patch_start_idx)
         outputs = []
         for frame_block, global_block in zip(self.frame_blocks, self.global_blocks):
