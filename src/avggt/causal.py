@@ -92,14 +92,6 @@ class CausalCalls:
         return bool(bound.get(self.flag)) if self.flag else bound.get(self.cache) is not None
 
 
-DEFAULT_CALLS = CausalCalls()  # StreamVGGT's: past_key_values with use_cache, a block-causal attn_mask
-
-
-def causal_calls(adapter: Any) -> CausalCalls:
-    """The :class:`CausalCalls` of a causal family's adapter (``causal_calls``; StreamVGGT's by default)."""
-    return getattr(adapter, "causal_calls", DEFAULT_CALLS)
-
-
 @dataclass(frozen=True)
 class StreamStart:
     """The cache entry a family's cached loop gives a global layer on a stream's first frame,
@@ -324,7 +316,7 @@ def _stream_args(module: nn.Module, call: Call, kind: str, label: str, args: tup
     step, and the window of its mask (``None``: the offline method, no mask where the family
     takes that for every frame seeing every frame; a cached step's window is its cache's)."""
     where = lambda: f"{layer_name(module)}, patched as {label},"  # noqa: E731
-    calls = causal_calls(call.state.adapter)
+    calls = call.state.adapter.causal_calls
     bound = call.state.adapter.bound(where, kind, args, kwargs)
     if calls.cached(bound):
         if bound.get(calls.mask) is not None:
@@ -339,7 +331,7 @@ def _stream_args(module: nn.Module, call: Call, kind: str, label: str, args: tup
 
 def _past(module: nn.Module, call: Call, bound: dict, where: Callable[[], str]) -> tuple[KeySet | FrameKeys | None, FrameWindow]:
     """This layer's cache of a cached step, checked, and the window it keeps; no keys on a stream's first frame."""
-    entry = bound.get(causal_calls(call.state.adapter).cache)
+    entry = bound.get(call.state.adapter.causal_calls.cache)
     if entry is None or isinstance(entry, StreamStart):
         if call.layout.frame_offset:
             raise ValueError(f"avggt: {where()} received no cache on frame {call.layout.frame_offset} of a stream")
@@ -391,7 +383,7 @@ class CausalSubsampledAttention(SubsampledAttention):
         if not cached and window is None:  # no mask, where the family means every frame: the offline method
             return super().forward(x, *args, **kwargs)
         if not cached and call.selection.num_dropped == 0:  # nothing dropped: upstream's masked attention, which the rule equals
-            mask = bound.get(causal_calls(call.state.adapter).mask)
+            mask = bound.get(call.state.adapter.causal_calls.mask)
             mask = mask.dense(x.dtype, x.device) if isinstance(mask, BlockCausal) else mask
             return self._avggt_parent.forward(self, x, pos=pos, attn_mask=mask)
         past, window = _past(self, call, bound, where) if cached else (None, window)
@@ -433,4 +425,4 @@ def _causal_refusal(config: AVGGTConfig) -> str | None:
 CAUSAL_LAYERS = GlobalLayers(CausalFrameBlock, CausalSubsampledAttention, MeanAttention, refusal=_causal_refusal)
 
 __all__ = ["CAUSAL_LAYERS", "BlockCausal", "CacheSide", "CausalCalls", "FrameKeys", "FrameWindow", "LayerCache", "StreamOwner", "StreamStart",
-           "block_causal_mask", "cache_bytes", "causal_calls", "check_block_causal", "stream_frames"]
+           "block_causal_mask", "cache_bytes", "check_block_causal", "stream_frames"]

@@ -1,5 +1,5 @@
 """The aggregator of a causal family (StreamVGGT, STream3R): VGGT's alternating aggregator
-whose global blocks and attentions take upstream's mask and cache (``call_params``), its
+whose global blocks and attentions take upstream's mask and cache (``causal_calls``), its
 block loop run by avggt on a cached step in upstream's released order, and a cached step's
 layout: one frame, numbered after the frames its cache holds, checked before any work."""
 
@@ -11,7 +11,7 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from ...causal import FrameWindow, StreamOwner, stream_frames
+from ...causal import CausalCalls, FrameWindow, StreamOwner, stream_frames
 from ...kernels import attention_dtype
 from ...memory.devices import model_device
 from ...patch_state import state_of
@@ -20,9 +20,11 @@ from .alternating import AlternatingAggregator
 
 
 class CausalAggregator(AlternatingAggregator):
-    """An alternating aggregator whose global blocks' and attentions' ``forward`` take ``call_params``."""
+    """An alternating aggregator whose global blocks' and attentions' ``forward`` take its
+    ``block_params`` and ``attention_params`` (upstream's mask and cache among them), in the
+    way its ``causal_calls`` says (StreamVGGT's by default)."""
 
-    call_params: tuple[str, ...]
+    causal_calls: CausalCalls = CausalCalls()
 
     @classmethod
     def matches(cls, model: nn.Module) -> bool:
@@ -31,11 +33,11 @@ class CausalAggregator(AlternatingAggregator):
         agg = model if cls.is_aggregator(model) else model.aggregator
         blocks = list(agg.global_blocks)
 
-        def takes(module: nn.Module) -> bool:  # upstream's forward, also under a patch's swapped class
+        def takes(module: nn.Module, params: tuple[str, ...]) -> bool:  # upstream's forward, also under a patch's swapped class
             own = getattr(type(module), "_avggt_parent", type(module))
-            return all(p in inspect.signature(own.forward).parameters for p in cls.call_params)
+            return all(p in inspect.signature(own.forward).parameters for p in params)
 
-        return bool(blocks) and takes(blocks[0]) and takes(blocks[0].attn)
+        return bool(blocks) and takes(blocks[0], cls.block_params) and takes(blocks[0].attn, cls.attention_params)
 
     def refusal(self) -> str | None:
         """Also refused: a block loop other than the released one (one frame block, then one

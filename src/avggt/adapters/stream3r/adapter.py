@@ -37,7 +37,6 @@ class STream3RAdapter(CausalAggregator):
     pos_name = "pos"
     block_params = CALL_PARAMS
     attention_params = CALL_PARAMS
-    call_params = CALL_PARAMS
     patched_layers = CAUSAL_LAYERS
     causal_calls = CALLS
     parts = (

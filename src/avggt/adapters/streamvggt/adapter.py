@@ -26,7 +26,6 @@ class StreamVGGTAdapter(CausalAggregator):
     pos_name = "pos"
     block_params = CAUSAL_PARAMS
     attention_params = CAUSAL_PARAMS
-    call_params = CAUSAL_PARAMS
     patched_layers = CAUSAL_LAYERS
     parts = (
         Swap(FirstFrameTrunkStart, lambda a: [a.first_block()]),  # a cached step's frame is not frame 0
